@@ -1,0 +1,35 @@
+# Two commands do all the set-up (see README.md):
+#   make lab    create .venv if missing, install, open JupyterLab on notebooks/ (bundled data)
+#   make test   the same install, then every test: unit tests, notebooks (nbval), browser tests
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.dsm-lite-installed
+NBVAL  := --nbval-lax --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600
+
+.PHONY: install lab test test-fast bench clean
+
+install: $(STAMP)
+
+# torch is installed first and pinned: an unpinned torch can pull a multi-GB CUDA build.
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+lab: install
+	$(BIN)/jupyter lab --ServerApp.ip=127.0.0.1 --ServerApp.root_dir=notebooks
+
+test: install
+	$(BIN)/python -m pytest $(NBVAL) tests notebooks
+
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow" tests
+
+bench: install
+	$(BIN)/python benchmarks/bench_spectral.py
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -1,0 +1,553 @@
+"""Triangle meshes with shared connectivity: validation, I/O, basic geometry and rigid alignment.
+
+Every data set in this project is a stack of meshes that share one face array: vertex ``i`` of one
+mesh corresponds to vertex ``i`` of every other.  The functions here keep that correspondence
+intact (no vertex merging or reordering on load and save) and refuse input that would make later
+stages silently wrong.
+
+Conventions
+-----------
+- ``V`` : (n, 3) float64 vertex positions; a stack of meshes is ``P`` : (B, n, 3).
+- ``F`` : (m, 3) int64 vertex indices, counter-clockwise seen from the side the normals face.
+- An alignment maps raw meshes to the aligned frame by ``P_aligned = s (P - c) Rᵀ`` per mesh.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse
+import trimesh
+
+MESH_SUFFIXES = (".obj", ".ply", ".off")
+
+#: A face whose area is below ``AREA_RTOL`` times the squared bounding-box diagonal counts as
+#: zero-area: its normal, cotangent weights and Voronoi area would be dominated by round-off.
+AREA_RTOL = 1e-14
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+
+
+def validate_vertices(V, name: str = "vertices") -> np.ndarray:
+    """Check vertex positions and return them as float64.
+
+    Parameters
+    ----------
+    V : (n, 3) or (B, n, 3) array_like
+        One mesh's vertex positions, or a stack of meshes.
+    name : str
+        What to call the array in error messages.
+
+    Returns
+    -------
+    V : (n, 3) or (B, n, 3) float64 array
+
+    Raises
+    ------
+    ValueError
+        If the shape is not (n, 3) or (B, n, 3), or a coordinate is NaN or infinite.
+    """
+    try:
+        V = np.asarray(V, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a numeric array, got {type(V).__name__}: {err}") from None
+    if V.ndim not in (2, 3) or V.shape[-1] != 3 or V.shape[-2] == 0:
+        raise ValueError(f"{name} must have shape (n, 3) or (B, n, 3) with n >= 1, got {V.shape}")
+    bad = ~np.isfinite(V)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(
+            f"{name} must be finite, got {V[where]} at index {where} "
+            f"({int(bad.any(axis=-1).sum())} vertices affected)"
+        )
+    return V
+
+
+def validate_faces(F, n_vertices: int) -> np.ndarray:
+    """Check a triangle index array and return it as int64.
+
+    Parameters
+    ----------
+    F : (m, 3) array_like of int
+        Vertex indices of each triangle.
+    n_vertices : int
+        Number of vertices the indices refer to.
+
+    Returns
+    -------
+    F : (m, 3) int64 array
+
+    Raises
+    ------
+    ValueError
+        If the shape is not (m, 3) (quads and polygons are refused), the indices are not integers,
+        an index is outside ``[0, n_vertices)``, or a face repeats a vertex.
+    """
+    F = np.asarray(F)
+    if F.ndim != 2 or F.shape[1] != 3 or F.shape[0] == 0:
+        hint = " (only triangle meshes are supported; triangulate quads first)" if F.ndim == 2 else ""
+        raise ValueError(f"faces must have shape (m, 3) with m >= 1, got {F.shape}{hint}")
+    if F.dtype.kind not in "iu":
+        if F.dtype.kind == "f" and np.all(np.isfinite(F)) and np.all(F == np.round(F)):
+            F = F.astype(np.int64)
+        else:
+            raise ValueError(f"faces must hold integer vertex indices, got dtype {F.dtype}")
+    F = F.astype(np.int64, copy=False)
+    out = (F < 0) | (F >= n_vertices)
+    if out.any():
+        f = int(np.argwhere(out)[0, 0])
+        raise ValueError(
+            f"face {f} = {F[f].tolist()} has an index outside [0, {n_vertices}) "
+            f"({int(out.any(axis=1).sum())} faces affected)"
+        )
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
+    if repeated.any():
+        f = int(np.flatnonzero(repeated)[0])
+        raise ValueError(f"face {f} = {F[f].tolist()} repeats a vertex (a degenerate triangle)")
+    return F
+
+
+def edge_face_counts(F) -> tuple[np.ndarray, np.ndarray]:
+    """Unique undirected edges of a face array and how many faces share each.
+
+    Parameters
+    ----------
+    F : (m, 3) int array
+
+    Returns
+    -------
+    edges : (e, 2) int64 array
+        Sorted vertex pairs ``(i, j)`` with ``i < j``.
+    counts : (e,) int64 array
+        Number of faces that contain each edge: 1 on the boundary, 2 inside a manifold.
+    """
+    F = np.asarray(F, dtype=np.int64)
+    half = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges, counts = np.unique(half, axis=0, return_counts=True)
+    return edges, counts
+
+
+def validate_mesh(V, F, *, check_area: bool = True, check_manifold: bool = True):
+    """Check a mesh (or a stack of meshes sharing faces) at a public entry point.
+
+    Parameters
+    ----------
+    V : (n, 3) or (B, n, 3) array_like
+        Vertex positions.
+    F : (m, 3) array_like of int
+        Shared triangle indices.
+    check_area : bool
+        Refuse faces whose area is zero up to round-off, in any mesh of the stack.
+    check_manifold : bool
+        Refuse edges shared by more than two faces.
+
+    Returns
+    -------
+    V : (n, 3) or (B, n, 3) float64 array
+    F : (m, 3) int64 array
+
+    Raises
+    ------
+    ValueError
+        Naming the first offending vertex, face or edge.
+
+    Notes
+    -----
+    A face counts as zero-area when :math:`A_f < 10^{-14} d^2`, with :math:`d` the mesh's bounding
+    box diagonal (``AREA_RTOL``).  Used in: every notebook, through the loaders.
+    """
+    V = validate_vertices(V)
+    F = validate_faces(F, V.shape[-2])
+    if check_manifold:
+        edges, counts = edge_face_counts(F)
+        bad = counts > 2
+        if bad.any():
+            e = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"mesh is not edge-manifold: edge {edges[e].tolist()} is shared by {counts[e]} faces "
+                f"({int(bad.sum())} such edges)"
+            )
+    if check_area:
+        areas = face_areas(V, F)
+        diag = np.linalg.norm(V.max(axis=-2) - V.min(axis=-2), axis=-1)
+        small = areas <= AREA_RTOL * np.asarray(diag)[..., None] ** 2
+        if small.any():
+            where = np.argwhere(small)[0]
+            f = int(where[-1])
+            mesh = f" in mesh {int(where[0])}" if V.ndim == 3 else ""
+            raise ValueError(
+                f"face {f} = {F[f].tolist()}{mesh} has zero area ({areas[tuple(where)]:.3g}); "
+                f"{int(small.any(axis=0).sum()) if V.ndim == 3 else int(small.sum())} such faces"
+            )
+    return V, F
+
+
+# --------------------------------------------------------------------------------------------
+# geometry
+
+
+def face_normals(V, F, *, unit: bool = True) -> np.ndarray:
+    """Face normals, batched over meshes.
+
+    Parameters
+    ----------
+    V : (..., n, 3) float array
+    F : (m, 3) int array
+    unit : bool
+        Return unit normals; otherwise the cross product, whose length is twice the face area.
+
+    Returns
+    -------
+    N : (..., m, 3) float64 array
+        :math:`(v_1 - v_0) \\times (v_2 - v_0)`, normalised when ``unit``.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    v0, v1, v2 = (V[..., F[:, c], :] for c in range(3))
+    N = np.cross(v1 - v0, v2 - v0)
+    if unit:
+        length = np.linalg.norm(N, axis=-1, keepdims=True)
+        N = N / np.where(length > 0, length, 1.0)
+    return N
+
+
+def face_areas(V, F) -> np.ndarray:
+    """Triangle areas, batched over meshes.
+
+    Parameters
+    ----------
+    V : (..., n, 3) float array
+    F : (m, 3) int array
+
+    Returns
+    -------
+    A : (..., m) float64 array
+    """
+    return 0.5 * np.linalg.norm(face_normals(V, F, unit=False), axis=-1)
+
+
+def vertex_normals(V, F) -> np.ndarray:
+    """Area-weighted unit vertex normals, batched over meshes.
+
+    Parameters
+    ----------
+    V : (..., n, 3) float array
+    F : (m, 3) int array
+
+    Returns
+    -------
+    N : (..., n, 3) float64 array
+        Unit vectors; a vertex in no face gets the zero vector.
+
+    Notes
+    -----
+    :math:`n_i \\propto \\sum_{f \\ni i} (v_1 - v_0) \\times (v_2 - v_0)`, i.e. face normals weighted
+    by twice the face area.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    Nf = face_normals(V, F, unit=False)  # (..., m, 3)
+    n, m = V.shape[-2], F.shape[0]
+    # Vertex-face incidence: one sparse product sums every face normal into its three corners.
+    incidence = scipy.sparse.csr_matrix(
+        (np.ones(3 * m), (F.T.ravel(), np.tile(np.arange(m), 3))), shape=(n, m)
+    )
+    lead = Nf.shape[:-2]
+    flat = np.moveaxis(Nf, -2, 0).reshape(m, -1)
+    N = np.moveaxis((incidence @ flat).reshape((n,) + lead + (3,)), 0, -2)
+    length = np.linalg.norm(N, axis=-1, keepdims=True)
+    return N / np.where(length > 0, length, 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# I/O
+
+
+def _check_suffix(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise ValueError(f"unsupported mesh format {path.suffix!r} for {path}; use one of {MESH_SUFFIXES}")
+    return suffix[1:]
+
+
+def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    """Load a triangle mesh, keeping its vertex order and faces exactly as stored.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        An ``.obj``, ``.ply`` or ``.off`` file.
+
+    Returns
+    -------
+    V : (n, 3) float64 array
+    F : (m, 3) int64 array
+
+    Raises
+    ------
+    FileNotFoundError
+        If the file does not exist.
+    ValueError
+        If the format is unsupported, the file holds no single triangle mesh, or the mesh fails
+        :func:`validate_mesh`.
+
+    Notes
+    -----
+    trimesh is called with ``process=False`` and ``maintain_order=True`` so that it neither merges
+    duplicate vertices nor reorders them: the correspondence between meshes of a data set lives in
+    the vertex order.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no mesh file at {path}")
+    file_type = _check_suffix(path)
+    try:
+        mesh = trimesh.load(path, file_type=file_type, process=False, maintain_order=True, force="mesh")
+    except Exception as err:  # trimesh raises many types for unreadable files
+        raise ValueError(f"could not read {path} as a {file_type.upper()} mesh: {err}") from err
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{path} holds no triangle mesh")
+    try:
+        return validate_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _binary_ply(V: np.ndarray, F: np.ndarray) -> bytes:
+    # trimesh writes PLY positions as float32, which would lose half the digits of every
+    # coordinate; this writer keeps doubles (trimesh reads them back as such).
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment written by dsm_lite\n"
+        f"element vertex {len(V)}\nproperty double x\nproperty double y\nproperty double z\n"
+        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    faces = np.empty(len(F), dtype=[("count", "u1"), ("index", "<i4", (3,))])
+    faces["count"] = 3
+    faces["index"] = F
+    return header.encode("ascii") + V.astype("<f8").tobytes() + faces.tobytes()
+
+
+def save_mesh(path, V, F) -> Path:
+    """Save a triangle mesh so that :func:`load_mesh` gives back the same arrays.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Destination; the suffix (``.obj``, ``.ply``, ``.off``) picks the format.  PLY is written
+        in binary with double-precision positions and round-trips them bit for bit; OBJ and OFF
+        are text with 17 decimals.
+    V : (n, 3) float array
+    F : (m, 3) int array
+
+    Returns
+    -------
+    path : pathlib.Path
+
+    Notes
+    -----
+    The file is written next to its destination and renamed into place, so an interrupted save
+    never leaves a truncated mesh behind.
+    """
+    path = Path(path)
+    file_type = _check_suffix(path)
+    V, F = validate_mesh(V, F, check_area=False)
+    if V.ndim != 2:
+        raise ValueError(f"save_mesh writes one mesh: vertices must have shape (n, 3), got {V.shape}")
+    mesh = trimesh.Trimesh(vertices=V, faces=F, process=False)
+    if file_type == "ply":
+        data = _binary_ply(V, F)
+    elif file_type == "obj":
+        data = mesh.export(file_type="obj", digits=17, include_normals=False, include_texture=False)
+    else:
+        data = mesh.export(file_type="off", digits=17)
+    _atomic_write(path, data.encode() if isinstance(data, str) else data)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# rigid alignment
+
+
+def kabsch(A, B) -> np.ndarray:
+    """Rotations that best map centred point sets ``A`` onto ``B`` (no reflection, no scaling).
+
+    Parameters
+    ----------
+    A, B : (..., n, 3) float arrays
+        Centred point sets in correspondence; leading axes broadcast.
+
+    Returns
+    -------
+    R : (..., 3, 3) float64 array
+        Proper rotations (det R = +1) minimising :math:`\\sum_i \\|R a_i - b_i\\|^2`.
+
+    Notes
+    -----
+    With :math:`H = A^\\top B = U \\Sigma W^\\top`, :math:`R = W\\,\\mathrm{diag}(1, 1, d)\\,U^\\top`,
+    :math:`d = \\operatorname{sign}\\det(W U^\\top)`, which excludes reflections.
+    """
+    H = np.swapaxes(A, -1, -2) @ B
+    U, _, Wt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.swapaxes(Wt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.broadcast_to(np.eye(3), d.shape + (3, 3)).copy()
+    D[..., 2, 2] = np.where(d == 0, 1.0, d)
+    return np.swapaxes(Wt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Per-mesh rigid transforms and the common scale of an aligned data set.
+
+    A raw mesh ``P_b`` maps to the aligned frame by ``scale * (P_b - centroids[b]) @ rotations[b].T``.
+
+    Attributes
+    ----------
+    rotations : (B, 3, 3) float64 array
+        Proper rotations, one per mesh.
+    centroids : (B, 3) float64 array
+        Vertex centroid of each raw mesh.
+    scale : float
+        The one uniform scale shared by the whole data set.
+    mean : (n, 3) float64 array
+        The generalised-Procrustes mean in the aligned frame.
+    n_iterations : int
+        Procrustes iterations used (0 for :meth:`align_new`, which reuses a fixed mean).
+    """
+
+    rotations: np.ndarray
+    centroids: np.ndarray
+    scale: float
+    mean: np.ndarray
+    n_iterations: int = 0
+
+    def to_aligned(self, P) -> np.ndarray:
+        """Map raw meshes, one per stored transform, to the aligned frame: (B, n, 3) -> (B, n, 3)."""
+        P = self._check_stack(P)
+        return self.scale * (P - self.centroids[:, None, :]) @ np.swapaxes(self.rotations, -1, -2)
+
+    def to_input(self, P_aligned) -> np.ndarray:
+        """Map aligned meshes back to each input mesh's own frame: (B, n, 3) -> (B, n, 3)."""
+        P = self._check_stack(P_aligned)
+        return (P / self.scale) @ self.rotations + self.centroids[:, None, :]
+
+    def align_new(self, P) -> tuple[np.ndarray, "Alignment"]:
+        """Align new meshes to this data set's mean and scale.
+
+        Parameters
+        ----------
+        P : (n, 3) or (B, n, 3) float array
+            Raw meshes with the data set's connectivity, in any rigid pose.
+
+        Returns
+        -------
+        P_aligned : same shape as ``P``
+        transforms : Alignment
+            The new meshes' transforms (sharing this data set's ``scale`` and ``mean``).
+        """
+        P = validate_vertices(P)
+        single = P.ndim == 2
+        P = P[None] if single else P
+        if P.shape[1] != self.mean.shape[0]:
+            raise ValueError(
+                f"meshes have {P.shape[1]} vertices but the data set's mean has {self.mean.shape[0]}"
+            )
+        centroids = P.mean(axis=1)
+        R = kabsch(P - centroids[:, None], self.mean[None] / self.scale)
+        transforms = Alignment(R, centroids, self.scale, self.mean, 0)
+        aligned = transforms.to_aligned(P)
+        return (aligned[0] if single else aligned), transforms
+
+    def _check_stack(self, P) -> np.ndarray:
+        P = validate_vertices(P)
+        if P.ndim != 3 or P.shape[0] != len(self.rotations) or P.shape[1] != self.mean.shape[0]:
+            raise ValueError(
+                f"expected {len(self.rotations)} meshes of {self.mean.shape[0]} vertices, "
+                f"shape ({len(self.rotations)}, {self.mean.shape[0]}, 3); got {P.shape}"
+            )
+        return P
+
+
+def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tuple[np.ndarray, Alignment]:
+    """Rigidly align a data set of meshes to its mean and scale it into a cube of side 2.
+
+    Parameters
+    ----------
+    P : (B, n, 3) float array
+        Raw meshes sharing connectivity, each in its own rigid pose.
+    reference : (n, 3) float array, optional
+        Fixes the orientation of the result: the converged mean is rotated onto it.  Default: the
+        first mesh, so the aligned data set keeps that mesh's orientation.
+    max_iter : int
+        Most generalised-Procrustes iterations.
+    tol : float
+        Stop when the mean moves by less than ``tol`` times its size in one iteration.
+
+    Returns
+    -------
+    P_aligned : (B, n, 3) float64 array
+        Every mesh centred at the origin, rotated onto the common mean, all scaled by one factor so
+        that every vertex lies in the unit ball, hence in the cube :math:`[-1, 1]^3`.
+    transforms : Alignment
+        Per-mesh rotations and centroids, the common scale and the mean; ``transforms.to_input``
+        maps results back and ``transforms.align_new`` aligns further meshes.
+
+    Notes
+    -----
+    Generalised Procrustes analysis without per-mesh scaling (differences in size are shape):
+    centre every mesh, then repeat :math:`R_b = \\mathrm{Kabsch}(P_b, \\bar P)`,
+    :math:`\\bar P \\leftarrow \\frac1B \\sum_b P_b R_b^\\top` until :math:`\\bar P` is stable.  The
+    scale :math:`s = 1 / \\max_{b,i} \\|R_b (p_{bi} - c_b)\\|` is rotation invariant, so aligning
+    rigidly moved copies of a data set returns the same meshes up to one global rigid motion.
+    Used in: ``00_synthetic_faces.ipynb``.
+    """
+    P = validate_vertices(P)
+    if P.ndim != 3:
+        raise ValueError(f"align takes a stack of meshes of shape (B, n, 3), got {P.shape}")
+    if max_iter < 1:
+        raise ValueError(f"max_iter must be at least 1, got {max_iter}")
+    centroids = P.mean(axis=1)
+    Q = P - centroids[:, None, :]
+    if reference is None:
+        target = Q[0]
+    else:
+        reference = validate_vertices(reference, "reference")
+        if reference.shape != Q.shape[1:]:
+            raise ValueError(f"reference must have shape {Q.shape[1:]}, got {reference.shape}")
+        target = reference - reference.mean(axis=0)
+
+    mean = Q[0]
+    size = np.linalg.norm(mean)
+    if size == 0:
+        raise ValueError("the first mesh has all its vertices at one point; nothing to align")
+    for iteration in range(1, max_iter + 1):
+        R = kabsch(Q, mean[None])
+        new_mean = (Q @ np.swapaxes(R, -1, -2)).mean(axis=0)
+        step = np.linalg.norm(new_mean - mean)
+        mean = new_mean
+        if step <= tol * size:
+            break
+
+    # Fix the remaining global rotation: rotate the converged mean onto the reference frame.
+    G = kabsch(mean, target)
+    R = kabsch(Q, (mean @ G.T)[None])
+    rotated = Q @ np.swapaxes(R, -1, -2)
+    scale = 1.0 / np.linalg.norm(rotated, axis=-1).max()
+    P_aligned = scale * rotated
+    return P_aligned, Alignment(R, centroids, float(scale), P_aligned.mean(axis=0), iteration)

@@ -1,0 +1,50 @@
+"""Shared fixtures: small meshes built from scratch, independent of the data set generator."""
+
+import numpy as np
+import pytest
+import scipy.spatial
+
+
+def grid_patch(n_side=12, jitter=0.25, seed=0, bump=0.3):
+    """A jittered square grid lifted by a smooth bump: an open, slightly irregular surface.
+
+    Returns V (n, 3) float64 and F (m, 3) int64 with normals facing +z.
+    """
+    rng = np.random.default_rng(seed)
+    u = np.linspace(-1.0, 1.0, n_side)
+    X, Y = np.meshgrid(u, u)
+    xy = np.column_stack([X.ravel(), Y.ravel()])
+    interior = (np.abs(xy) < 1 - 1e-9).all(axis=1)
+    xy[interior] += rng.uniform(-jitter, jitter, (interior.sum(), 2)) * (u[1] - u[0])
+    F = scipy.spatial.Delaunay(xy).simplices.astype(np.int64)
+    a, b, c = (xy[F[:, i]] for i in range(3))
+    ccw = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) > 0
+    F[~ccw] = F[~ccw][:, [0, 2, 1]]
+    z = bump * np.exp(-2.0 * (xy**2).sum(axis=1)) + 0.1 * xy[:, 0] * xy[:, 1]
+    return np.column_stack([xy, z]), F
+
+
+def random_rotations(n, rng):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(n, random_state=rng).as_matrix()
+
+
+@pytest.fixture
+def patch():
+    return grid_patch()
+
+
+@pytest.fixture
+def shape_stack():
+    """Eight distinct smooth shapes on one connectivity (B=8), in a common frame."""
+    V, F = grid_patch(n_side=10, seed=1)
+    rng = np.random.default_rng(2)
+    P = np.stack(
+        [
+            V * rng.uniform(0.9, 1.1, 3)
+            + 0.05 * np.sin(rng.uniform(1, 3) * V[:, [1, 0, 0]] + rng.uniform(0, 6, 3))
+            for _ in range(8)
+        ]
+    )
+    return P, F

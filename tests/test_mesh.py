@@ -1,0 +1,223 @@
+"""Mesh validation, I/O round trips, normals and generalised Procrustes alignment."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conftest import grid_patch, random_rotations
+from dsm_lite.mesh import (
+    align,
+    edge_face_counts,
+    face_areas,
+    face_normals,
+    kabsch,
+    load_mesh,
+    save_mesh,
+    validate_mesh,
+    vertex_normals,
+)
+
+TRI = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+TWO_FACES = np.array([[0, 1, 2], [1, 3, 2]])
+
+
+# ------------------------------------------------------------------ validation
+
+
+def test_valid_mesh_comes_back_as_float64_and_int64():
+    V, F = validate_mesh(TRI.astype(np.float32), TWO_FACES.astype(np.int32))
+    assert V.dtype == np.float64 and F.dtype == np.int64
+    np.testing.assert_array_equal(F, TWO_FACES)
+
+
+@pytest.mark.parametrize(
+    "V, F, message",
+    [
+        (TRI, np.array([[0, 1, 3, 2]]), r"faces must have shape \(m, 3\).*got \(1, 4\).*triangulate quads"),
+        (TRI, np.array([[0, 1, 4]]), r"face 0 = \[0, 1, 4\] has an index outside \[0, 4\)"),
+        (TRI, np.array([[0, 1, 2], [-1, 1, 2]]), r"face 1 = \[-1, 1, 2\] has an index outside"),
+        (TRI, np.array([[0, 1, 1]]), r"face 0 = \[0, 1, 1\] repeats a vertex"),
+        (TRI, np.array([[0.0, 1.5, 2.0]]), r"integer vertex indices, got dtype float64"),
+        (TRI[:, :2], TWO_FACES, r"vertices must have shape \(n, 3\) or \(B, n, 3\).*got \(4, 2\)"),
+        (np.where(np.arange(12).reshape(4, 3) == 7, np.nan, TRI), TWO_FACES, r"must be finite, got nan at index \(2, 1\)"),
+        (np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [1, 1, 0]]), TWO_FACES, r"face 0 = \[0, 1, 2\] has zero area"),
+    ],
+    ids=["quad", "index-too-large", "negative-index", "repeated-vertex", "float-faces", "2d-vertices", "nan", "zero-area"],
+)
+def test_bad_meshes_are_refused_with_the_bad_value_named(V, F, message):
+    with pytest.raises(ValueError, match=message):
+        validate_mesh(V, F)
+
+
+def test_non_manifold_edge_is_named():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
+    F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])  # edge (0, 1) in three faces
+    with pytest.raises(ValueError, match=r"not edge-manifold: edge \[0, 1\] is shared by 3 faces"):
+        validate_mesh(V, F)
+
+
+def test_zero_area_face_in_one_mesh_of_a_stack_names_the_mesh():
+    P = np.stack([TRI, TRI, TRI])
+    P[2, 3] = [2.0, -1.0, 0.0]  # vertex 3 onto the line through vertices 1 and 2
+    with pytest.raises(ValueError, match=r"face 1 = \[1, 3, 2\] in mesh 2 has zero area"):
+        validate_mesh(P, TWO_FACES)
+
+
+def test_edge_face_counts_on_two_triangles():
+    edges, counts = edge_face_counts(TWO_FACES)
+    table = dict(zip(map(tuple, edges.tolist()), counts.tolist()))
+    assert table == {(0, 1): 1, (0, 2): 1, (1, 2): 2, (1, 3): 1, (2, 3): 1}
+
+
+# ------------------------------------------------------------------ geometry
+
+
+def test_areas_and_normals_by_hand():
+    V = np.array([[0.0, 0, 0], [2, 0, 0], [0, 3, 0]])
+    F = np.array([[0, 1, 2]])
+    np.testing.assert_allclose(face_areas(V, F), [3.0])
+    np.testing.assert_allclose(face_normals(V, F), [[0, 0, 1]])
+    np.testing.assert_allclose(vertex_normals(V, F), np.tile([0, 0, 1.0], (3, 1)))
+
+
+def test_vertex_normals_match_a_per_face_loop_and_batch(patch):
+    V, F = patch
+    expected = np.zeros_like(V)
+    for f in F:
+        n = np.cross(V[f[1]] - V[f[0]], V[f[2]] - V[f[0]])
+        expected[f] += n
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+    np.testing.assert_allclose(vertex_normals(V, F), expected, atol=1e-14)
+    R = random_rotations(1, 0)[0]
+    batch = vertex_normals(np.stack([V, V @ R.T]), F)
+    np.testing.assert_allclose(batch[0], expected, atol=1e-14)
+    np.testing.assert_allclose(batch[1], expected @ R.T, atol=1e-13)
+
+
+# ------------------------------------------------------------------ I/O
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".off"])
+def test_round_trip_keeps_vertex_order_and_faces(tmp_path, suffix):
+    V, F = grid_patch(n_side=9, seed=3)
+    rng = np.random.default_rng(4)
+    order = rng.permutation(len(V))  # a vertex order trimesh's processing would not keep
+    V, F = V[order], np.argsort(order)[F]
+    # A seam: vertex 0 duplicated into a new vertex used by one face; merging would fuse them.
+    V = np.vstack([V, V[F[0, 0]]])
+    F[0, 0] = len(V) - 1
+    save_mesh(tmp_path / f"m{suffix}", V * 123.456, F)
+    V2, F2 = load_mesh(tmp_path / f"m{suffix}")
+    np.testing.assert_array_equal(F2, F)
+    if suffix == ".ply":
+        np.testing.assert_array_equal(V2, V * 123.456)
+    else:
+        np.testing.assert_allclose(V2, V * 123.456, rtol=1e-15, atol=1e-13)
+
+
+def test_save_is_atomic_and_leaves_no_temporary(tmp_path, patch):
+    V, F = patch
+    save_mesh(tmp_path / "a.ply", V, F)
+    save_mesh(tmp_path / "a.ply", 2 * V, F)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ply"]
+    np.testing.assert_array_equal(load_mesh(tmp_path / "a.ply")[0], 2 * V)
+
+
+def test_io_errors(tmp_path, patch):
+    V, F = patch
+    with pytest.raises(FileNotFoundError, match="no mesh file at"):
+        load_mesh(tmp_path / "missing.obj")
+    with pytest.raises(ValueError, match=r"unsupported mesh format '.stl'"):
+        save_mesh(tmp_path / "m.stl", V, F)
+    (tmp_path / "quad.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 2 2 0\nf 1 2 3\nf 1 5 3\nf 1 3 4\nf 1 3 2\n")
+    with pytest.raises(ValueError, match=r"quad.obj: mesh is not edge-manifold: edge \[0, 2\]"):
+        load_mesh(tmp_path / "quad.obj")
+    (tmp_path / "garbage.ply").write_bytes(b"not a ply file at all")
+    with pytest.raises(ValueError, match=r"garbage.ply"):
+        load_mesh(tmp_path / "garbage.ply")
+
+
+# ------------------------------------------------------------------ alignment
+
+
+def test_kabsch_recovers_a_rotation_and_refuses_reflections():
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(30, 3))
+    A -= A.mean(axis=0)
+    R = random_rotations(1, rng)[0]
+    np.testing.assert_allclose(kabsch(A, A @ R.T), R, atol=1e-12)
+    # scipy as an independent oracle on noisy data
+    B = A @ R.T + 0.05 * rng.normal(size=A.shape)
+    B -= B.mean(axis=0)
+    expected, _ = Rotation.align_vectors(B, A)
+    np.testing.assert_allclose(kabsch(A, B), expected.as_matrix(), atol=1e-10)
+    mirrored = A * [1, 1, -1]
+    assert np.linalg.det(kabsch(A, mirrored)) == pytest.approx(1.0)
+
+
+def test_align_fits_the_unit_cube_without_per_mesh_scaling(shape_stack):
+    P, F = shape_stack
+    rng = np.random.default_rng(6)
+    R = random_rotations(len(P), rng)
+    raw = 80.0 * P @ np.swapaxes(R, 1, 2) + rng.normal(scale=30, size=(len(P), 1, 3))
+    aligned, tf = align(raw)
+    assert np.abs(aligned).max() <= 1.0 + 1e-12
+    assert np.linalg.norm(aligned, axis=-1).max() == pytest.approx(1.0)
+    np.testing.assert_allclose(aligned.mean(axis=1), 0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(tf.rotations), 1.0, atol=1e-12)
+    # One scale for all: every mesh's edge lengths shrink by the same factor.
+    e = F[:, :2]
+    ratio = np.linalg.norm(np.diff(aligned[:, e], axis=2), axis=-1) / np.linalg.norm(np.diff(raw[:, e], axis=2), axis=-1)
+    np.testing.assert_allclose(ratio, tf.scale, rtol=1e-10)
+    # The transforms map results back to the input frame, and forth.
+    np.testing.assert_allclose(tf.to_input(aligned), raw, atol=1e-10)
+    np.testing.assert_allclose(tf.to_aligned(raw), aligned, atol=1e-12)
+    # Aligned copies differ from the mean by shape only: the original (unrotated) shapes align
+    # to the same data set up to one rotation.
+    np.testing.assert_allclose(tf.mean, aligned.mean(axis=0), atol=1e-15)
+
+
+def test_realigning_rigidly_moved_meshes_gives_the_same_data_set(shape_stack):
+    P, _ = shape_stack
+    aligned, _ = align(P)
+    rng = np.random.default_rng(7)
+    R = random_rotations(len(P), rng)
+    moved = 3.7 * aligned @ np.swapaxes(R, 1, 2) + rng.normal(scale=5, size=(len(P), 1, 3))
+    again, tf = align(moved)
+    G = kabsch(again.reshape(-1, 3), aligned.reshape(-1, 3))  # the one global rotation
+    np.testing.assert_allclose(again @ G.T, aligned, atol=1e-8)
+    assert tf.n_iterations < 100
+
+
+def test_reference_fixes_the_orientation(shape_stack):
+    P, _ = shape_stack
+    rng = np.random.default_rng(8)
+    moved = P @ np.swapaxes(random_rotations(len(P), rng), 1, 2)
+    aligned, _ = align(moved, reference=P[0])
+    expected, _ = align(P, reference=P[0])
+    np.testing.assert_allclose(aligned, expected, atol=1e-8)
+
+
+def test_align_new_maps_a_moved_member_onto_its_aligned_self(shape_stack):
+    P, _ = shape_stack
+    aligned, tf = align(P)
+    R = random_rotations(2, 9)
+    new = 0.01 * P[[2, 5]] @ np.swapaxes(R, 1, 2) + 4.0  # scale is not undone: it is data-set wide
+    out, tf_new = tf.align_new(new / 0.01 - 400.0)
+    np.testing.assert_allclose(out, aligned[[2, 5]], atol=1e-6)
+    np.testing.assert_allclose(tf_new.to_input(out), new / 0.01 - 400.0, atol=1e-9)
+    single, _ = tf.align_new(P[2])
+    assert single.shape == P[2].shape
+
+
+def test_align_errors(shape_stack):
+    P, _ = shape_stack
+    with pytest.raises(ValueError, match=r"stack of meshes of shape \(B, n, 3\), got \(100, 3\)"):
+        align(P[0])
+    with pytest.raises(ValueError, match=r"reference must have shape \(100, 3\), got \(99, 3\)"):
+        align(P, reference=P[0, :99])
+    _, tf = align(P)
+    with pytest.raises(ValueError, match=r"meshes have 99 vertices but the data set's mean has 100"):
+        tf.align_new(P[:, :99])
+    with pytest.raises(ValueError, match=r"expected 8 meshes of 100 vertices"):
+        tf.to_input(P[:3])
