@@ -1,0 +1,64 @@
+"""Graders for the notebooks' "implement it" exercises.
+
+Each ``check_…`` helper runs the reader's function on a few random cases, compares it with the
+library's own implementation, and prints a verdict instead of raising, so a notebook with an
+unfinished exercise still runs top to bottom.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .mesh import kabsch
+
+
+def _report(name: str, errors: list[str]) -> bool:
+    if errors:
+        print(f"{name}: not yet. " + "; ".join(errors[:3]))
+        return False
+    print(f"{name}: correct.")
+    return True
+
+
+def check_kabsch(fn, n_cases: int = 5, seed: int = 0) -> bool:
+    """Grade a reader's Kabsch rotation ``fn(A, B) -> R`` against :func:`dsm_lite.mesh.kabsch`.
+
+    Parameters
+    ----------
+    fn : callable
+        Takes two centred (n, 3) point sets and returns the (3, 3) proper rotation R minimising
+        :math:`\\sum_i \\|R a_i - b_i\\|^2`.
+    n_cases : int
+        Random cases to try, including one where the best orthogonal map is a reflection.
+    seed : int
+
+    Returns
+    -------
+    passed : bool
+        Also printed as a one-line verdict.
+
+    Used in: ``00_synthetic_faces.ipynb``.
+    """
+    rng = np.random.default_rng(seed)
+    errors = []
+    for case in range(n_cases):
+        A = rng.normal(size=(40, 3))
+        A -= A.mean(axis=0)
+        R_true = Rotation.random(random_state=rng).as_matrix()
+        B = A @ R_true.T + 0.05 * rng.normal(size=A.shape)
+        if case == n_cases - 1:
+            B = B * [1.0, 1.0, -1.0]  # only a reflection fits well: the answer must stay a rotation
+        B -= B.mean(axis=0)
+        try:
+            R = np.asarray(fn(A, B), dtype=float)
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if R.shape != (3, 3):
+            errors.append(f"case {case}: expected a (3, 3) matrix, got shape {R.shape}")
+        elif not np.allclose(R, kabsch(A, B), atol=1e-8):
+            det = np.linalg.det(R)
+            hint = " (det R = -1: a reflection)" if det < 0 else ""
+            errors.append(f"case {case}: R differs from the reference by {np.abs(R - kabsch(A, B)).max():.2g}{hint}")
+    return _report("check_kabsch", errors)
