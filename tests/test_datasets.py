@@ -1,0 +1,425 @@
+"""Tests of dsm_lite.datasets: the synthetic face generator, the folder loader and the splits."""
+
+import numpy as np
+import pytest
+import scipy.sparse.linalg
+
+from dsm_lite.datasets import (
+    AGE_DETAIL_GAIN,
+    DETAIL_WAVELENGTH,
+    FaceDataset,
+    SyntheticFaceModel,
+    load_mesh_folder,
+    synthetic_faces,
+    train_val_test_split,
+)
+from dsm_lite.mesh import edge_face_counts, face_normals, save_mesh, validate_mesh, vertex_normals
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SyntheticFaceModel()
+
+
+@pytest.fixture(scope="module")
+def small_model():
+    return SyntheticFaceModel(800)
+
+
+def nearest(model, s, t):
+    """Index of the template vertex whose parameter point is closest to (s, t)."""
+    return int(np.argmin(np.hypot(model.uv[:, 0] - s, model.uv[:, 1] - t)))
+
+
+def region(model, predicate):
+    s, t = model.uv.T
+    return predicate(s, t)
+
+
+# --------------------------------------------------------------------------------------------
+# template
+
+
+@pytest.mark.parametrize("n", [200, 999, 3500, 15000])
+def test_template_has_exactly_the_requested_vertices_and_is_a_valid_disc(n):
+    model = SyntheticFaceModel(n)
+    V, F = validate_mesh(model.template, model.faces)
+    assert V.shape == (n, 3) and V.dtype == np.float64
+    assert F.dtype == np.int64 and F.shape[1] == 3
+    assert model.uv.shape == (n, 2)
+    assert np.unique(F).size == n  # no unreferenced vertex
+    edges, counts = edge_face_counts(F)
+    assert counts.max() == 2
+    assert n - len(edges) + len(F) == 1  # Euler characteristic of a disc
+    # Consistent orientation: every directed edge occurs once, so neighbours traverse it oppositely.
+    directed = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    assert (face_normals(V, F)[:, 2] > 0).all()  # facing the viewer at +z
+
+
+def test_template_triangles_are_well_shaped(model):
+    P = model.uv[model.faces]
+    e = np.roll(P, -1, axis=1) - P
+    f = np.roll(P, 1, axis=1) - P
+    cos = (e * f).sum(-1) / np.linalg.norm(e, axis=-1) / np.linalg.norm(f, axis=-1)
+    assert np.degrees(np.arccos(cos)).min() > 15.0
+    edge = np.linalg.norm(e, axis=-1)
+    assert 0.7 < np.median(edge) / model.edge_length < 1.3
+
+
+def test_face_has_human_proportions(model):
+    width, height, depth = np.ptp(model.template, axis=0)
+    assert 125 < width < 155 and 180 < height < 200 and 40 < depth < 90
+    tip = np.argmax(model.template[:, 2])
+    assert abs(model.template[tip, 0]) < 3 and -25 < model.template[tip, 1] < -5  # nose tip, midline
+
+
+def test_model_is_deterministic_per_seed():
+    a, b, c = SyntheticFaceModel(600, seed=3), SyntheticFaceModel(600, seed=3), SyntheticFaceModel(600, seed=4)
+    assert np.array_equal(a.uv, b.uv) and np.array_equal(a.faces, b.faces)
+    assert np.array_equal(a.template, b.template)
+    assert not np.allclose(a.uv, c.uv)
+
+
+# --------------------------------------------------------------------------------------------
+# generate
+
+
+def test_generate_shapes_and_mean(small_model):
+    m = small_model
+    assert np.array_equal(m.generate(), m.template)
+    assert np.array_equal(m.generate({name: 0.0 for name in m.factor_names}), m.template)
+    assert m.generate({"chin": 1.0}).shape == (800, 3)
+    assert m.generate({"chin": [1.0, 2.0], "age": 0.5}).shape == (2, 800, 3)
+    assert m.generate({"chin": [1.0]}).shape == (1, 800, 3)
+
+
+def test_generate_batch_matches_one_at_a_time(small_model):
+    rng = np.random.default_rng(0)
+    factors = {name: rng.uniform(0, 1, 5) for name in small_model.factor_names}
+    batch = small_model.generate(factors)
+    for b in range(5):
+        single = small_model.generate({name: v[b] for name, v in factors.items()})
+        np.testing.assert_allclose(batch[b], single, rtol=0, atol=1e-12)
+
+
+def test_face_width_and_length_scale_the_extents(model):
+    w0, h0, _ = np.ptp(model.template, axis=0)
+    wider = np.ptp(model.generate({"face_width": 1.0}), axis=0)
+    longer = np.ptp(model.generate({"face_length": 1.0}), axis=0)
+    assert wider[0] == pytest.approx(1.05 * w0) and wider[1] == pytest.approx(h0)
+    assert longer[1] == pytest.approx(1.04 * h0) and longer[0] == pytest.approx(w0)
+
+
+def test_jaw_width_widens_the_lower_face_only(model):
+    D = model.factor_deformation("jaw_width")
+    lower = region(model, lambda s, t: (t < -50) & (np.abs(s) > 30))
+    upper = region(model, lambda s, t: t > 30)
+    assert (D[lower, 0] * np.sign(model.template[lower, 0]) > 0.5).all()
+    assert np.abs(D[upper]).max() < 0.05
+
+
+def test_nose_projection_moves_the_tip_forward(model):
+    tip = np.argmax(model.template[:, 2])
+    for value, sign in [(1.0, 1), (-1.0, -1)]:
+        dz = model.factor_deformation("nose_projection", value)[tip, 2]
+        assert sign * dz > 2.0
+    far = region(model, lambda s, t: np.hypot(s, t + 5) > 50)
+    assert np.abs(model.factor_deformation("nose_projection")[far]).max() < 1e-3
+
+
+def test_nose_size_swells_the_nose_only(model):
+    N = vertex_normals(model.template, model.faces)
+    D = (model.factor_deformation("nose_size") * N).sum(axis=1)
+    nose = region(model, lambda s, t: (np.abs(s) < 10) & (t > -25) & (t < 5))
+    far = region(model, lambda s, t: np.hypot(s, (t + 8) / 1.8) > 45)
+    assert D[nose].min() > 0.3
+    assert np.linalg.norm(model.factor_deformation("nose_size"), axis=1).max() == pytest.approx(2.5, rel=0.02)
+    assert np.abs(D[far]).max() < 0.01
+
+
+def test_chin_and_cheek_fullness_push_outwards(model):
+    N = vertex_normals(model.template, model.faces)
+    chin, cheek = nearest(model, 0, -80), nearest(model, 40, -22)
+    assert model.factor_deformation("chin")[chin] @ N[chin] > 2.0
+    assert model.factor_deformation("cheek_fullness")[cheek] @ N[cheek] > 2.0
+
+
+def test_brow_height_raises_the_brow_ridge(model):
+    # Moving a ridge up pushes the surface out above its crest (t = 30 over the eyes) and lets it
+    # fall back below.
+    N = vertex_normals(model.template, model.faces)
+    D = (model.factor_deformation("brow_height") * N).sum(axis=1)
+    above, crest, below = (nearest(model, 28, t) for t in (37, 30, 23))
+    assert D[above] > 0.4 and D[below] < -0.4 and abs(D[crest]) < 0.5 * D[above]
+
+
+def test_forehead_slope_tilts_the_forehead_back(model):
+    D = model.factor_deformation("forehead_slope")
+    top, below = nearest(model, 0, 88), region(model, lambda s, t: t < -10)
+    assert D[top, 2] < -4.0
+    assert np.abs(D[below]).max() < 0.01
+
+
+def test_detail_factors_are_small_local_and_linear(model):
+    supports = {
+        "forehead_lines": lambda s, t: t < 20,
+        "glabella_lines": lambda s, t: (np.abs(s) > 40) | (t < 0),
+        "crows_feet": lambda s, t: np.abs(s) < 25,
+        "nasolabial_folds": lambda s, t: t > 10,
+    }
+    for name in model.high_factors:
+        D = model.factor_deformation(name)
+        assert 0.05 < np.abs(D).max() < 1.0, name  # identity factors move several mm
+        np.testing.assert_allclose(model.factor_deformation(name, 2.0), 2 * D, atol=1e-12)
+        if name in supports:
+            outside = region(model, supports[name])
+            assert np.abs(D[outside]).max() < 0.01 * np.abs(D).max(), name
+
+
+def test_detail_wavelength_is_about_six_edges():
+    # The forehead lines along the midline cross zero every half wavelength.
+    for n in (2500, 8000):
+        m = SyntheticFaceModel(n)
+        s, t = m.uv.T
+        pick = (np.abs(s) < m.edge_length) & (t > 50) & (t < 75)
+        order = np.argsort(t[pick])
+        height = (m.factor_deformation("forehead_lines") * vertex_normals(m.template, m.faces)).sum(1)
+        y, h = t[pick][order], height[pick][order]
+        crossings = y[:-1][np.sign(h[:-1]) != np.sign(h[1:])]
+        spacing = np.diff(crossings).mean()
+        assert spacing == pytest.approx(0.5 * DETAIL_WAVELENGTH * m.edge_length, rel=0.25)
+
+
+def test_age_removes_cheek_and_jaw_volume(model):
+    N = vertex_normals(model.template, model.faces)
+    D = model.factor_deformation("age", 1.0)
+    for point in [(40, -22), (-40, -22), (42, -66)]:
+        i = nearest(model, *point)
+        assert D[i] @ N[i] < -2.0
+    np.testing.assert_allclose(model.factor_deformation("age", 0.5), 0.5 * D, atol=1e-12)
+
+
+@pytest.mark.parametrize("coupling", [0.0, 0.5, 1.0])
+def test_age_deepens_details_by_the_documented_coupling(coupling):
+    m = SyntheticFaceModel(800, age_coupling=coupling)
+    details = {name: 1.0 for name in m.high_factors}
+    young = m.generate(details) - m.template
+    for age in (0.5, 1.0):
+        old = m.generate({**details, "age": age}) - m.generate({"age": age})
+        np.testing.assert_allclose(old, (1 + AGE_DETAIL_GAIN * coupling * age) * young, atol=1e-10)
+
+
+def test_age_volume_loss_does_not_depend_on_coupling():
+    a, b = SyntheticFaceModel(800, age_coupling=0.0), SyntheticFaceModel(800, age_coupling=1.0)
+    np.testing.assert_array_equal(a.factor_deformation("age"), b.factor_deformation("age"))
+
+
+@pytest.mark.slow
+def test_band_energy_low_factors_below_and_details_above_four_percent(model):
+    igl = pytest.importorskip("igl")
+    V, F = model.template, model.faces
+    L = -igl.cotmatrix(V, F)
+    mass = igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI).diagonal()
+    k = round(0.04 * len(V))
+    _, U = scipy.sparse.linalg.eigsh(L, k, scipy.sparse.diags(mass), sigma=-1e-8)
+
+    def low_fraction(D):
+        return ((U.T @ (mass[:, None] * D)) ** 2).sum() / (mass[:, None] * D**2).sum()
+
+    for name in model.low_factors + ("age",):
+        assert low_fraction(model.factor_deformation(name)) > 0.8, name
+    for name in model.high_factors:
+        assert low_fraction(model.factor_deformation(name)) < 0.2, name
+
+
+def test_generate_rejects_bad_factors(small_model):
+    with pytest.raises(ValueError, match=r"unknown factor names \['nose_lenght', 'zzz'\]"):
+        small_model.generate({"nose_lenght": 1.0, "zzz": 0.0, "chin": 1.0})
+    with pytest.raises(ValueError, match="age must lie in"):
+        small_model.generate({"age": 1.5})
+    with pytest.raises(ValueError, match="share one length"):
+        small_model.generate({"chin": [1, 2], "age": [0.1, 0.2, 0.3]})
+    with pytest.raises(ValueError, match="finite"):
+        small_model.generate({"chin": np.nan})
+    with pytest.raises(ValueError, match=r"shape \(B,\)"):
+        small_model.generate({"chin": np.zeros((2, 2))})
+    with pytest.raises(ValueError, match="dict"):
+        small_model.generate([("chin", 1.0)])
+    with pytest.raises(ValueError, match="unknown factor name 'nose'"):
+        small_model.factor_deformation("nose")
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"n_vertices": 100}, r"\[200, 50000\], got 100"),
+    ({"n_vertices": 60000}, "got 60000"),
+    ({"n_vertices": 3500.0}, "integer"),
+    ({"age_coupling": 1.5}, "age_coupling"),
+])
+def test_model_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SyntheticFaceModel(**kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# synthetic_faces
+
+
+@pytest.fixture(scope="module")
+def faces():
+    return synthetic_faces(n_meshes=40, n_vertices=1200, seed=5)
+
+
+def test_synthetic_faces_shapes_and_types(faces):
+    assert isinstance(faces, FaceDataset) and len(faces) == 40 and faces.n_vertices == 1200
+    assert faces.vertices.shape == (40, 1200, 3) and faces.vertices.dtype == np.float64
+    assert faces.faces.dtype == np.int64 and np.array_equal(faces.faces, faces.model.faces)
+    assert list(faces.factors) == list(SyntheticFaceModel.factor_names)
+    assert all(v.shape == (40,) and v.dtype == np.float64 for v in faces.factors.values())
+    assert faces.rotations.shape == (40, 3, 3) and faces.translations.shape == (40, 3)
+    assert faces.names[:2] == ["face_0000", "face_0001"] and len(set(faces.names)) == 40
+    validate_mesh(faces.vertices, faces.faces)
+
+
+def test_synthetic_faces_factor_distributions():
+    f = synthetic_faces(n_meshes=400, n_vertices=300, seed=1).factors
+    for name in SyntheticFaceModel.low_factors:
+        assert abs(f[name].mean()) < 0.2 and 0.8 < f[name].std() < 1.2, name
+    for name in SyntheticFaceModel.high_factors:
+        assert f[name].min() >= 0.5 and f[name].max() <= 1.0, name
+    assert 0 <= f["age"].min() < 0.05 and 0.95 < f["age"].max() <= 1
+
+
+def test_synthetic_faces_are_deterministic_per_seed():
+    a, b = synthetic_faces(6, 500, seed=2), synthetic_faces(6, 500, seed=2)
+    c = synthetic_faces(6, 500, seed=3)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.rotations, b.rotations)
+    assert all(np.array_equal(a.factors[k], b.factors[k]) for k in a.factors)
+    assert not np.allclose(a.vertices, c.vertices)
+    assert np.array_equal(a.faces, c.faces)  # other factors, one connectivity
+    assert not np.array_equal(a.model.uv, synthetic_faces(6, 500, seed=2, model_seed=1).model.uv)
+
+
+def test_the_first_faces_do_not_depend_on_how_many_are_drawn(faces):
+    fewer = synthetic_faces(n_meshes=7, n_vertices=1200, seed=5)
+    np.testing.assert_array_equal(fewer.vertices, faces.vertices[:7])
+    np.testing.assert_array_equal(fewer.rotations, faces.rotations[:7])
+    assert all(np.array_equal(fewer.factors[k], faces.factors[k][:7]) for k in fewer.factors)
+
+
+def test_poses_are_proper_rotations_and_undo_exactly(faces):
+    R = faces.rotations
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert angle.max() <= 30.0 + 1e-9 and angle.max() > 15.0
+    assert np.abs(faces.translations).max() <= 40.0
+    np.testing.assert_allclose(faces.unposed(), faces.model.generate(faces.factors), atol=1e-10)
+    # the poses are real: the posed meshes differ from the generator's output
+    assert np.abs(faces.vertices - faces.unposed()).max() > 10.0
+
+
+def test_unrigid_faces_are_the_generator_output():
+    ds = synthetic_faces(5, 400, seed=0, rigid=False)
+    np.testing.assert_array_equal(ds.vertices, ds.model.generate(ds.factors))
+    np.testing.assert_array_equal(ds.rotations, np.broadcast_to(np.eye(3), (5, 3, 3)))
+    assert not ds.translations.any()
+
+
+def test_subset_keeps_everything_in_step(faces):
+    sub = faces.subset(np.array([3, 7]))
+    assert len(sub) == 2 and sub.names == ["face_0003", "face_0007"]
+    np.testing.assert_array_equal(sub.vertices, faces.vertices[[3, 7]])
+    np.testing.assert_array_equal(sub.factors["age"], faces.factors["age"][[3, 7]])
+    np.testing.assert_array_equal(sub.rotations, faces.rotations[[3, 7]])
+
+
+@pytest.mark.parametrize("kwargs", [{"n_meshes": 0}, {"n_meshes": 2.5}, {"n_vertices": 10},
+                                    {"age_coupling": -0.1}, {"max_angle": 200.0}, {"max_shift": -1.0}])
+def test_synthetic_faces_rejects_bad_arguments(kwargs):
+    with pytest.raises(ValueError):
+        synthetic_faces(**{"n_meshes": 2, "n_vertices": 300, **kwargs})
+
+
+# --------------------------------------------------------------------------------------------
+# folders of meshes
+
+
+@pytest.fixture
+def folder(tmp_path):
+    ds = synthetic_faces(3, 300, seed=0)
+    # written out of order and in two formats: the loader sorts by name
+    for name, b, suffix in [("c_face", 2, ".ply"), ("a_face", 0, ".ply"), ("b_face", 1, ".obj")]:
+        save_mesh(tmp_path / f"{name}{suffix}", ds.vertices[b], ds.faces)
+    (tmp_path / "notes.txt").write_text("not a mesh")
+    return tmp_path, ds
+
+
+def test_folder_round_trip(folder):
+    path, ds = folder
+    loaded = load_mesh_folder(path)
+    assert loaded.names == ["a_face", "b_face", "c_face"]
+    np.testing.assert_array_equal(loaded.faces, ds.faces)
+    np.testing.assert_allclose(loaded.vertices, ds.vertices, rtol=0, atol=1e-12)
+    assert loaded.factors == {} and loaded.rotations is None and loaded.model is None
+    assert load_mesh_folder(path, pattern="*.ply").names == ["a_face", "c_face"]
+
+
+def test_folder_with_other_vertex_count_names_the_file(folder):
+    path, ds = folder
+    other = SyntheticFaceModel(320)
+    save_mesh(path / "d_face.ply", other.template, other.faces)
+    with pytest.raises(ValueError, match=r"d_face\.ply has 320 vertices but a_face\.ply has 300"):
+        load_mesh_folder(path)
+
+
+def test_folder_with_other_faces_names_the_file(folder):
+    path, ds = folder
+    F = ds.faces.copy()
+    F[[4, 9]] = F[[9, 4]]
+    save_mesh(path / "b2_face.ply", ds.vertices[0], F)
+    with pytest.raises(ValueError, match=r"b2_face\.ply has different faces from a_face\.ply \(face 4"):
+        load_mesh_folder(path)
+
+
+def test_folder_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no folder"):
+        load_mesh_folder(tmp_path / "missing")
+    (tmp_path / "file.obj").write_text("")
+    with pytest.raises(NotADirectoryError):
+        load_mesh_folder(tmp_path / "file.obj")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no .obj/.ply/.off files matching"):
+        load_mesh_folder(empty)
+
+
+# --------------------------------------------------------------------------------------------
+# splits
+
+
+def test_split_sizes_disjoint_and_covering():
+    train, val, test = train_val_test_split(200)
+    assert (len(train), len(val), len(test)) == (170, 10, 20)
+    everything = np.concatenate([train, val, test])
+    assert np.array_equal(np.sort(everything), np.arange(200))
+    assert all(part.dtype == np.int64 for part in (train, val, test))
+    assert [len(p) for p in train_val_test_split(7, (0.5, 0.25, 0.25))] == [3, 2, 2]
+
+
+def test_split_is_deterministic_per_seed():
+    a, b, c = train_val_test_split(50, seed=1), train_val_test_split(50, seed=1), train_val_test_split(50, seed=2)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(a[2], c[2])
+
+
+@pytest.mark.parametrize("args, match", [
+    ((0,), "n must be an integer >= 1"),
+    ((10.0,), "n must be an integer"),
+    ((10, (0.5, 0.5)), "three non-negative"),
+    ((10, (1.2, -0.1, -0.1)), "three non-negative"),
+    ((10, (0.5, 0.3, 0.3)), "sum to 1"),
+])
+def test_split_rejects_bad_arguments(args, match):
+    with pytest.raises(ValueError, match=match):
+        train_val_test_split(*args)

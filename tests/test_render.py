@@ -1,0 +1,213 @@
+"""Tests of dsm_lite.render: shaded static pictures on the Agg backend, checked pixel by pixel."""
+
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.image
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from matplotlib.collections import PolyCollection
+from scipy.spatial import Delaunay
+from scipy.spatial.transform import Rotation
+
+from dsm_lite.datasets import SyntheticFaceModel
+from dsm_lite.render import BACKSIDE, VIEWS, render_grid, render_mesh, snapshot, view_rotation
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+@pytest.fixture(scope="module")
+def face():
+    m = SyntheticFaceModel(900)
+    return m.template, m.faces
+
+
+def pixels(png):
+    """RGB image (h, w, 3) in [0, 1] decoded from PNG bytes."""
+    return matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3]
+
+
+def foreground(image):
+    return (image < 0.98).any(axis=-1)
+
+
+def square(z, size=1.0):
+    """Two triangles covering [-size, size]^2 at height z, facing +z."""
+    V = np.array([[-size, -size, z], [size, -size, z], [size, size, z], [-size, size, z]], float)
+    return V, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def test_view_rotation_sends_the_camera_direction_to_z():
+    rng = np.random.default_rng(0)
+    for elev, azim in rng.uniform(-90, 180, (10, 2)):
+        R = view_rotation((elev, azim))
+        e, a = np.deg2rad([elev, azim])
+        camera = np.array([np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)])
+        np.testing.assert_allclose(R @ camera, [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(view_rotation("front"), np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(view_rotation("left") @ [1, 0, 0], [0, 0, 1], atol=1e-12)
+
+
+def test_render_mesh_returns_axes_with_one_collection(face):
+    V, F = face
+    ax = render_mesh(V, F, title="mean")
+    assert len(ax.collections) == 1 and not ax.axison
+    assert ax.get_title() == "mean" and ax.get_aspect() == 1.0
+    flat = render_mesh(V, F, shading="flat")
+    assert isinstance(flat.collections[0], PolyCollection)
+    assert len(flat.collections[0].get_paths()) == len(F)
+
+
+def test_render_fills_the_frame_and_leaves_the_background_white(face):
+    image = pixels(snapshot(*face))
+    mask = foreground(image)
+    assert 0.35 < mask.mean() < 0.9
+    assert not mask[:4, :4].any() and not mask[-4:, -4:].any()  # corners outside the oval
+    assert image[mask].std() > 0.05  # shaded, not one flat colour
+
+
+def test_scalars_colour_the_mesh(face):
+    V, F = face
+    plain = pixels(snapshot(V, F))
+    coloured = pixels(snapshot(V, F, scalars=V[:, 0], cmap="coolwarm"))
+    mask = foreground(coloured)
+    left, right = mask.copy(), mask.copy()
+    left[:, coloured.shape[1] // 2 :] = False
+    right[:, : coloured.shape[1] // 2] = False
+    # coolwarm: low x (left) blue, high x (right) red
+    assert coloured[left][:, 2].mean() > coloured[left][:, 0].mean() + 0.1
+    assert coloured[right][:, 0].mean() > coloured[right][:, 2].mean() + 0.1
+    assert np.abs(coloured - plain).mean() > 0.05
+
+
+def test_clim_and_colorbar(face):
+    V, F = face
+    ax = render_mesh(V, F, scalars=V[:, 1], clim=(-10, 10), colorbar=True)
+    assert len(ax.figure.axes) == 2
+    # with every value far above clim the whole face takes the colour map's top colour
+    top = pixels(snapshot(V, F, scalars=np.full(len(V), 50.0), clim=(-10, 10), cmap="Reds"))
+    assert top[foreground(top)][:, 0].mean() > 2 * top[foreground(top)][:, 2].mean()
+
+
+def test_nearer_triangles_hide_farther_ones_whatever_their_order():
+    far, F = square(0.0)
+    near, _ = square(1.0, size=0.5)
+    V = np.concatenate([far, near])
+    scalars = np.r_[np.zeros(4), np.ones(4)]
+    for faces in (np.r_[F, F + 4], np.r_[F + 4, F]):
+        image = pixels(snapshot(V, faces, scalars=scalars, cmap="coolwarm", size=(100, 100)))
+        centre, edge = image[50, 50], image[50, 8]
+        assert centre[0] > centre[2] + 0.2  # the near square's red
+        assert edge[2] > edge[0] + 0.2  # the far square's blue around it
+
+
+def test_rotating_the_mesh_by_180_degrees_shows_its_back(face):
+    V, F = face
+    turned = V @ Rotation.from_euler("y", 180, degrees=True).as_matrix().T
+    front = pixels(snapshot(V, F))
+    back_of_turned = pixels(snapshot(turned, F))
+    back_view = pixels(snapshot(V, F, view="back"))
+    np.testing.assert_allclose(back_of_turned, back_view, atol=2 / 255)
+    # seen from behind, the open face shows its backside colour (blue-grey), not clay
+    seen = back_view[foreground(back_view)].mean(axis=0)
+    assert seen[2] > seen[0] and BACKSIDE[2] > BACKSIDE[0]
+    clay = front[foreground(front)].mean(axis=0)
+    assert clay[0] > clay[2]
+
+
+def test_light_from_the_left_brightens_the_left_side():
+    # a hemisphere facing the camera
+    u, v = np.meshgrid(np.linspace(-0.95, 0.95, 25), np.linspace(-0.95, 0.95, 25))
+    keep = u**2 + v**2 < 0.9
+    xy = np.column_stack([u[keep], v[keep]])
+    F = Delaunay(xy).simplices
+    a, b, c = (xy[F[:, i]] for i in range(3))
+    ccw = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) > 0
+    F[~ccw] = F[~ccw][:, [0, 2, 1]]
+    V = np.column_stack([xy, np.sqrt(1 - (xy**2).sum(1))])
+    image = pixels(snapshot(V, F, light=(-1, 0, 0.3), size=(100, 100))).mean(axis=-1)
+    assert image[50, 30] > image[50, 70] + 0.2
+
+
+def test_render_grid_draws_at_one_scale(face):
+    V, F = face
+    Vs = np.stack([V, 0.5 * V, V + 100.0])
+    fig = render_grid(Vs, F, ncols=2, titles=["a", "b", "c"])
+    drawn = [ax for ax in fig.axes if ax.collections]
+    assert len(drawn) == 3 and len(fig.axes) == 4
+    spans = {round(np.diff(ax.get_xlim())[0], 9) for ax in drawn}
+    assert len(spans) == 1  # the half-size face is drawn half as big, not stretched
+    assert [ax.get_title() for ax in drawn] == ["a", "b", "c"]
+    coloured = render_grid(Vs, F, scalars=Vs[..., 2], colorbar=True)
+    assert len(coloured.axes) == 4
+    constant = render_grid(Vs, F, scalars=np.ones(Vs.shape[:2]))  # a flat field still draws
+    assert len([ax for ax in constant.axes if ax.collections]) == 3
+
+
+def test_snapshot_is_a_png_of_the_requested_size(face):
+    png = snapshot(*face, size=(200, 150))
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert pixels(png).shape == (150, 200, 3)
+    assert plt.get_fignums() == []  # no pyplot figure left behind
+
+
+def test_every_named_view_renders(face):
+    for view in VIEWS:
+        assert foreground(pixels(snapshot(*face, view=view, size=(64, 64)))).any(), view
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"V": np.zeros((4, 2))}, r"shape \(n, 3\)"),
+    ({"V": np.zeros((2, 4, 3))}, "one mesh at a time"),
+    ({"F": np.array([[0, 1, 9]])}, "outside"),
+    ({"scalars": np.zeros(3)}, "one value per vertex"),
+    ({"view": "sideways"}, "unknown view"),
+    ({"view": (1, 2, 3)}, "elev, azim"),
+    ({"clim": (1, 0)}, "vmin < vmax"),
+    ({"light": (0, 0, 0)}, "non-zero 3-vector"),
+    ({"shading": "phong"}, "smooth"),
+    ({"span": -1.0}, "span"),
+])
+def test_render_mesh_rejects_bad_input(kwargs, match):
+    V, F = square(0.0)
+    args = {"V": V, "F": F, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        render_mesh(args.pop("V"), args.pop("F"), **args)
+
+
+def test_grid_and_snapshot_reject_bad_input(face):
+    V, F = face
+    with pytest.raises(ValueError, match=r"stack of meshes"):
+        render_grid(V, F)
+    with pytest.raises(ValueError, match="one entry per mesh"):
+        render_grid(np.stack([V, V]), F, titles=["only one"])
+    with pytest.raises(ValueError, match="scalars must have shape"):
+        render_grid(np.stack([V, V]), F, scalars=np.zeros(len(V)))
+    with pytest.raises(ValueError, match="ncols"):
+        render_grid(np.stack([V, V]), F, ncols=0)
+    with pytest.raises(ValueError, match="at least 16"):
+        snapshot(V, F, size=(4, 4))
+
+
+def test_zoomed_render_stays_inside_its_axes(face):
+    fig = plt.figure(figsize=(4, 4), dpi=50)
+    ax = fig.add_axes((0.25, 0.25, 0.5, 0.5))
+    render_mesh(*face, ax=ax)
+    ax.set_xlim(-10, 10)
+    ax.set_ylim(-10, 10)
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())[..., :3] / 255.0
+    inside = foreground(image[55:145, 55:145])
+    assert inside.all()  # the close-up is covered by the face ...
+    image[50:150, 50:150] = 1.0
+    assert not foreground(image).any()  # ... and nothing spills over the axes' edges
