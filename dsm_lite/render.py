@@ -184,6 +184,7 @@ def render_mesh(
     span=None,
     shading="smooth",
     edge_width=0.5,
+    edge_color=None,
 ):
     """Draw a shaded, orthographic picture of a mesh into matplotlib axes.
 
@@ -219,6 +220,9 @@ def render_mesh(
     edge_width : float
         With flat shading, the width (points) of each triangle's outline in its own colour, which
         hides the hairline seams anti-aliasing leaves between neighbours; 0 for none.
+    edge_color : matplotlib colour, optional
+        With flat shading, outline every triangle in this colour instead, to show the
+        triangulation as a wireframe over the shaded surface.
 
     Returns
     -------
@@ -242,6 +246,8 @@ def render_mesh(
         raise ValueError(f"span must be a positive number, got {span!r}")
     if shading not in ("smooth", "flat"):
         raise ValueError(f"shading must be 'smooth' or 'flat', got {shading!r}")
+    if edge_color is not None and shading != "flat":
+        raise ValueError(f"edge_color needs shading='flat', got shading={shading!r}")
     C = V @ view_rotation(view).T
     if ax is None:
         _, ax = plt.subplots(figsize=(4.0, 4.5))
@@ -273,7 +279,8 @@ def render_mesh(
         collection = _GouraudTriangles(triangles, rgba[order])
     else:
         flat = rgba[order, 0]
-        collection = PolyCollection(triangles, facecolors=flat, edgecolors=flat, linewidths=edge_width)
+        edges = flat if edge_color is None else edge_color
+        collection = PolyCollection(triangles, facecolors=flat, edgecolors=edges, linewidths=edge_width)
     ax.add_collection(collection)
 
     lo, hi = C[:, :2].min(axis=0), C[:, :2].max(axis=0)

@@ -139,6 +139,17 @@ def test_light_from_the_left_brightens_the_left_side():
     assert image[50, 30] > image[50, 70] + 0.2
 
 
+def test_edge_color_draws_the_triangulation_as_a_wireframe(face):
+    V, F = face
+    ax = render_mesh(V, F, shading="flat", edge_color="black", edge_width=0.4)
+    collection = ax.collections[-1]
+    np.testing.assert_allclose(collection.get_edgecolor(), [[0, 0, 0, 1]])
+    plain = render_mesh(V, F, shading="flat").collections[-1]
+    assert len(plain.get_edgecolor()) == len(F)  # each outline in its own face colour
+    with pytest.raises(ValueError, match="edge_color needs shading='flat'"):
+        render_mesh(V, F, edge_color="black")
+
+
 def test_render_grid_draws_at_one_scale(face):
     V, F = face
     Vs = np.stack([V, 0.5 * V, V + 100.0])

@@ -1,0 +1,138 @@
+"""The 3D views work where readers use them: JupyterLab in a real (headless) Chromium.
+
+A notebook written here is run from Lab's Run menu; the pythreejs canvases must show WebGL drawings,
+dragging a slider must reshape the mesh through a kernel round trip, and the saved notebook must
+keep a static ``image/png`` beside each live view.  Skipped when Chromium is missing, unless
+``DSM_REQUIRE_BROWSER=1``.
+"""
+
+import json
+import subprocess
+import sys
+
+import nbformat
+import numpy as np
+import pytest
+from browser_util import (  # noqa: F401 -- browser, jupyter_lab and lab_page are fixtures
+    browser,
+    changed_fraction,
+    drag_slider,
+    drawn_fraction,
+    element_pixels,
+    jupyter_lab,
+    lab_page,
+    poll,
+    press_slider,
+    run_notebook_in_lab,
+    screenshot_on_failure,
+    wait_for_change,
+    wait_for_drawing,
+    widget_canvases,
+)
+
+WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
+
+DEMO_CELLS = [
+    """\
+import numpy as np
+import trimesh
+from dsm_lite.viewer import MeshViewer, interactive_mesh
+
+sphere = trimesh.creation.icosphere(subdivisions=3)
+V, F = np.asarray(sphere.vertices), np.asarray(sphere.faces)""",
+    """\
+MeshViewer(np.stack([V, V * [1.4, 0.8, 1.0]]), F, scalars=np.stack([V[:, 1], V[:, 0]]),
+           titles=["sphere", "ellipsoid"])""",
+    """\
+def stretch(values):
+    W = V * [1.0 + values["stretch"], 1.0, 1.0]
+    return W, W[:, 0]
+
+demo = interactive_mesh(F, stretch, {"stretch": (0.0, 1.0, 0.0, 0.05)})
+demo""",
+]
+
+
+def write_notebook(path, sources):
+    nb = nbformat.v4.new_notebook()
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3 (ipykernel)", "language": "python"}
+    nb.cells = [nbformat.v4.new_code_cell(source) for source in sources]
+    nbformat.write(nb, path)
+
+
+def drawn_width(pixels, tol=12):
+    """Number of pixel columns holding some drawing (not the background colour)."""
+    background = pixels[0, 0].astype(np.int16)
+    drawn = (np.abs(pixels.astype(np.int16) - background) > tol).any(axis=-1)
+    return int(drawn.any(axis=0).sum())
+
+
+@pytest.mark.slow
+def test_pythreejs_lab_extension_is_installed():
+    listing = subprocess.run(
+        [sys.executable, "-m", "jupyter", "labextension", "list"], capture_output=True, text=True, timeout=60
+    )
+    text = listing.stdout + listing.stderr
+    line = next((row for row in text.splitlines() if "jupyter-threejs" in row), None)
+    assert line is not None, text
+    assert "enabled" in line and "OK" in line, line
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    notebook = jupyter_lab.root_dir / "viewer_demo.ipynb"
+    write_notebook(notebook, DEMO_CELLS)
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        run = run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, notebook.name)
+        assert run["prompts"] == ["[1]:", "[2]:", "[3]:"]
+        config = json.loads(page.locator("#jupyter-config-data").text_content())
+        assert "jupyter-threejs" in {ext["name"] for ext in config["federated_extensions"]}, (
+            "Lab did not load pythreejs's extension"
+        )
+
+        canvases = widget_canvases(page, expected=2)
+        assert canvases.count() == 2, "one canvas per Renderer: the pair and the slider demo"
+        pair, demo = canvases.nth(0), canvases.nth(1)
+        pair_before = wait_for_drawing(pair)
+        demo_before = wait_for_drawing(demo)
+        half = pair_before.shape[1] // 2
+        assert drawn_fraction(pair_before[:, :half]) > 0.05 and drawn_fraction(pair_before[:, half:]) > 0.05, (
+            "both meshes of the pair are drawn, side by side"
+        )
+
+        readout = drag_slider(page, "stretch", 0.5)
+        assert 0.3 <= float(readout) <= 0.7, readout
+        stretched = wait_for_change(demo, demo_before, min_fraction=0.05)
+        # The callback ran in the kernel and the new positions reached three.js: x grew by ~1.5.
+        poll(
+            lambda: drawn_width(element_pixels(demo)) > 1.3 * drawn_width(demo_before),
+            20,
+            "the sphere to be drawn wider after the drag",
+        )
+        assert changed_fraction(pair_before, element_pixels(pair)) < 0.005, "the other view must not change"
+
+        # Keyboard: back to the start value, and the picture comes back.
+        assert float(press_slider(page, "stretch", "Home")) == 0.0
+        wait_for_change(demo, stretched, min_fraction=0.05)
+        poll(
+            lambda: changed_fraction(demo_before, element_pixels(demo)) < 0.01,
+            20,
+            "the original picture to come back at stretch = 0",
+        )
+
+        # What is saved is what a reader without a kernel sees: a PNG beside each live view.
+        page.locator(".lm-MenuBar-itemLabel", has_text="File").first.click()
+        page.locator(".lm-Menu-itemLabel").get_by_text("Save Notebook", exact=True).click()
+
+        def saved_outputs():
+            cells = json.loads(notebook.read_text())["cells"]
+            outputs = [[list(o.get("data", {})) for o in c.get("outputs", [])] for c in cells]
+            return outputs if any(outputs) else None
+
+        outputs = poll(saved_outputs, 20, "the notebook to be saved with its outputs")
+        for cell in (1, 2):
+            kinds = outputs[cell]
+            assert any(WIDGET_VIEW in data for data in kinds), kinds
+            assert any("image/png" in data for data in kinds), kinds

@@ -1,0 +1,402 @@
+"""MeshViewer, slider panels and interactive meshes, checked on the Python side (no browser).
+
+Setting ``slider.value`` fires observers exactly as a browser's message would, and the arrays a
+viewer holds are what pythreejs sends to three.js, so both can be checked here.
+"""
+
+import io
+import re
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pytest
+import trimesh
+from conftest import grid_patch
+from IPython.core.formatters import DisplayFormatter
+from PIL import Image as PILImage
+
+import dsm_lite.viewer as viewer_module
+from dsm_lite.mesh import vertex_normals
+from dsm_lite.render import CLAY
+from dsm_lite.viewer import InteractiveMesh, MeshViewer, SliderPanel, interactive_mesh, slider_panel
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    s = trimesh.creation.icosphere(subdivisions=2)
+    return np.asarray(s.vertices, dtype=np.float64), np.asarray(s.faces, dtype=np.int64)
+
+
+def attributes(viewer, b=0):
+    return viewer.geometries[b].attributes
+
+
+def png_pixels(image):
+    return np.asarray(PILImage.open(io.BytesIO(image.data)).convert("RGB")).astype(np.int16)
+
+
+def drawn_mask(pixels):
+    return (np.abs(pixels - pixels[0, 0]) > 12).any(axis=-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# geometry
+
+
+def test_geometry_holds_the_given_positions_and_faces(sphere):
+    V, F = sphere
+    v = MeshViewer(V, F)
+    a = attributes(v)
+    assert a["position"].array.dtype == np.float32
+    np.testing.assert_array_equal(a["position"].array, V.astype(np.float32))
+    index = v.geometries[0].index.array
+    assert index.dtype == np.uint32 and index.shape == (3 * len(F),)
+    np.testing.assert_array_equal(index.reshape(-1, 3), F)
+    assert a["normal"].array.shape == V.shape and a["normal"].array.dtype == np.float32
+    # No scalars and no colours: every vertex in the neutral clay of the static pictures.
+    np.testing.assert_allclose(a["color"].array, np.tile(CLAY, (len(V), 1)), atol=1e-7)
+    assert v.n_meshes == 1 and v.renderer.scene is v.scene and v.renderer.camera is v.camera
+
+
+def test_the_callers_array_is_not_modified_by_updates(sphere):
+    V, F = sphere
+    original = V.copy()
+    v = MeshViewer(V, F)
+    v.update(vertices=2.0 * V)
+    np.testing.assert_array_equal(V, original)
+    np.testing.assert_array_equal(v.vertices[0], 2.0 * V)
+
+
+def test_normals_are_unit_and_point_outwards_on_a_sphere(sphere):
+    V, F = sphere
+    N = attributes(MeshViewer(V, F))["normal"].array.astype(np.float64)
+    np.testing.assert_allclose(np.linalg.norm(N, axis=1), 1.0, atol=1e-6)
+    # On a unit icosphere each vertex normal is close to the radial direction, the vertex itself.
+    assert (np.einsum("ij,ij->i", N, V) > 0.99).all()
+
+
+def test_normals_match_an_area_weighted_loop_on_an_irregular_patch():
+    V, F = grid_patch(n_side=7, seed=3)
+    N = attributes(MeshViewer(V, F))["normal"].array
+    expected = np.zeros_like(V)
+    for f in F:  # naive reference: add each face's cross product (twice its area) to its corners
+        expected[f] += np.cross(V[f[1]] - V[f[0]], V[f[2]] - V[f[0]])
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+    np.testing.assert_allclose(N, expected, atol=1e-6)
+
+
+def test_camera_sees_every_vertex_of_every_mesh(sphere):
+    V, F = sphere
+    stack = np.stack([V, V * [2.0, 0.5, 1.0], V + [0.0, 0.3, 0.0]])
+    for width, height, spacing in [(480, 400, None), (300, 600, None), (960, 200, None), (480, 400, 0.5)]:
+        v = MeshViewer(stack, F, width=width, height=height, spacing=spacing)
+        cam = np.array(v.camera.position)
+        P = (stack + v.offsets[:, None, :]).reshape(-1, 3) - cam  # the camera looks down -z
+        depth = -P[:, 2]
+        tan = np.tan(np.deg2rad(v.camera.fov) / 2)
+        assert (depth > v.camera.near).all() and (depth < v.camera.far).all()
+        assert (np.abs(P[:, 1]) / depth < tan).all()
+        assert (np.abs(P[:, 0]) / depth < tan * width / height).all()
+        assert v.camera.aspect == pytest.approx(width / height)
+
+
+# ------------------------------------------------------------------------------------------------
+# in-place updates
+
+
+def test_update_changes_the_existing_attributes_in_place(sphere):
+    V, F = sphere
+    v = MeshViewer(V, F, scalars=V[:, 2])
+    geometry, before = v.geometries[0], dict(attributes(v))
+    scene_children = v.scene.children
+    changed = []
+    for name, attribute in before.items():
+        attribute.observe(lambda change, name=name: changed.append(name), names="array")
+
+    W = V * [1.5, 1.0, 0.5]
+    v.update(vertices=W)
+
+    assert v.geometries[0] is geometry and v.scene.children == scene_children
+    for name in ("position", "normal", "color"):
+        assert attributes(v)[name] is before[name]
+    assert sorted(changed) == ["normal", "position"], "colours were not asked to change"
+    np.testing.assert_array_equal(attributes(v)["position"].array, W.astype(np.float32))
+    N = attributes(v)["normal"].array
+    np.testing.assert_allclose(N, vertex_normals(W, F), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(N, axis=1), 1.0, atol=1e-6)
+    assert np.abs(N - vertex_normals(V, F)).max() > 0.1, "the shading follows the new shape"
+
+    changed.clear()
+    v.update(scalars=V[:, 0])
+    assert changed == ["color"]
+
+
+def test_scalars_are_coloured_through_the_colormap(sphere):
+    V, F = sphere
+    s = V[:, 1] ** 3
+    v = MeshViewer(V, F, scalars=s, cmap="magma")
+    expected = matplotlib.colormaps["magma"]((s - s.min()) / (s.max() - s.min()))[:, :3]
+    np.testing.assert_allclose(attributes(v)["color"].array, expected, atol=1e-6)
+    assert v.clim == (s.min(), s.max())
+
+    # Limits stay fixed across updates, so a colour keeps meaning one value; outside, it clips.
+    v.update(scalars=3.0 * s)
+    expected = matplotlib.colormaps["magma"](np.clip((3 * s - s.min()) / (s.max() - s.min()), 0, 1))[:, :3]
+    np.testing.assert_allclose(attributes(v)["color"].array, expected, atol=1e-6)
+
+
+def test_explicit_clim_and_a_constant_field(sphere):
+    V, F = sphere
+    v = MeshViewer(V, F, scalars=V[:, 0], clim=(0.0, 0.5), cmap="gray")
+    gray = attributes(v)["color"].array[:, 0]
+    # matplotlib's "gray" is a 256-entry table: exact up to one level, 1/255.
+    np.testing.assert_allclose(gray, np.clip(V[:, 0] / 0.5, 0.0, 1.0), atol=1 / 255)
+    v.clim = (-1.0, 1.0)
+    v.update(scalars=V[:, 0])
+    np.testing.assert_allclose(attributes(v)["color"].array[:, 0], (V[:, 0] + 1) / 2, atol=1 / 255)
+
+    flat = MeshViewer(V, F, scalars=np.full(len(V), 7.0), cmap="gray")
+    np.testing.assert_allclose(attributes(flat)["color"].array, 0.5, atol=1 / 255)
+
+
+def test_explicit_colors_are_shown_as_given(sphere):
+    V, F = sphere
+    rgb = np.abs(V)
+    v = MeshViewer(V, F, colors=rgb)
+    np.testing.assert_allclose(attributes(v)["color"].array, rgb, atol=1e-7)
+    v.update(colors=1.0 - rgb)
+    np.testing.assert_allclose(v.colors[0], 1.0 - rgb, atol=1e-7)
+
+
+# ------------------------------------------------------------------------------------------------
+# several meshes
+
+
+def test_several_meshes_are_laid_out_left_to_right(sphere):
+    V, F = sphere
+    stack = np.stack([V, V * [1.5, 1.0, 1.0], V * 0.5])
+    for meshes in (stack, list(stack)):
+        v = MeshViewer(meshes, F, scalars=stack[..., 2], titles=["a", "b", "c"])
+        assert v.n_meshes == 3 and len(v.meshes) == 3 and len(v.geometries) == 3
+        for b in range(3):
+            np.testing.assert_array_equal(attributes(v, b)["position"].array, stack[b].astype(np.float32))
+            assert v.meshes[b].position == tuple(v.offsets[b])
+        placed = stack + v.offsets[:, None, :]
+        left, right = placed[..., 0].min(axis=1), placed[..., 0].max(axis=1)
+        assert (right[:-1] < left[1:]).all(), "neighbours do not overlap"
+        np.testing.assert_allclose(np.diff(v.offsets[:, 0]), 1.15 * 3.0)  # the widest mesh is 3 wide
+        np.testing.assert_allclose(v.offsets[:, 1:], v.offsets[0, 1:] * np.ones((3, 1)))
+        titles = v.widget.children[0].children
+        assert [re.sub("<[^>]+>", "", t.value) for t in titles] == ["a", "b", "c"]
+        # One clim for all meshes: the same value has the same colour in every mesh.
+        assert v.clim == (stack[..., 2].min(), stack[..., 2].max())
+
+
+def test_update_one_mesh_or_all_of_them(sphere):
+    V, F = sphere
+    v = MeshViewer(np.stack([V, V]), F, spacing=3.0)
+    np.testing.assert_allclose(v.offsets[:, 0], [-1.5, 1.5])
+    v.update(vertices=2.0 * V, index=1)
+    np.testing.assert_array_equal(attributes(v, 0)["position"].array, V.astype(np.float32))
+    np.testing.assert_array_equal(attributes(v, 1)["position"].array, (2.0 * V).astype(np.float32))
+    v.update(vertices=np.stack([3.0 * V, 4.0 * V]), scalars=np.stack([V[:, 0], V[:, 1]]))
+    np.testing.assert_array_equal(v.vertices, np.stack([3.0 * V, 4.0 * V]))
+    assert not np.allclose(v.colors[0], v.colors[1])
+    v.update(scalars=V[:, 2], index=-1)
+    np.testing.assert_allclose(v.colors[1], v.cmap((V[:, 2] - v.clim[0]) / np.ptp(v.clim))[:, :3], atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------
+# sliders
+
+
+def test_setting_a_slider_value_fires_the_callback_with_all_values():
+    calls = []
+    panel = slider_panel({"alpha": (0.0, 1.0, 0.25, 0.05), "beta": (-2.0, 2.0, 0.0, 0.1)}, calls.append)
+    assert isinstance(panel, SliderPanel)
+    assert list(panel.sliders) == ["alpha", "beta"] and list(panel.children) == list(panel.sliders.values())
+    alpha = panel.sliders["alpha"]
+    assert (alpha.min, alpha.max, alpha.value, alpha.step, alpha.description) == (0.0, 1.0, 0.25, 0.05, "alpha")
+    assert calls == []
+    panel.sliders["beta"].value = 1.5
+    assert calls == [{"alpha": 0.25, "beta": 1.5}]
+    alpha.value = 0.75
+    assert calls[-1] == {"alpha": 0.75, "beta": 1.5} and panel.values == calls[-1]
+    alpha.value = 0.75  # no change, no call
+    assert len(calls) == 2
+
+
+def test_continuous_update_is_passed_to_the_sliders():
+    panel = slider_panel({"a": (0, 1, 0, 0.1)}, lambda values: None, continuous_update=False)
+    assert panel.sliders["a"].continuous_update is False
+
+
+def test_interactive_mesh_reshapes_the_viewer_when_a_slider_moves(sphere):
+    V, F = sphere
+    seen = []
+
+    def compute(values):
+        seen.append(values)
+        W = V * [1.0 + values["stretch"], 1.0, 1.0]
+        return W, W[:, 0]
+
+    demo = interactive_mesh(F, compute, {"stretch": (0.0, 1.0, 0.0, 0.1)}, cmap="gray", clim=(-2.0, 2.0))
+    assert isinstance(demo, InteractiveMesh) and seen == [{"stretch": 0.0}]
+    position = attributes(demo.viewer)["position"]
+    demo.sliders["stretch"].value = 0.5
+    assert seen[-1] == {"stretch": 0.5}
+    assert attributes(demo.viewer)["position"] is position
+    np.testing.assert_allclose(position.array, (V * [1.5, 1.0, 1.0]).astype(np.float32))
+    np.testing.assert_allclose(demo.viewer.colors[0][:, 0], (1.5 * V[:, 0] + 2.0) / 4.0, atol=1 / 255)
+    assert demo.viewer.widget in demo.widget.children and demo.panel in demo.widget.children
+
+
+def test_a_compute_without_scalars_keeps_the_colours(sphere):
+    V, F = sphere
+    demo = interactive_mesh(F, lambda values: (V * (1 + values["s"]), None), {"s": (0, 1, 0, 0.1)})
+    demo.sliders["s"].value = 1.0
+    np.testing.assert_allclose(demo.viewer.vertices[0], 2 * V)
+    np.testing.assert_allclose(demo.viewer.colors[0], np.tile(CLAY, (len(V), 1)), atol=1e-7)
+
+
+# ------------------------------------------------------------------------------------------------
+# bad input
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda V, F: MeshViewer(V, np.column_stack([F, F[:, 0]])), r"faces must have shape \(m, 3\)"),
+        (lambda V, F: MeshViewer(V[:, :2], F), r"meshes must have shape"),
+        (lambda V, F: MeshViewer(np.where(np.arange(len(V))[:, None] == 5, np.nan, V), F), r"finite"),
+        (lambda V, F: MeshViewer(V[:-1], F), r"outside \[0, 161\)"),
+        (lambda V, F: MeshViewer([V, V[:-1]], F), r"one shape"),
+        (lambda V, F: MeshViewer(V, F, scalars=V[:-1, 0]), r"scalars must have shape \(162,\)"),
+        (lambda V, F: MeshViewer(np.stack([V, V]), F, scalars=V[:, 0]), r"scalars must have shape \(2, 162\)"),
+        (lambda V, F: MeshViewer(V, F, scalars=np.full(len(V), np.nan)), r"scalars must be finite"),
+        (lambda V, F: MeshViewer(V, F, colors=2.0 * np.abs(V)), r"colors must lie in \[0, 1\]"),
+        (lambda V, F: MeshViewer(V, F, scalars=V[:, 0], colors=np.abs(V)), r"not both"),
+        (lambda V, F: MeshViewer(V, F, titles=["a", "b"]), r"titles must have one entry per mesh \(1\)"),
+        (lambda V, F: MeshViewer(V, F, clim=(1.0, 0.0)), r"clim"),
+        (lambda V, F: MeshViewer(V, F, cmap="no-such-map"), r"cmap"),
+        (lambda V, F: MeshViewer(V, F, width=3), r"width must be"),
+        (lambda V, F: MeshViewer(V, F, spacing=-1.0), r"spacing must be a positive number"),
+    ],
+)
+def test_bad_construction_is_refused_with_a_clear_message(sphere, make, message):
+    V, F = sphere
+    with pytest.raises(ValueError, match=message):
+        make(V, F)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (lambda V: dict(vertices=np.vstack([V, V[:1]])), r"vertices must have shape \(2, 162, 3\)"),
+        (lambda V: dict(vertices=np.stack([V, V, V])), r"hold 3 meshes but 2 are being updated"),
+        (lambda V: dict(vertices=np.stack([V, V]), index=0), r"vertices hold 2 meshes but 1 is being updated"),
+        (lambda V: dict(vertices=V, index=2), r"index must be an integer in \[0, 2\)"),
+        (lambda V: dict(vertices=np.stack([V, np.where(V > 0.9, np.inf, V)])), r"vertices must be finite"),
+        (lambda V: dict(vertices=np.stack([V, V]), scalars=np.zeros((2, 5))), r"scalars must have shape"),
+    ],
+)
+def test_a_bad_update_is_refused_and_leaves_the_view_unchanged(sphere, kwargs, message):
+    V, F = sphere
+    v = MeshViewer(np.stack([V, V]), F)
+    before = [a.array.copy() for g in v.geometries for a in g.attributes.values()]
+    with pytest.raises(ValueError, match=message):
+        v.update(**kwargs(V))
+    after = [a.array for g in v.geometries for a in g.attributes.values()]
+    for x, y in zip(before, after):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(v.vertices, np.stack([V, V]))
+
+
+@pytest.mark.parametrize(
+    "sliders, callback, message",
+    [
+        ({"a": (1.0, 0.0, 0.5, 0.1)}, print, r"slider 'a' needs finite min < max"),
+        ({"a": (0.0, 1.0, 2.0, 0.1)}, print, r"min <= value <= max"),
+        ({"a": (0.0, 1.0, 0.5, 0.0)}, print, r"step > 0"),
+        ({"a": (0.0, 1.0)}, print, r"slider 'a' must be \(min, max, value, step\)"),
+        ({}, print, r"non-empty dict"),
+        ({"a": (0.0, 1.0, 0.5, 0.1)}, "not callable", r"callback must be callable"),
+    ],
+)
+def test_bad_sliders_are_refused(sliders, callback, message):
+    with pytest.raises(ValueError, match=message):
+        slider_panel(sliders, callback)
+
+
+def test_compute_must_return_vertices_and_scalars(sphere):
+    V, F = sphere
+    with pytest.raises(ValueError, match=r"compute must return \(vertices, scalars or None\), got ndarray"):
+        interactive_mesh(F, lambda values: V, {"a": (0, 1, 0, 0.1)})
+
+
+def test_an_error_in_compute_reaches_the_caller_outside_a_kernel(sphere):
+    V, F = sphere
+
+    def compute(values):
+        if values["a"] > 0.5:
+            raise RuntimeError("boom")
+        return V, None
+
+    demo = interactive_mesh(F, compute, {"a": (0, 1, 0, 0.1)})
+    with pytest.raises(RuntimeError, match="boom"):
+        demo.sliders["a"].value = 1.0
+
+
+# ------------------------------------------------------------------------------------------------
+# the static picture
+
+
+def test_displaying_outputs_the_live_widget_then_a_png(sphere, monkeypatch):
+    V, F = sphere
+    shown = []
+    monkeypatch.setattr(viewer_module, "display", shown.append)
+    v = MeshViewer(np.stack([V, V]), F, scalars=np.stack([V[:, 0], V[:, 1]]), width=400, height=240)
+    v._ipython_display_()
+    assert len(shown) == 2 and shown[0] is v.widget
+    bundle, _ = DisplayFormatter().format(shown[1])
+    assert "image/png" in bundle
+    assert png_pixels(shown[1]).shape == (240, 400, 3)
+
+    shown.clear()
+    v.show(static=False)
+    assert shown == [v.widget]
+
+    shown.clear()
+    demo = interactive_mesh(F, lambda values: (V, None), {"a": (0, 1, 0, 0.1)})
+    demo._ipython_display_()
+    assert shown[0] is demo.widget and "image/png" in DisplayFormatter().format(shown[1])[0]
+
+
+def test_the_static_picture_follows_updates(sphere):
+    V, F = sphere
+    v = MeshViewer(V, F, width=200, height=200)
+    before = drawn_mask(png_pixels(v.snapshot()))
+    v.update(vertices=V * [1.0, 0.5, 1.0])
+    after = drawn_mask(png_pixels(v.snapshot()))
+    # The picture keeps the mesh's width and halves its height (render fits the larger extent).
+    assert after.any(axis=1).sum() < 0.6 * before.any(axis=1).sum()
+    assert after.any(axis=0).sum() == pytest.approx(before.any(axis=0).sum(), rel=0.05)
+
+
+def test_the_static_picture_shows_the_live_colours(sphere):
+    V, F = sphere
+    red, blue = np.tile([1.0, 0.0, 0.0], (len(V), 1)), np.tile([0.0, 0.0, 1.0], (len(V), 1))
+    v = MeshViewer(np.stack([V, V]), F, colors=np.stack([red, blue]), width=400, height=200)
+    pixels = png_pixels(v.snapshot())
+    left, right = pixels[:, :200][drawn_mask(pixels[:, :200])], pixels[:, 200:][drawn_mask(pixels[:, 200:])]
+    assert len(left) > 1000 and len(right) > 1000
+    assert (left[:, 0] > left[:, 2] + 60).mean() > 0.95, "the left mesh is drawn red"
+    assert (right[:, 2] > right[:, 0] + 60).mean() > 0.95, "the right mesh is drawn blue"
+
+
+def test_only_the_viewer_imports_widget_libraries():
+    package = Path(viewer_module.__file__).parent
+    imports_widgets = re.compile(r"^\s*(from|import)\s+(ipywidgets|pythreejs)\b", re.M)
+    others = [path for path in package.rglob("*.py") if path.name != "viewer.py"]
+    assert [path.name for path in others if imports_widgets.search(path.read_text())] == []
