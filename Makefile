@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.dsm-lite-installed
 NBVAL  := --nbval-lax --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600
 
-.PHONY: install lab test test-fast bench clean
+.PHONY: install lab test test-fast notebooks bench clean
 
 install: $(STAMP)
 
@@ -27,6 +27,12 @@ test: install
 
 test-fast: install
 	$(BIN)/python -m pytest -m "not slow" tests
+
+# Re-execute every notebook in place (stored outputs are what a reader sees; nbval checks them).
+# Widget state is not stored: each live view leaves a static picture instead.
+notebooks: install
+	$(BIN)/jupyter nbconvert --to notebook --execute --inplace \
+		--ExecutePreprocessor.store_widget_state=False notebooks/[0-9]*.ipynb
 
 bench: install
 	$(BIN)/python benchmarks/bench_spectral.py

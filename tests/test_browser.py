@@ -7,8 +7,10 @@ keep a static ``image/png`` beside each live view.  Skipped when Chromium is mis
 """
 
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import nbformat
 import numpy as np
@@ -19,6 +21,7 @@ from browser_util import (  # noqa: F401 -- browser, jupyter_lab and lab_page ar
     drag_slider,
     drawn_fraction,
     element_pixels,
+    find_slider,
     jupyter_lab,
     lab_page,
     poll,
@@ -136,3 +139,40 @@ def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, la
             kinds = outputs[cell]
             assert any(WIDGET_VIEW in data for data in kinds), kinds
             assert any("image/png" in data for data in kinds), kinds
+
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_00_factor_sliders_reshape_the_face_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    shutil.copy(NOTEBOOKS / "00_synthetic_faces.ipynb", jupyter_lab.root_dir)
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, "00_synthetic_faces.ipynb", timeout=180)
+        canvases = widget_canvases(page, expected=2)
+        assert canvases.count() == 2, "the mean face and the factor demo"
+        mean_view, demo = canvases.nth(0), canvases.nth(1)
+        mean_view.scroll_into_view_if_needed()  # element screenshots see only what is scrolled into view
+        mean_before = wait_for_drawing(mean_view, min_fraction=0.2)
+        demo.scroll_into_view_if_needed()
+        demo_before = wait_for_drawing(demo, min_fraction=0.2)
+
+        find_slider(page, "face_width").scroll_into_view_if_needed()
+        readout = float(drag_slider(page, "face_width", 0.4))
+        assert 1.5 <= readout <= 3.0, readout
+        demo.scroll_into_view_if_needed()
+        wait_for_change(demo, demo_before, min_fraction=0.05)
+        poll(
+            lambda: drawn_width(element_pixels(demo)) > 1.04 * drawn_width(demo_before),
+            20,
+            "the face to be drawn wider after raising face_width",
+        )
+        # Scrolled back into view, the canvas may need a frame to redraw; then it must be as before.
+        mean_view.scroll_into_view_if_needed()
+        poll(
+            lambda: changed_fraction(mean_before, element_pixels(mean_view)) < 0.005,
+            20,
+            "the mean-face view to show the unchanged mean face",
+        )
