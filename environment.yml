@@ -11,6 +11,7 @@ dependencies:
   - trimesh>=4.0
   - matplotlib>=3.8
   - tqdm>=4.66
+  - threadpoolctl>=3.1
   - jupyterlab>=4.0,<5
   - ipywidgets>=8.0,<9
   - pythreejs=2.4.2

@@ -96,13 +96,19 @@ def cotan_laplacian(V, F):
         L_{ii} = -\\sum_{j \\ne i} L_{ij}.
 
     A boundary edge has one opposite angle and gets :math:`-\\tfrac12\\cot\\alpha_{ij}`
-    (the natural, Neumann, boundary condition). Obtuse angles give negative cotangents, so
-    off-diagonal entries may be positive; ``L`` stays positive semi-definite because
-    :math:`u^\\top L u = \\tfrac12 \\int |\\nabla u|^2` for the piecewise-linear interpolant.
+    (the natural, Neumann, boundary condition). ``L`` is the stiffness matrix of piecewise-linear
+    finite elements, :math:`L_{ij} = \\int \\nabla\\varphi_i \\cdot \\nabla\\varphi_j`, so
+    :math:`u^\\top L u = \\int |\\nabla u|^2 \\ge 0` for the interpolant of ``u``: obtuse angles
+    give negative cotangents and may make off-diagonal entries positive, yet ``L`` stays
+    positive semi-definite.
 
     Used in: notebooks/01_laplacian_eigenbases.ipynb
     """
     V, F = _validate_single(V, F)
+    return _cotan_laplacian(V, F)
+
+
+def _cotan_laplacian(V, F):
     n = V.shape[0]
     cot, _ = _corner_cotangents(V, F)
     i = F[:, _NEXT].ravel()
@@ -112,7 +118,6 @@ def cotan_laplacian(V, F):
     # contributions of an interior edge.
     W = sp.coo_matrix((np.concatenate([half, half]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                       shape=(n, n)).tocsr()
-    W.sum_duplicates()
     L = sp.diags_array(np.asarray(W.sum(axis=1)).ravel(), format="csr") - W
     return sp.csr_matrix(L)
 
@@ -154,6 +159,10 @@ def mass_matrix(V, F, kind="voronoi"):
     if kind not in ("voronoi", "barycentric"):
         raise ValueError(f"kind must be 'voronoi' or 'barycentric', got {kind!r}")
     V, F = _validate_single(V, F)
+    return sp.csr_matrix(sp.diags_array(_mass_diagonal(V, F, kind), format="csr"))
+
+
+def _mass_diagonal(V, F, kind):
     n = V.shape[0]
     cot, double_area = _corner_cotangents(V, F)
     area = 0.5 * double_area
@@ -171,5 +180,4 @@ def mass_matrix(V, F, kind="voronoi"):
         corner_area = np.where(obtuse_face[:, None],
                                np.where(obtuse, 0.5, 0.25) * area[:, None],
                                corner_area)
-    diag = np.bincount(F.ravel(), weights=corner_area.ravel(), minlength=n)
-    return sp.csr_matrix(sp.diags_array(diag, format="csr"))
+    return np.bincount(F.ravel(), weights=corner_area.ravel(), minlength=n)

@@ -1,0 +1,912 @@
+"""Laplacian eigenbases and frequency-band splitting of meshes that share connectivity.
+
+:class:`SpectralBasis` holds the ``k`` smallest eigenpairs of the generalised problem
+``L u = λ M u`` (``L`` the positive semi-definite cotangent Laplacian, ``M`` the diagonal mass
+matrix, see :mod:`dsm_lite.laplacian`), normalised so that ``UᵀMU = I``. It splits deformations
+into frequency bands with the projector ``X = U Uᵀ M``, applied as ``U (Uᵀ (M P))`` so that no
+dense ``(n, n)`` matrix is ever formed.
+
+The eigenpairs come from *spectrum slicing*: the interval ``[0, λ_top]`` holding the ``k``
+wanted eigenvalues is cut into slices, each solved by a block shift-invert Lanczos run around its
+centre, and Sylvester's law of inertia (the number of negative pivots of an ``LDLᵀ``
+factorisation of ``L - σM``) counts exactly how many eigenvalues lie below every shift, so that no
+eigenvalue is lost or found twice where slices meet.
+"""
+
+import contextlib
+import os
+import tempfile
+import warnings
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as sla
+
+from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
+from dsm_lite.mesh import validate_mesh
+
+try:
+    from threadpoolctl import threadpool_limits
+except ImportError:  # optional: without it the slices run one after another
+    threadpool_limits = None
+
+__all__ = ["SpectralBasis", "eigenpairs", "count_eigenvalues_below"]
+
+#: Meshes with at most this many vertices are solved densely by ``solver="auto"``.
+DENSE_MAX_VERTICES = 1500
+#: Shift used by the plain ARPACK reference solve, ``eigsh(L, k, M, sigma=ARPACK_SIGMA)``.
+ARPACK_SIGMA = -1e-8
+
+# Spectrum-slicing parameters, tuned on an 11,665-vertex mesh with k = 500 (benchmarks/).
+_SLICE_EIGENPAIRS = 100   # eigenpairs per slice: fewer means more factorisations, more means
+                          # a longer Lanczos basis whose orthogonalisation grows quadratically
+_BLOCK = 8                # block size: the largest multiplicity a slice resolves at once
+_OVERLAP = 0.08           # each slice also converges this fraction of its neighbours' intervals
+_TOL = 1e-9               # relative residual of the shift-inverted Ritz pairs
+_CHUNK_COLUMNS = 256      # meshes × channels per product in project/split/bands: bounds the
+                          # work space to two (n, 256) arrays while keeping the products BLAS-3
+_FILE_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------------
+# inertia and shift-invert factorisations
+
+
+class _SingularShift(ArithmeticError):
+    """L - σM is singular to working precision: σ sits on an eigenvalue."""
+
+
+def _factorize(L, M, sigma):
+    """Sparse ``LDLᵀ``-like factorisation of ``L - σM`` and its number of negative pivots.
+
+    SuperLU with a symmetric fill-reducing ordering (minimum degree on ``A + Aᵀ``), a diagonal
+    pivot threshold of 0 and symmetric mode never pivots rows, so that ``P A Pᵀ = L_f U_f`` with
+    ``L_f`` unit lower triangular; for symmetric ``A`` uniqueness of the LU factorisation gives
+    ``U_f = D L_fᵀ`` with ``D = diag(U_f)``, and Sylvester's law of inertia makes the number of
+    negative entries of ``D`` the number of negative eigenvalues of ``A``.
+    """
+    A = sp.csc_matrix(L - sigma * M)
+    try:
+        lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                      options={"SymmetricMode": True, "Equil": False})
+    except RuntimeError as err:  # SuperLU reports an exactly zero pivot this way
+        raise _SingularShift(str(err)) from None
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        raise RuntimeError("SuperLU pivoted rows; the inertia of its factorisation is undefined")
+    pivots = lu.U.diagonal()
+    if not np.all(np.isfinite(pivots)) or np.any(pivots == 0):
+        raise _SingularShift(f"zero or non-finite pivot at shift {sigma}")
+    return lu, int(np.count_nonzero(pivots < 0))
+
+
+def _factorize_near(L, M, sigma, scale):
+    """:func:`_factorize`, nudging ``sigma`` off an eigenvalue it happens to hit."""
+    for attempt in range(5):
+        try:
+            return sigma, *_factorize(L, M, sigma)
+        except _SingularShift:
+            sigma = sigma + scale * 1e-7 * (attempt + 1)
+    raise RuntimeError(f"could not factorise L - σM near σ = {sigma}")
+
+
+def count_eigenvalues_below(L, M, sigma):
+    """Number of eigenvalues of ``L u = λ M u`` below ``sigma``, by Sylvester's law of inertia.
+
+    Parameters
+    ----------
+    L : (n, n) scipy.sparse matrix
+        Symmetric.
+    M : (n, n) scipy.sparse matrix
+        Symmetric positive definite.
+    sigma : float
+        The shift; it must not be an eigenvalue.
+
+    Returns
+    -------
+    count : int
+        :math:`\\#\\{i : \\lambda_i < \\sigma\\}`.
+
+    Notes
+    -----
+    With :math:`L - \\sigma M = P^\\top L_f D L_f^\\top P` (a sparse factorisation without
+    pivoting, computed by SuperLU), Sylvester's law of inertia gives
+    :math:`\\#\\{\\lambda_i < \\sigma\\} = \\#\\{D_{jj} < 0\\}`, because :math:`M` is positive
+    definite and so :math:`L - \\sigma M` has as many negative eigenvalues as there are generalised
+    eigenvalues below :math:`\\sigma`.
+
+    Used in: notebooks/01_laplacian_eigenbases.ipynb
+    """
+    L, M = sp.csr_matrix(L), sp.csr_matrix(M)
+    if L.shape != M.shape or L.shape[0] != L.shape[1]:
+        raise ValueError(f"L and M must be square of one shape, got {L.shape} and {M.shape}")
+    try:
+        return _factorize(L, M, float(sigma))[1]
+    except _SingularShift:
+        raise ValueError(f"sigma = {sigma} is an eigenvalue (L - sigma M is singular)") from None
+
+
+# --------------------------------------------------------------------------------------------
+# block shift-invert Lanczos on one slice
+
+
+class _LanczosSlice:
+    """Block Lanczos with full reorthogonalisation on ``S = D^{1/2} (L - σM)^{-1} D^{1/2}``.
+
+    ``D = diag(M)``; ``S`` is symmetric, its eigenvalues ``θ = 1 / (λ - σ)`` are largest in
+    magnitude for the ``λ`` nearest ``σ`` (on both sides), and its eigenvectors are
+    ``y = D^{1/2} u``.  The basis grows block by block until every Ritz value in the slice's
+    window has converged.
+    """
+
+    def __init__(self, lu, sqrt_mass, sigma, block, rng, lo, hi):
+        n = sqrt_mass.size
+        self.lu, self.sqrt_mass, self.sigma, self.b = lu, sqrt_mass, sigma, block
+        self.lo, self.hi = lo, hi
+        self.max_dim = max(block, (n - block) // block * block)
+        self.Q = np.empty((n, block), order="F")
+        self.Q[:] = np.linalg.qr(rng.standard_normal((n, block)))[0]
+        self.T = np.zeros((0, 0))
+        self.dim = 0
+        self.rng = rng
+
+    def _grow(self, dim):
+        # Amortised doubling keeps the basis in one Fortran-ordered array (contiguous columns).
+        if self.Q.shape[1] < dim + self.b:
+            cap = min(max(2 * self.Q.shape[1], dim + self.b), self.max_dim + self.b)
+            Q = np.empty((self.Q.shape[0], cap), order="F")
+            Q[:, :self.Q.shape[1]] = self.Q
+            T = np.zeros((cap, cap))
+            T[:self.T.shape[0], :self.T.shape[1]] = self.T
+            self.Q, self.T = Q, T
+
+    def extend(self, dim):
+        """Grow the basis to ``dim`` columns (a multiple of the block size); False at the cap."""
+        dim = min(dim, self.max_dim)
+        b, s = self.b, self.sqrt_mass[:, None]
+        self._grow(dim)
+        while self.dim < dim:
+            j = self.dim
+            cur = slice(j, j + b)
+            Qj = self.Q[:, cur]
+            W = s * self.lu.solve(s * Qj)
+            size = np.linalg.norm(W, axis=0).max()
+            A = Qj.T @ W
+            W -= Qj @ A
+            if j:
+                W -= self.Q[:, j - b:j] @ self.T[j - b:j, cur]
+            # One full reorthogonalisation pass after the three-term recurrence ("twice is
+            # enough") keeps the basis orthonormal to working precision.
+            basis = self.Q[:, :j + b]
+            W -= basis @ (basis.T @ W)
+            Qn, R = np.linalg.qr(W)
+            self.Q[:, j + b:j + 2 * b] = self._deflate(Qn, R, basis, size)
+            self.T[cur, cur] = 0.5 * (A + A.T)
+            self.T[j + b:j + 2 * b, cur] = R
+            self.T[cur, j + b:j + 2 * b] = R.T
+            self.dim = j + b
+        return self.dim < self.max_dim
+
+    def _deflate(self, Qn, R, basis, size):
+        """Replace directions lost to an invariant subspace by fresh random ones.
+
+        A column of ``R`` that is tiny next to ``size`` (the largest ``‖S q‖`` of the block)
+        means the Krylov space has (numerically) stopped growing in that direction.
+        """
+        lost = np.abs(np.diag(R)) <= 1e-10 * size
+        if lost.any():
+            X = self.rng.standard_normal((Qn.shape[0], int(lost.sum())))
+            keep = np.hstack([basis, Qn[:, ~lost]])
+            for _ in range(2):
+                X -= keep @ (keep.T @ X)
+            Qn = Qn.copy()
+            Qn[:, lost] = np.linalg.qr(X)[0]
+            R[lost, :] = 0.0
+        return Qn
+
+    def _ritz(self):
+        d, b = self.dim, self.b
+        theta, Z = la.eigh(self.T[:d, :d], driver="evd")
+        residual = np.linalg.norm(self.T[d:d + b, d - b:d] @ Z[d - b:, :], axis=0)
+        with np.errstate(divide="ignore"):
+            lam = self.sigma + 1.0 / theta
+        inside = np.flatnonzero((lam >= self.lo) & (lam <= self.hi) & (theta != 0))
+        inside = inside[np.argsort(lam[inside])]
+        return lam[inside], residual[inside] / np.abs(theta[inside]), Z[:, inside]
+
+    def converge(self, dim):
+        """Grow the basis from ``dim`` columns on until every Ritz pair in the window converged.
+
+        Sets ``values`` (Ritz values λ in the window, ascending) and ``vectors`` (their Ritz
+        vectors ``y = D^{1/2} u``, (n, values.size)).
+        """
+        b = self.b
+        while True:
+            more = self.extend(dim)
+            lam, rel, Z = self._ritz()
+            if np.all(rel <= _TOL):
+                self.values, self.vectors = lam, self.Q[:, :self.dim] @ Z
+                return
+            if not more:
+                raise RuntimeError(f"the Lanczos basis of the slice at shift {self.sigma:.6g} reached "
+                                   f"{self.dim} vectors without converging")
+            dim = self.dim + max(2 * b, self.dim // 10 // b * b)
+
+
+# --------------------------------------------------------------------------------------------
+# solvers
+
+
+def _slice_threads():
+    """Slices solved at once: one per CPU, each with single-threaded BLAS.
+
+    The slicing solver makes many small BLAS calls (blocks of a few vectors); multithreaded
+    BLAS spends more time synchronising its threads on those than it saves, badly so when
+    another process holds a core. One BLAS thread per slice and one slice per core scales
+    instead, but needs threadpoolctl to set the BLAS thread count.
+    """
+    if threadpool_limits is None:
+        return 1, contextlib.nullcontext()
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, cpus or 1), threadpool_limits(limits=1)
+
+
+def _weyl_count(lam, area, perimeter):
+    """Weyl's law for the free (Neumann) problem: N(λ) ≈ (A λ + ℓ √λ) / 4π."""
+    lam = np.maximum(lam, 0.0)
+    return (area * lam + perimeter * np.sqrt(lam)) / (4 * np.pi)
+
+
+def _weyl_inverse(count, area, perimeter):
+    root = (-perimeter + np.sqrt(perimeter ** 2 + 16 * np.pi * area * count)) / (2 * area)
+    return root ** 2
+
+
+def _boundary_length(V, F):
+    n = V.shape[0]
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    once = keys[counts == 1]
+    return float(np.linalg.norm(V[once // n] - V[once % n], axis=1).sum())
+
+
+def _slicing(L, mass, k, *, area, perimeter, min_block, seed):
+    """The k smallest eigenvectors by spectrum slicing, M-orthonormal, in ascending order.
+
+    Raises RuntimeError when the inertia counts cannot be matched.
+    """
+    threads, blas_limit = _slice_threads()
+    with blas_limit:
+        return _Slicer(L, mass, area, perimeter, max(_BLOCK, min_block), seed).run(k, threads)
+
+
+class _Slicer:
+    """Spectrum slicing of ``L u = λ M u`` over ``[0, λ_top]``; see the module docstring."""
+
+    def __init__(self, L, mass, area, perimeter, block, seed):
+        self.L, self.M = L, sp.diags_array(mass, format="csr")
+        self.sqrt_mass = np.sqrt(mass)
+        self.area, self.perimeter = area, perimeter
+        self.block, self.seed = block, seed
+
+    def _weyl(self, lam):
+        return _weyl_count(lam, self.area, self.perimeter)
+
+    def _bracket(self, k):
+        """λ_top with at least k (and not many more) eigenvalues below it, and their count.
+
+        Weyl's law gives a first guess; inertia counts correct it, assuming the count grows
+        linearly in λ.
+        """
+        want = k + max(2, int(0.02 * k))
+        lam_top = self.scale = _weyl_inverse(want, self.area, self.perimeter)
+        for attempt in range(6):
+            lam_top, _, count = _factorize_near(self.L, self.M, lam_top, self.scale)
+            if count < k:
+                lam_top *= max(1.1, 1.05 * want / max(count, 1))
+            elif count > 1.3 * want + 10 and attempt < 5:
+                lam_top *= want / count
+            else:
+                return lam_top, count
+        raise RuntimeError(f"could not bracket the {k} smallest eigenvalues (counted {count})")
+
+    def _plan(self, lam_top, c_top):
+        """Shifts at equal predicted counts, and each slice's window [lo, hi].
+
+        A window reaches a little past the midpoints to the neighbouring shifts, so that
+        neighbouring windows overlap; the ends need no overlap (nothing lies below 0, nothing is
+        wanted above λ_top).
+        """
+        n_slices = max(1, int(np.ceil(c_top / _SLICE_EIGENPAIRS)))
+        self.calib = c_top / self._weyl(lam_top)
+        frac = (np.arange(n_slices) + 0.5) / n_slices
+        shifts = _weyl_inverse(frac * c_top / self.calib, self.area, self.perimeter)
+        gaps = np.diff(np.concatenate([[0.0], shifts, [lam_top]]))
+        lo = shifts - (1 + _OVERLAP) * gaps[:-1] / 2
+        hi = shifts + (1 + _OVERLAP) * gaps[1:] / 2
+        lo[0] = -_OVERLAP * shifts[0]
+        hi[-1] = lam_top + _OVERLAP * gaps[-1]
+        return shifts, lo, hi
+
+    def _start_slice(self, j):
+        """Factorise at shift j and count below it: (slice, count, initial basis size)."""
+        sigma, lu, count = _factorize_near(self.L, self.M, self.shifts[j], self.scale)
+        lo, hi = self.lo[j], self.hi[j]
+        S = _LanczosSlice(lu, self.sqrt_mass, sigma, self.block,
+                          np.random.default_rng([self.seed, j]), lo, hi)
+        expected = self.calib * (self._weyl(hi) - self._weyl(max(lo, 0.0)))
+        # A window of m eigenvalues typically converges with a basis of 3-4 m vectors.
+        return S, count, int(np.ceil(3.0 * max(expected, self.block) / self.block)) * self.block
+
+    def _counted(self, values, point, count):
+        """Whether ``count`` values lie below ``point``, up to values within rounding of it."""
+        tol = 1e-9 * self.lam_top
+        return np.count_nonzero(values < point - tol) <= count <= np.count_nonzero(values < point + tol)
+
+    def run(self, k, threads):
+        self.lam_top, c_top = self._bracket(k)
+        self.shifts, self.lo, self.hi = self._plan(self.lam_top, c_top)
+        n_slices = self.shifts.size
+        threads = min(threads, n_slices)
+        values, vectors = [], []
+        prev, cut, n_done = None, -np.inf, 0
+        # Slices converge in a thread pool and are joined in order: the inertia count at each
+        # shift checks the interval that slice shares with the previous one, joined at the
+        # widest gap of their overlap. On a mismatch both grow their bases and try again.
+        # Factorisations stay in this thread: SuperLU tracks its memory per thread, and a
+        # factor freed by a thread other than its creator leaks.
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            running = {}
+
+            def submit(j):
+                if j < n_slices:
+                    S, count, dim = self._start_slice(j)
+                    running[j] = (S, count, pool.submit(S.converge, dim))
+
+            for j in range(threads):
+                submit(j)
+            for j in range(n_slices):
+                cur, count, done = running.pop(j)
+                submit(j + threads)
+                done.result()
+                for _ in range(4):
+                    mu = -np.inf if prev is None else self._cut(prev, cur, j)
+                    theirs = (np.empty(0) if prev is None
+                              else prev.values[(prev.values >= cut) & (prev.values < mu)])
+                    mine = cur.values[cur.values >= mu]
+                    ok = self._counted(np.concatenate([theirs, mine]), cur.sigma, count - n_done)
+                    if j == n_slices - 1:
+                        ok = ok and self._counted(mine, self.lam_top, c_top - n_done - theirs.size)
+                    if ok:
+                        break
+                    for S in (prev, cur):
+                        if S is not None:
+                            grow = max(4 * self.block, S.dim // 4 // self.block * self.block)
+                            S.converge(S.dim + grow)
+                else:
+                    raise RuntimeError(f"spectrum slicing could not match the inertia count {count} "
+                                       f"below the shift {cur.sigma:.6g}")
+                if prev is not None:
+                    values.append(theirs)
+                    vectors.append(prev.vectors[:, (prev.values >= cut) & (prev.values < mu)])
+                    n_done += theirs.size
+                prev, cut = cur, mu
+        values.append(prev.values[prev.values >= cut])
+        vectors.append(prev.vectors[:, prev.values >= cut])
+        order = np.argsort(np.concatenate(values))[:k]
+        return np.concatenate(vectors, axis=1)[:, order] / self.sqrt_mass[:, None]
+
+    def _cut(self, prev, cur, j):
+        """The middle of the widest gap between the eigenvalues in the overlap of two windows."""
+        zone_lo, zone_hi = self.lo[j], self.hi[j - 1]
+        zone = np.concatenate([prev.values, cur.values])
+        pts = np.concatenate([[zone_lo], np.sort(zone[(zone > zone_lo) & (zone < zone_hi)]), [zone_hi]])
+        g = int(np.argmax(np.diff(pts)))
+        return 0.5 * (pts[g] + pts[g + 1])
+
+
+def _dense(L, mass, k):
+    s = 1.0 / np.sqrt(mass)
+    A = (s[:, None] * L.toarray()) * s[None, :]
+    _, Y = la.eigh(A, subset_by_index=(0, k - 1))
+    return s[:, None] * Y
+
+
+def _arpack(L, mass, k, seed):
+    M = sp.diags_array(mass, format="csr")
+    v0 = np.random.default_rng(seed).standard_normal(mass.size)
+    _, U = sla.eigsh(L, k, M=M, sigma=ARPACK_SIGMA, v0=v0)
+    return U
+
+
+_SOLVERS = ("auto", "slicing", "arpack", "dense")
+
+
+def eigenpairs(L, mass, k, *, solver="auto", area=None, perimeter=0.0, min_block=1, seed=0):
+    """The ``k`` smallest eigenpairs of ``L u = λ M u`` for a diagonal ``M``.
+
+    Parameters
+    ----------
+    L : (n, n) scipy.sparse matrix
+        Symmetric positive semi-definite (e.g. :func:`dsm_lite.laplacian.cotan_laplacian`).
+    mass : (n,) float64 array
+        Positive diagonal of ``M``.
+    k : int
+        Number of eigenpairs, ``1 <= k < n``.
+    solver : {"auto", "slicing", "arpack", "dense"}
+        ``"slicing"``: spectrum slicing (module docstring). ``"arpack"``: the plain
+        ``scipy.sparse.linalg.eigsh(L, k, M=M, sigma=-1e-8)`` call (with a seeded start vector),
+        the reference it is measured against. ``"dense"``: LAPACK on the dense matrix, for small
+        meshes. ``"auto"``: dense up to ``DENSE_MAX_VERTICES`` vertices, slicing above.
+    area, perimeter : float
+        Surface area and boundary length, for the Weyl's-law estimate of ``λ_k`` used by slicing
+        (default area: ``mass.sum()``).
+    min_block : int
+        Smallest Lanczos block size; at least the largest expected eigenvalue multiplicity that
+        is not broken by the mesh (the number of connected components, for the zero eigenvalue).
+    seed : int
+        Seed of the random start vectors (results are deterministic per seed).
+
+    Returns
+    -------
+    eigenvalues : (k,) float64 array
+        Ascending Rayleigh quotients :math:`u_i^\\top L u_i`.
+    eigenvectors : (n, k) float64 array
+        :math:`U^\\top M U = I`; each column's entry of largest magnitude is positive.
+
+    Notes
+    -----
+    Slicing falls back to ARPACK, with a ``RuntimeWarning``, in the unlikely case that its
+    inertia counts cannot be matched.
+
+    Used in: notebooks/01_laplacian_eigenbases.ipynb
+    """
+    mass = np.asarray(mass, dtype=np.float64)
+    n = mass.size
+    if mass.ndim != 1 or not np.all(np.isfinite(mass)) or not np.all(mass > 0):
+        raise ValueError(f"mass must be a positive finite (n,) array, got shape {mass.shape}")
+    if not sp.issparse(L) or L.shape != (n, n):
+        raise ValueError(f"L must be a sparse ({n}, {n}) matrix, got {type(L).__name__} "
+                         f"of shape {getattr(L, 'shape', None)}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k < n:
+        raise ValueError(f"k must be an integer with 1 <= k < n = {n}, got {k!r}")
+    if solver not in _SOLVERS:
+        raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
+    if solver == "auto":
+        solver = "dense" if n <= DENSE_MAX_VERTICES else "slicing"
+    L = sp.csr_matrix(L)
+    if solver == "dense":
+        U = _dense(L, mass, k)
+    elif solver == "arpack":
+        U = _arpack(L, mass, k, seed)
+    else:
+        try:
+            U = _slicing(L, mass, k, area=float(mass.sum()) if area is None else area,
+                         perimeter=perimeter, min_block=min_block, seed=seed)
+        except RuntimeError as err:
+            warnings.warn(f"{err}; falling back to ARPACK", RuntimeWarning, stacklevel=2)
+            U = _arpack(L, mass, k, seed)
+    # Rayleigh quotients against the exact L (the solves are only accurate to ~1e-10), then
+    # one M-normalisation and a deterministic sign per vector.
+    U = U / np.sqrt(np.einsum("ij,ij->j", U, mass[:, None] * U))[None, :]
+    lam = np.einsum("ij,ij->j", U, L @ U)
+    order = np.argsort(lam, kind="stable")
+    lam, U = lam[order], U[:, order]
+    peak = U[np.argmax(np.abs(U), axis=0), np.arange(U.shape[1])]
+    return lam, U * np.where(peak < 0, -1.0, 1.0)[None, :]
+
+
+# --------------------------------------------------------------------------------------------
+# the basis object
+
+
+class SpectralBasis:
+    """The ``k`` smallest eigenpairs of a mesh's Laplacian, and frequency-band splitting with them.
+
+    Parameters
+    ----------
+    eigenvalues : (k,) float64 array
+        Ascending.
+    eigenvectors : (n, k) float64 array
+        M-orthonormal columns.
+    mass : (n,) float64 array
+        Diagonal of the mass matrix ``M``.
+    vertices : (n, 3) float64 array
+        The mesh the basis was computed on (usually a data set's mean).
+    faces : (m, 3) int64 array
+        Its connectivity, shared by every mesh the basis is applied to.
+    n_components : int
+        Connected components of the mesh (the multiplicity of the eigenvalue 0).
+
+    Attributes
+    ----------
+    eigenvalues, eigenvectors, mass, vertices, faces, n_components
+        As above. ``eigenvectors`` is ``U``, ``mass`` the diagonal of ``M``.
+
+    Notes
+    -----
+    Convention: :math:`L u = \\lambda M u` with :math:`L` positive semi-definite
+    (:math:`L_{ij} = -(\\cot\\alpha_{ij} + \\cot\\beta_{ij})/2`), so
+    :math:`0 = \\lambda_0 \\le \\lambda_1 \\le \\dots`, and :math:`U^\\top M U = I`. The low-pass
+    projector :math:`X = U U^\\top M` satisfies :math:`X^2 = X`; it is applied as
+    :math:`U (U^\\top (M P))`, costing :math:`O(nk)` memory and time per mesh.
+
+    Use :meth:`from_mesh` to compute a basis and :meth:`load` to read a saved one.
+
+    Used in: notebooks/01_laplacian_eigenbases.ipynb, notebooks/02_band_splitting.ipynb
+    """
+
+    def __init__(self, eigenvalues, eigenvectors, mass, vertices, faces, n_components=1):
+        lam = np.asarray(eigenvalues, dtype=np.float64)
+        U = np.asarray(eigenvectors, dtype=np.float64)
+        mass = np.asarray(mass, dtype=np.float64)
+        V, F = validate_mesh(vertices, faces, check_area=False, check_manifold=False)
+        n = V.shape[0]
+        if V.ndim != 2:
+            raise ValueError(f"vertices must have shape (n, 3), got {V.shape}")
+        if U.ndim != 2 or U.shape[0] != n or U.shape[1] < 1:
+            raise ValueError(f"eigenvectors must have shape ({n}, k) with k >= 1, got {U.shape}")
+        if lam.shape != (U.shape[1],):
+            raise ValueError(f"eigenvalues must have shape ({U.shape[1]},), got {lam.shape}")
+        if mass.shape != (n,) or not np.all(mass > 0):
+            raise ValueError(f"mass must be a positive array of shape ({n},), got shape {mass.shape}")
+        self.eigenvalues, self.eigenvectors, self.mass = lam, U, mass
+        self.vertices, self.faces = V, F
+        self.n_components = int(n_components)
+
+    # ---- construction --------------------------------------------------------------------
+
+    @classmethod
+    def from_mesh(cls, V, F, k, *, mass="voronoi", solver="auto", allow_disconnected=False, seed=0):
+        """Compute the ``k`` smallest eigenpairs of ``L u = λ M u`` on a mesh.
+
+        Parameters
+        ----------
+        V : (n, 3) float64 array
+            Vertex positions (for a data set: the mean shape).
+        F : (m, 3) int array
+            Triangles.
+        k : int
+            Number of eigenpairs, ``1 <= k < n``.
+        mass : {"voronoi", "barycentric"}
+            Mass matrix, see :func:`dsm_lite.laplacian.mass_matrix`.
+        solver : {"auto", "slicing", "arpack", "dense"}
+            See :func:`eigenpairs`; ``"auto"`` is dense for small meshes and spectrum slicing
+            otherwise, which agrees with the plain ARPACK call to about 1e-13 in the eigenvalues
+            and is about five times faster at k = 500 on an 11,500-vertex mesh
+            (``benchmarks/bench_spectral.py``).
+        allow_disconnected : bool
+            A mesh with several connected components has one zero eigenvalue per component, and
+            any combination of the per-component constants is an eigenvector: the low band then
+            mixes components arbitrarily. Such a mesh raises ``ValueError`` unless this is True,
+            in which case a ``UserWarning`` is issued and ``n_components`` records the count.
+        seed : int
+            Seed of the solver's random start vectors.
+
+        Returns
+        -------
+        basis : SpectralBasis
+
+        Raises
+        ------
+        ValueError
+            For an invalid mesh, ``k`` outside ``[1, n)``, a vertex in no face, or a disconnected
+            mesh (unless ``allow_disconnected``).
+
+        Notes
+        -----
+        The eigenvalues are the Rayleigh quotients :math:`\\lambda_i = u_i^\\top L u_i` of the
+        returned M-orthonormal eigenvectors, in ascending order.
+
+        Used in: notebooks/01_laplacian_eigenbases.ipynb
+        """
+        V, F = validate_mesh(V, F)
+        if V.ndim != 2:
+            raise ValueError(f"vertices must have shape (n, 3) (one mesh), got {V.shape}")
+        n = V.shape[0]
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise ValueError(f"k must be an integer, got {k!r}")
+        if not 1 <= k < n:
+            raise ValueError(f"k must satisfy 1 <= k < n_vertices = {n}, got k = {k}")
+        if mass not in ("voronoi", "barycentric"):
+            raise ValueError(f"mass must be 'voronoi' or 'barycentric', got {mass!r}")
+        if solver not in _SOLVERS:
+            raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
+        unused = np.setdiff1d(np.arange(n), F)
+        if unused.size:
+            raise ValueError(f"{unused.size} vertices are in no face (first: {unused[:5].tolist()}); "
+                             "they have no area, so the mass matrix would be singular")
+        n_components, labels = _components(F, n)
+        if n_components > 1:
+            sizes = np.bincount(labels)
+            msg = (f"mesh has {n_components} connected components (vertex counts "
+                   f"{sizes[:6].tolist()}{' ...' if n_components > 6 else ''}), so the eigenvalue 0 "
+                   f"has multiplicity {n_components} and its eigenvectors mix the components")
+            if not allow_disconnected:
+                raise ValueError(msg + "; pass allow_disconnected=True to compute it anyway")
+            warnings.warn(msg, UserWarning, stacklevel=2)
+        L = _cotan_laplacian(V, F)
+        m = _mass_diagonal(V, F, mass)
+        lam, U = eigenpairs(L, m, k, solver=solver, area=float(m.sum()),
+                            perimeter=_boundary_length(V, F), min_block=n_components + 1, seed=seed)
+        return cls(lam, U, m, V, F, n_components)
+
+    # ---- properties ----------------------------------------------------------------------
+
+    @property
+    def k(self):
+        """Number of eigenpairs."""
+        return self.eigenvalues.size
+
+    @property
+    def n_vertices(self):
+        """Number of mesh vertices ``n``."""
+        return self.eigenvectors.shape[0]
+
+    @property
+    def mass_matrix(self):
+        """``M`` as an ``(n, n)`` diagonal ``scipy.sparse.csr_matrix``."""
+        return sp.csr_matrix(sp.diags_array(self.mass, format="csr"))
+
+    def __repr__(self):
+        return (f"SpectralBasis(k={self.k}, n_vertices={self.n_vertices}, "
+                f"eigenvalues=[{self.eigenvalues[0]:.3g} .. {self.eigenvalues[-1]:.6g}])")
+
+    def truncate(self, k):
+        """A basis with the first ``k`` eigenpairs of this one (sharing no arrays with it).
+
+        Parameters
+        ----------
+        k : int
+            ``1 <= k <= self.k``.
+
+        Returns
+        -------
+        basis : SpectralBasis
+        """
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.k:
+            raise ValueError(f"k must be an integer in [1, {self.k}], got {k!r}")
+        return SpectralBasis(self.eigenvalues[:k].copy(), self.eigenvectors[:, :k].copy(),
+                             self.mass.copy(), self.vertices.copy(), self.faces.copy(),
+                             self.n_components)
+
+    # ---- projection ----------------------------------------------------------------------
+
+    def _checked(self, P, name="P"):
+        """``P`` as float64 of shape (..., n, c), with a message naming what is wrong."""
+        try:
+            P = np.asarray(P, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{name} must be a numeric array: {err}") from None
+        if P.ndim < 2 or P.shape[-2] != self.n_vertices:
+            raise ValueError(f"{name} must have shape (..., {self.n_vertices}, c) "
+                             f"(n = {self.n_vertices} vertices), got {P.shape}")
+        if not np.all(np.isfinite(P)):
+            raise ValueError(f"{name} must be finite")
+        return P
+
+    def _chunks(self, P):
+        """Yield (slice, M P as (n, b·c)) over chunks of the batch axis of ``P`` (B, n, c)."""
+        n, c = P.shape[1:]
+        step = max(1, _CHUNK_COLUMNS // c)
+        for start in range(0, P.shape[0], step):
+            chunk = P[start:start + step]
+            weighted = np.empty((n, chunk.shape[0], c))
+            np.multiply(chunk.transpose(1, 0, 2), self.mass[:, None, None], out=weighted)
+            yield slice(start, start + step), weighted.reshape(n, -1)
+
+    def _split_bands(self, P, edges, remainder):
+        """Bands by eigenvector index ranges ``edges``, and optionally the remainder."""
+        P = self._checked(P)
+        flat = P.reshape((-1,) + P.shape[-2:])
+        n, c = flat.shape[1:]
+        out = [np.empty(flat.shape) for _ in range(len(edges) - 1 + remainder)]
+        U = self.eigenvectors
+        for rows, weighted in self._chunks(flat):
+            C = U.T @ weighted
+            for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+                out[j][rows] = (U[:, a:b] @ C[a:b]).reshape(n, -1, c).transpose(1, 0, 2)
+            if remainder:
+                np.subtract(flat[rows], out[0][rows], out=out[-1][rows])
+                for band in out[1:-1]:
+                    out[-1][rows] -= band[rows]
+        return [band.reshape(P.shape) for band in out]
+
+    def coefficients(self, P):
+        """Spectral coefficients ``Uᵀ M P``.
+
+        Parameters
+        ----------
+        P : (..., n, c) float array
+            Per-vertex signals (e.g. deformations, ``c = 3``), any leading batch axes.
+
+        Returns
+        -------
+        C : (..., k, c) float64 array
+            :math:`C = U^\\top M P`; :math:`P = U C` exactly when ``P`` is in the span of ``U``.
+
+        Used in: notebooks/01_laplacian_eigenbases.ipynb
+        """
+        P = self._checked(P)
+        flat = P.reshape((-1,) + P.shape[-2:])
+        c = flat.shape[2]
+        C = np.empty((flat.shape[0], self.k, c))
+        for rows, weighted in self._chunks(flat):
+            C[rows] = (self.eigenvectors.T @ weighted).reshape(self.k, -1, c).transpose(1, 0, 2)
+        return C.reshape(P.shape[:-2] + C.shape[1:])
+
+    def project(self, P):
+        """Low-pass projection ``X P = U (Uᵀ (M P))``, batched, never forming ``X``.
+
+        Parameters
+        ----------
+        P : (..., n, c) float array
+            Per-vertex signals, usually deformations ``P - P̄`` of shape (n, 3) or (B, n, 3).
+
+        Returns
+        -------
+        low : (..., n, c) float64 array
+            The part of ``P`` spanned by the first ``k`` eigenvectors.
+
+        Notes
+        -----
+        :math:`X = U U^\\top M` is the M-orthogonal projector onto the span of :math:`U`
+        (:math:`X^2 = X`). The meshes of a batch go through the products :math:`(k, n)(n, bc)`
+        and :math:`(n, k)(k, bc)` a chunk of ``b`` meshes at a time (``bc`` a few hundred
+        columns), so besides the result the work space is :math:`O(n \\cdot bc)`, never
+        :math:`O(n^2)`.
+
+        Used in: notebooks/02_band_splitting.ipynb
+        """
+        return self._split_bands(P, [0, self.k], remainder=False)[0]
+
+    def split(self, P):
+        """Split into a low band ``X P`` and a high band ``P - X P``.
+
+        Parameters
+        ----------
+        P : (..., n, c) float array
+            Per-vertex signals, usually deformations from the mean, (n, 3) or (B, n, 3).
+
+        Returns
+        -------
+        low, high : (..., n, c) float64 arrays
+            ``low + high == P`` up to one rounding per entry.
+
+        Notes
+        -----
+        :math:`P_\\text{low} = U U^\\top M P`, :math:`P_\\text{high} = (I - U U^\\top M) P`;
+        computed as in :meth:`project`.
+
+        Used in: notebooks/02_band_splitting.ipynb
+        """
+        low, high = self._split_bands(P, [0, self.k], remainder=True)
+        return low, high
+
+    def bands(self, P, cutoffs):
+        """Split into several frequency bands by eigenvector index.
+
+        Parameters
+        ----------
+        P : (..., n, c) float array
+            Per-vertex signals.
+        cutoffs : sequence of int
+            Strictly increasing indices ``0 < k_1 < ... < k_J <= k``.
+
+        Returns
+        -------
+        bands : list of J + 1 (..., n, c) float64 arrays
+            Band ``j < J`` is spanned by eigenvectors ``[k_{j-1}, k_j)`` (``k_0 = 0``); the last is
+            the remainder ``P - Σ_j band_j``, so the bands sum to ``P``.
+
+        Notes
+        -----
+        :math:`B_j = U_{[k_{j-1}, k_j)} \\, C_{[k_{j-1}, k_j)}` with :math:`C = U^\\top M P`
+        computed once for all bands.
+
+        Used in: notebooks/02_band_splitting.ipynb
+        """
+        cuts = np.asarray(cutoffs)
+        if (cuts.ndim != 1 or cuts.size == 0 or cuts.dtype.kind not in "iu"
+                or np.any(np.diff(cuts) <= 0) or cuts[0] <= 0 or cuts[-1] > self.k):
+            raise ValueError(f"cutoffs must be strictly increasing integers in [1, {self.k}], "
+                             f"got {list(np.atleast_1d(cutoffs))}")
+        return self._split_bands(P, np.concatenate([[0], cuts]), remainder=True)
+
+    # ---- persistence ---------------------------------------------------------------------
+
+    def save(self, path):
+        """Write the basis to an ``.npz`` file, atomically.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            Destination, written as given (``.npz`` is the conventional suffix).
+
+        Returns
+        -------
+        path : pathlib.Path
+
+        Notes
+        -----
+        Written to a temporary file in the destination's folder and renamed into place
+        (``os.replace``), so a crash never leaves a truncated basis behind.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, version=np.int64(_FILE_VERSION), eigenvalues=self.eigenvalues,
+                         eigenvectors=self.eigenvectors, mass=self.mass, vertices=self.vertices,
+                         faces=self.faces, n_components=np.int64(self.n_components))
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path, faces=None):
+        """Read a basis written by :meth:`save`.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            An ``.npz`` file from :meth:`save`.
+        faces : (m, 3) int array, optional
+            The connectivity the caller will apply the basis to. If given, it must equal the
+            stored faces exactly (same triangles, same order).
+
+        Returns
+        -------
+        basis : SpectralBasis
+
+        Raises
+        ------
+        ValueError
+            If the file is not a saved basis, or ``faces`` differ from the stored ones (the
+            message names the first differing face).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no saved basis at {path}")
+        keys = ("version", "eigenvalues", "eigenvectors", "mass", "vertices", "faces", "n_components")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {key: data[key] for key in keys if key in data.files}
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
+            raise ValueError(f"could not read {path} as a saved SpectralBasis: {err}") from None
+        missing = [key for key in keys if key not in arrays]
+        if missing:
+            raise ValueError(f"{path} is not a saved SpectralBasis (missing {missing})")
+        if int(arrays["version"]) != _FILE_VERSION:
+            raise ValueError(f"{path} has format version {int(arrays['version'])}, "
+                             f"this dsm_lite reads version {_FILE_VERSION}")
+        if faces is not None:
+            _check_same_faces(arrays["faces"], faces, path)
+        return cls(arrays["eigenvalues"], arrays["eigenvectors"], arrays["mass"],
+                   arrays["vertices"], arrays["faces"], int(arrays["n_components"]))
+
+
+def _check_same_faces(stored, faces, path):
+    faces = np.asarray(faces)
+    if faces.shape != stored.shape:
+        raise ValueError(f"faces of shape {faces.shape} do not match the basis saved in {path}, "
+                         f"which has faces of shape {stored.shape}")
+    differ = np.flatnonzero(np.any(faces != stored, axis=1))
+    if differ.size:
+        f = int(differ[0])
+        raise ValueError(f"faces differ from those of the basis saved in {path} at {differ.size} "
+                         f"faces (first: face {f} is {faces[f].tolist()}, saved {stored[f].tolist()})")
+
+
+def _components(F, n):
+    rows = F[:, [0, 1, 2]].ravel()
+    cols = F[:, [1, 2, 0]].ravel()
+    graph = sp.coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
+    return csgraph.connected_components(graph, directed=False)
