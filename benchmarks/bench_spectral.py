@@ -29,10 +29,7 @@ from dsm_lite.laplacian import cotan_laplacian, mass_matrix
 from dsm_lite.mesh import align
 from dsm_lite.spectral import ARPACK_SIGMA, SpectralBasis
 
-try:
-    from threadpoolctl import threadpool_limits
-except ImportError:
-    threadpool_limits = None
+from threadpoolctl import threadpool_limits
 
 MB = 1e6
 
@@ -88,14 +85,12 @@ def main():
     for _ in range(args.repeat):
         basis, t = timed(SpectralBasis.from_mesh, mean, F, k)
         runs.append(t)
-    # The plain call with the BLAS thread count as it comes and, where threadpoolctl can set it,
-    # with one BLAS thread (often faster on a busy machine); the faster run is the baseline.
+    # The plain call with the BLAS thread count as it comes and with one BLAS thread (often
+    # faster on a busy machine); the faster run is the baseline.
     (lam_ref, U_ref), t_plain_default = timed(sla.eigsh, L, k, M=M, sigma=ARPACK_SIGMA)
-    t_plain_single = None
-    if threadpool_limits is not None:
-        with threadpool_limits(limits=1):
-            _, t_plain_single = timed(sla.eigsh, L, k, M=M, sigma=ARPACK_SIGMA)
-    t_plain = min(t for t in (t_plain_default, t_plain_single) if t is not None)
+    with threadpool_limits(limits=1):
+        _, t_plain_single = timed(sla.eigsh, L, k, M=M, sigma=ARPACK_SIGMA)
+    t_plain = min(t_plain_default, t_plain_single)
     t_ours = float(np.median(runs))
     lam, U, mass = basis.eigenvalues, basis.eigenvectors, basis.mass
     rel_diff = float(np.max(np.abs(lam[1:] - lam_ref[1:]) / lam_ref[1:]))
@@ -154,7 +149,7 @@ def main():
     print("|---|---:|---:|---:|")
     for row in rows:
         print("| " + " | ".join(row) + " |")
-    single = "not run (no threadpoolctl)" if t_plain_single is None else f"{t_plain_single:.2f} s"
+    single = f"{t_plain_single:.2f} s"
     print(f"\nplain eigsh: {t_plain_default:.2f} s with the default BLAS threads, {single} with one "
           f"BLAS thread; the faster is the baseline. SpectralBasis.from_mesh runs: "
           f"{', '.join(f'{t:.2f}' for t in runs)} s (median used; they include building L and M, "

@@ -13,7 +13,6 @@ factorisation of ``L - σM``) counts exactly how many eigenvalues lie below ever
 eigenvalue is lost or found twice where slices meet.
 """
 
-import contextlib
 import os
 import tempfile
 import warnings
@@ -30,10 +29,7 @@ import scipy.sparse.linalg as sla
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
 from dsm_lite.mesh import validate_mesh
 
-try:
-    from threadpoolctl import threadpool_limits
-except ImportError:  # optional: without it the slices run one after another
-    threadpool_limits = None
+from threadpoolctl import threadpool_limits
 
 __all__ = ["SpectralBasis", "eigenpairs", "count_eigenvalues_below"]
 
@@ -247,10 +243,8 @@ def _slice_threads():
     The slicing solver makes many small BLAS calls (blocks of a few vectors); multithreaded
     BLAS spends more time synchronising its threads on those than it saves, badly so when
     another process holds a core. One BLAS thread per slice and one slice per core scales
-    instead, but needs threadpoolctl to set the BLAS thread count.
+    instead; threadpoolctl sets the BLAS thread count.
     """
-    if threadpool_limits is None:
-        return 1, contextlib.nullcontext()
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return max(1, cpus or 1), threadpool_limits(limits=1)
 
