@@ -150,7 +150,8 @@ def _check_mesh(V, F, scalars):
     return V, F, scalars
 
 
-def _check_clim(clim):
+def check_clim(clim):
+    """Colour limits as ``(lo, hi)`` floats, or None; ValueError naming a bad value."""
     if clim is None:
         return None
     try:
@@ -158,15 +159,28 @@ def _check_clim(clim):
     except (TypeError, ValueError):
         raise ValueError(f"clim must be (vmin, vmax), got {clim!r}") from None
     if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-        raise ValueError(f"clim must be (vmin, vmax) with vmin < vmax, got {clim}")
+        raise ValueError(f"clim must be (vmin, vmax) with finite vmin < vmax, got {clim!r}")
     return lo, hi
 
 
+def default_clim(scalars):
+    """The scalars' range; a constant field is centred in the colour map."""
+    lo, hi = float(np.min(scalars)), float(np.max(scalars))
+    return (lo - 0.5, hi + 0.5) if hi <= lo else (lo, hi)
+
+
+def colormap(cmap):
+    """A matplotlib Colormap from itself or its name; ValueError naming a bad one."""
+    if isinstance(cmap, matplotlib.colors.Colormap):
+        return cmap
+    try:
+        return matplotlib.colormaps[cmap]
+    except (KeyError, TypeError):
+        raise ValueError(f"cmap must be a matplotlib colormap or its name, got {cmap!r}") from None
+
+
 def _norm(clim, scalars):
-    lo, hi = (float(scalars.min()), float(scalars.max())) if clim is None else clim
-    if hi <= lo:  # a constant field: centre it in the colour map
-        lo, hi = lo - 0.5, hi + 0.5
-    return matplotlib.colors.Normalize(lo, hi)
+    return matplotlib.colors.Normalize(*(default_clim(scalars) if clim is None else clim))
 
 
 def render_mesh(
@@ -241,7 +255,7 @@ def render_mesh(
     Used in: every notebook.
     """
     V, F, scalars = _check_mesh(V, F, scalars)
-    clim = _check_clim(clim)
+    clim = check_clim(clim)
     if span is not None and not (np.isscalar(span) and span > 0):
         raise ValueError(f"span must be a positive number, got {span!r}")
     if shading not in ("smooth", "flat"):
@@ -266,7 +280,7 @@ def render_mesh(
         lit, glint = 0.25 + 0.65 * lambert, 0.12 * highlight
     else:
         norm = _norm(clim, scalars)
-        cm = matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap
+        cm = colormap(cmap)
         corner = scalars[F] if shading == "smooth" else np.repeat(scalars[F].mean(axis=1, keepdims=True), 3, 1)
         base = cm(norm(corner))[..., :3]
         # The colours carry the information, so they are shaded more gently than bare clay.
@@ -353,7 +367,7 @@ def render_grid(
         scalars = np.asarray(scalars, dtype=np.float64)
         if scalars.shape != Vs.shape[:2]:
             raise ValueError(f"scalars must have shape {Vs.shape[:2]}, got {scalars.shape}")
-        norm = _norm(_check_clim(clim), scalars)
+        norm = _norm(check_clim(clim), scalars)
         clim = (norm.vmin, norm.vmax)
     ncols = min(int(ncols), B)
     nrows = -(-B // ncols)

@@ -27,38 +27,13 @@ from IPython.display import Image, display
 from matplotlib.figure import Figure
 
 from dsm_lite.mesh import validate_faces, validate_vertices, vertex_normals
-from dsm_lite.render import CLAY, LIGHT, render_mesh, view_rotation
+from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, render_mesh, view_rotation
 
 __all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh"]
 
 #: Vertical field of view of the camera, in degrees.  A narrow angle keeps perspective distortion
 #: small, so the live view looks like the orthographic static picture.
 FOV = 30.0
-
-
-def _colormap(cmap):
-    if isinstance(cmap, matplotlib.colors.Colormap):
-        return cmap
-    try:
-        return matplotlib.colormaps[cmap]
-    except (KeyError, TypeError):
-        raise ValueError(f"cmap must be a matplotlib colormap or its name, got {cmap!r}") from None
-
-
-def _check_clim(clim):
-    try:
-        lo, hi = (float(c) for c in clim)
-    except (TypeError, ValueError):
-        raise ValueError(f"clim must be (vmin, vmax), got {clim!r}") from None
-    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-        raise ValueError(f"clim must be (vmin, vmax) with finite vmin < vmax, got {clim!r}")
-    return lo, hi
-
-
-def _default_clim(scalars):
-    lo, hi = float(scalars.min()), float(scalars.max())
-    # A constant field sits in the middle of the colour map, as in dsm_lite.render.
-    return (lo - 0.5, hi + 0.5) if hi <= lo else (lo, hi)
 
 
 class MeshViewer:
@@ -153,8 +128,8 @@ class MeshViewer:
         self._vertices = np.array(V[None] if V.ndim == 2 else V)
         B, n = self._vertices.shape[:2]
         self.faces = validate_faces(faces, n)
-        self.cmap = _colormap(cmap)
-        self._clim = None if clim is None else _check_clim(clim)
+        self.cmap = colormap(cmap)
+        self._clim = None if clim is None else check_clim(clim)
         if titles is not None and len(titles) != B:
             raise ValueError(f"titles must have one entry per mesh ({B}), got {len(titles)}")
         if width is None:
@@ -268,7 +243,7 @@ class MeshViewer:
 
     @clim.setter
     def clim(self, value):
-        self._clim = _check_clim(value)
+        self._clim = check_clim(value)
 
     def _stack(self, values, targets, tail, name):
         """Check ``values`` against (len(targets), n, *tail); (n, *tail) stands for one mesh."""
@@ -334,7 +309,7 @@ class MeshViewer:
         if scalars is not None:
             s = self._stack(scalars, targets, (), "scalars")
             if self._clim is None:
-                self._clim = _default_clim(s)
+                self._clim = default_clim(s)
             lo, hi = self._clim
             rgb = self.cmap(np.clip((s - lo) / (hi - lo), 0.0, 1.0))[..., :3]
         elif colors is not None:

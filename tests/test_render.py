@@ -188,6 +188,7 @@ def test_every_named_view_renders(face):
     ({"light": (0, 0, 0)}, "non-zero 3-vector"),
     ({"shading": "phong"}, "smooth"),
     ({"span": -1.0}, "span"),
+    ({"scalars": np.zeros(4), "cmap": "no-such-map"}, "cmap must be a matplotlib colormap or its name, got 'no-such-map'"),
 ])
 def test_render_mesh_rejects_bad_input(kwargs, match):
     V, F = square(0.0)
