@@ -55,6 +55,7 @@ __all__ = [
     "HIGH_FACTORS",
     "IDENTITY_EFFECT",
     "DETAIL_DEPTH",
+    "graded_rectangle",
 ]
 
 #: Identity factors: standard-normal values, broad deformations (low band).
@@ -840,3 +841,122 @@ def train_val_test_split(n: int, fractions=(0.85, 0.05, 0.10), seed: int = 0):
     order = np.random.default_rng(seed).permutation(n)
     val, test, train = np.split(order, [n_val, n_val + n_test])
     return np.sort(train), np.sort(val), np.sort(test)
+
+
+# --------------------------------------------------------------------------------------------
+# a deliberately irregular test mesh
+
+
+def _graded_columns(n_columns, grading, a, b):
+    """Lattice points of a graded rectangle before jitter: (points (n, 2), local spacing (n,))."""
+    s = np.linspace(0.0, 1.0, n_columns + 1)
+    if grading == 1.0:
+        x = a * s
+        gap = np.full(s.shape, a / n_columns)
+    else:
+        log_g = np.log(grading)
+        x = -a * np.log1p(-s * (1.0 - 1.0 / grading)) / log_g
+        x[-1] = a  # log1p leaves it a rounding away from the corner
+        gap = a * (1.0 - 1.0 / grading) / (n_columns * log_g) * grading ** (x / a)
+    spacing = gap * 2.0 / np.sqrt(3.0)  # columns a triangle's height apart: near-equilateral
+    rows = np.maximum(1, np.rint(b / spacing)).astype(np.int64)
+    odd = np.arange(n_columns + 1) % 2
+    # Odd columns sit half a row off (staggered lattice) and add both corners back: r + 2 points.
+    counts = rows + 1 + odd
+    column = np.repeat(np.arange(n_columns + 1), counts)
+    j = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    step = b / rows[column]
+    y = np.where(odd[column] == 1, np.clip((j - 0.5) * step, 0.0, b), j * step)
+    y[j == counts[column] - 1] = b  # the top corner exactly, not a rounding below it
+    return np.column_stack([x[column], y]), spacing[column]
+
+
+def graded_rectangle(n_vertices: int = 1500, grading: float = 6.0, size=(2.0, 1.25),
+                     jitter: float = 0.15, seed: int = 0):
+    """A flat rectangle whose triangles grow steadily from one end to the other.
+
+    A test mesh for anything that should not depend on the tessellation, such as the eigenvalues
+    of the Laplacian: the continuous answers on a rectangle are known in closed form.
+
+    Parameters
+    ----------
+    n_vertices : int
+        About this many vertices, in ``[30, 200000]``: the count is the nearest a whole number
+        of lattice columns gives, within 3 % from a few hundred vertices up (coarser below).
+    grading : float
+        Ratio, at least 1, of the local edge length at ``x = a`` to that at ``x = 0``; vertex
+        density falls by ``grading**2`` from left to right.  1 gives a uniform lattice.
+    size : (float, float)
+        Side lengths ``(a, b)``, positive.
+    jitter : float
+        Random displacement of each interior vertex, in each coordinate, up to this fraction of
+        the local edge length; in ``[0, 0.3]``.
+    seed : int
+        Seed of the jitter.
+
+    Returns
+    -------
+    V : (n, 3) float64 array
+        Vertex positions in the plane ``z = 0``, with ``0 <= x <= a`` and ``0 <= y <= b``; the four
+        corners and the straight sides are kept exactly.
+    F : (m, 3) int64 array
+        Delaunay triangles, counter-clockwise seen from ``+z``.
+
+    Notes
+    -----
+    The local edge length is :math:`h(x) = h_0\\, g^{x/a}` with :math:`g` the grading: vertical
+    columns of points sit at :math:`x(s) = -\\tfrac{a}{\\ln g} \\ln\\!\\big(1 - s (1 - g^{-1})\\big)`
+    for equally spaced :math:`s \\in [0, 1]` (so that :math:`dx/ds \\propto g^{x/a}`), a triangle's
+    height :math:`\\tfrac{\\sqrt3}{2} h` apart, each holding points :math:`\\approx h` apart in
+    :math:`y`, every other column staggered by half a step.  Interior points are jittered, and the
+    whole set is Delaunay-triangulated.
+
+    With free (Neumann) boundary conditions the Laplacian eigenvalues of the rectangle are
+    :math:`\\lambda_{ij} = \\pi^2 \\big((i/a)^2 + (j/b)^2\\big)`, with eigenfunctions
+    :math:`\\cos(i\\pi x / a) \\cos(j \\pi y / b)`, whatever the tessellation.
+
+    Used in: ``01_laplacian_eigenbases.ipynb`` (why the mass matrix matters).
+    """
+    if isinstance(n_vertices, bool) or not isinstance(n_vertices, (int, np.integer)):
+        raise ValueError(f"n_vertices must be an integer, got {n_vertices!r}")
+    if not 30 <= n_vertices <= 200_000:
+        raise ValueError(f"n_vertices must be in [30, 200000], got {n_vertices}")
+    if not (np.isscalar(grading) and np.isfinite(grading) and grading >= 1.0):
+        raise ValueError(f"grading must be a finite number >= 1, got {grading!r}")
+    try:
+        a, b = (float(side) for side in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be two side lengths (a, b), got {size!r}") from None
+    if not (np.isfinite(a) and np.isfinite(b) and a > 0 and b > 0):
+        raise ValueError(f"size must be two positive side lengths, got {size!r}")
+    if not (np.isscalar(jitter) and 0.0 <= jitter <= 0.3):
+        raise ValueError(f"jitter must be a number in [0, 0.3], got {jitter!r}")
+    grading = float(grading)
+
+    def count(columns):
+        return len(_graded_columns(columns, grading, a, b)[0])
+
+    lo, hi = 1, 2
+    while count(hi) < n_vertices:
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if count(mid) < n_vertices else (lo, mid)
+    columns = min((lo, hi), key=lambda c: abs(count(c) - n_vertices))
+    uv, spacing = _graded_columns(columns, grading, a, b)
+
+    eps = 1e-9 * max(a, b)
+    interior = (uv[:, 0] > eps) & (uv[:, 0] < a - eps) & (uv[:, 1] > eps) & (uv[:, 1] < b - eps)
+    shift = np.random.default_rng(seed).uniform(-jitter, jitter, uv.shape) * spacing[:, None]
+    uv[interior] += shift[interior]
+
+    F = scipy.spatial.Delaunay(uv).simplices.astype(np.int64)
+    p, q, r = (uv[F[:, c]] for c in range(3))
+    cross = (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0])
+    # Points along a straight side are collinear; qhull may close three of them into a sliver of
+    # zero area, which carries no geometry and would break the cotangents.
+    keep = np.abs(cross) > 1e-9 * spacing[F].min(axis=1) ** 2
+    F, cross = F[keep], cross[keep]
+    F[cross < 0] = F[cross < 0][:, [0, 2, 1]]
+    V = np.column_stack([uv, np.zeros(len(uv))])
+    return V, F

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .laplacian import cotan_laplacian
 from .mesh import kabsch
 
 
@@ -62,3 +63,56 @@ def check_kabsch(fn, n_cases: int = 5, seed: int = 0) -> bool:
             hint = " (det R = -1: a reflection)" if det < 0 else ""
             errors.append(f"case {case}: R differs from the reference by {np.abs(R - kabsch(A, B)).max():.2g}{hint}")
     return _report("check_kabsch", errors)
+
+
+def check_triangle_laplacian(fn, n_cases: int = 6, seed: int = 0) -> bool:
+    """Grade a reader's cotangent Laplacian of one triangle against :func:`dsm_lite.laplacian.cotan_laplacian`.
+
+    Parameters
+    ----------
+    fn : callable
+        Takes the (3, 3) float array of a triangle's corners ``p0, p1, p2`` (one per row) and
+        returns the (3, 3) matrix :math:`L` of that single triangle: positive semi-definite,
+        :math:`L_{ij} = -\\tfrac12 \\cot\\theta_k` for the corner :math:`k` opposite edge
+        :math:`ij`, rows summing to zero.
+    n_cases : int
+        Cases to try: a right isosceles triangle, an obtuse one, then random triangles in 3D.
+    seed : int
+
+    Returns
+    -------
+    passed : bool
+        Also printed as a one-line verdict, with a hint for the usual mistakes (the opposite sign
+        convention, a missing factor 1/2, the angle at the wrong corner).
+
+    Used in: ``01_laplacian_eigenbases.ipynb``.
+    """
+    rng = np.random.default_rng(seed)
+    fixed = [np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+             np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.7, 0.3, 0.0]])]
+    errors = []
+    for case in range(n_cases):
+        P = fixed[case] if case < len(fixed) else rng.normal(size=(3, 3))
+        reference = cotan_laplacian(P, np.array([[0, 1, 2]])).toarray()
+        try:
+            answer = np.asarray(fn(P.copy()), dtype=float)
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if answer.shape != (3, 3):
+            errors.append(f"case {case}: expected a (3, 3) matrix, got shape {answer.shape}")
+            continue
+        if np.allclose(answer, reference, atol=1e-9):
+            continue
+        if not answer.any():
+            hint = " (all zeros: still the placeholder?)"
+        elif np.allclose(answer, -reference, atol=1e-9):
+            hint = " (the opposite sign: here L is positive semi-definite, its diagonal positive)"
+        elif np.allclose(answer, 2.0 * reference, atol=1e-9):
+            hint = " (twice too large: each weight is half the cotangent)"
+        elif not np.allclose(answer.sum(axis=1), 0.0, atol=1e-9):
+            hint = " (rows must sum to zero: set each diagonal entry to minus the rest of its row)"
+        else:
+            hint = " (check that edge ij is weighted by the angle at the third corner, opposite it)"
+        errors.append(f"case {case}: differs from the reference by {np.abs(answer - reference).max():.2g}{hint}")
+    return _report("check_triangle_laplacian", errors)

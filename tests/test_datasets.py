@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.sparse.linalg
 
 from dsm_lite.datasets import (
@@ -9,11 +10,13 @@ from dsm_lite.datasets import (
     DETAIL_WAVELENGTH,
     FaceDataset,
     SyntheticFaceModel,
+    graded_rectangle,
     load_mesh_folder,
     synthetic_faces,
     train_val_test_split,
 )
-from dsm_lite.mesh import edge_face_counts, face_normals, save_mesh, validate_mesh, vertex_normals
+from dsm_lite.laplacian import cotan_laplacian, mass_matrix
+from dsm_lite.mesh import edge_face_counts, face_areas, face_normals, save_mesh, validate_mesh, vertex_normals
 
 
 @pytest.fixture(scope="module")
@@ -423,3 +426,77 @@ def test_split_is_deterministic_per_seed():
 def test_split_rejects_bad_arguments(args, match):
     with pytest.raises(ValueError, match=match):
         train_val_test_split(*args)
+
+
+# --------------------------------------------------------------------------------------------
+# graded_rectangle
+
+
+@pytest.mark.parametrize("n, grading", [(60, 1.0), (400, 3.0), (1500, 6.0), (3000, 12.0)])
+def test_graded_rectangle_is_a_valid_flat_rectangle(n, grading):
+    V, F = graded_rectangle(n, grading, size=(2.0, 1.25))
+    V, F = validate_mesh(V, F)
+    assert abs(len(V) - n) <= 0.15 * n if n < 100 else abs(len(V) - n) <= 0.03 * n
+    assert np.array_equal(np.unique(F), np.arange(len(V))), "every vertex is in a face"
+    assert np.all(V[:, 2] == 0) and V[:, 0].min() == 0 and V[:, 0].max() == 2.0
+    assert V[:, 1].min() == 0 and V[:, 1].max() == 1.25
+    for corner in [(0, 0), (2.0, 0), (0, 1.25), (2.0, 1.25)]:
+        assert np.any(np.all(V[:, :2] == corner, axis=1)), corner
+    assert np.all(face_normals(V, F)[:, 2] > 0.99), "counter-clockwise seen from +z"
+    assert np.isclose(face_areas(V, F).sum(), 2.0 * 1.25, rtol=1e-12), "tiles the rectangle exactly"
+    # A disc: every edge in one or two faces, boundary edges only on the four sides, Euler 1.
+    edges, counts = edge_face_counts(F)
+    assert set(counts.tolist()) == {1, 2}
+    side = V[edges[counts == 1]].mean(axis=1)[:, :2]  # boundary edges' midpoints
+    assert np.all(np.isclose(side, 0).any(axis=1) | np.isclose(side, [2.0, 1.25]).any(axis=1))
+    assert len(V) - len(edges) + len(F) == 1
+
+
+@pytest.mark.parametrize("grading", [1.0, 4.0, 10.0])
+def test_graded_rectangle_edge_length_grows_by_the_grading(grading):
+    V, F = graded_rectangle(4000, grading, size=(2.0, 1.0), jitter=0.1, seed=3)
+    edges, _ = edge_face_counts(F)
+    length = np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1)
+    x = V[edges].mean(axis=1)[:, 0]
+    # log h(x) = log h0 + x log(g) / a: a straight line in x with slope log(g) / a.
+    slope = np.polyfit(x, np.log(length), 1)[0]
+    assert np.isclose(slope, np.log(grading) / 2.0, atol=0.05), slope
+    ends = [np.median(length[x < 0.2]), np.median(length[x > 1.8])]
+    assert np.isclose(ends[1] / ends[0], grading ** 0.9, rtol=0.2), ends
+
+
+def test_graded_rectangle_is_deterministic_per_seed_and_jitters_only_the_interior():
+    a, b = graded_rectangle(500, 5.0, seed=1), graded_rectangle(500, 5.0, seed=1)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    c = graded_rectangle(500, 5.0, seed=2)
+    assert a[0].shape == c[0].shape and not np.array_equal(a[0], c[0])
+    still = graded_rectangle(500, 5.0, jitter=0.0)[0]
+    moved = np.abs(a[0] - still).max(axis=1) > 0
+    boundary = (np.isin(still[:, 0], [0.0, 2.0])) | (np.isin(still[:, 1], [0.0, 1.25]))
+    assert not moved[boundary].any() and moved[~boundary].mean() > 0.99
+
+
+def test_graded_rectangle_mass_matters_for_its_eigenvalues():
+    """The reason it exists: L u = λ M u matches the continuous Neumann eigenvalues, L u = λ u does not."""
+    V, F = graded_rectangle(600, 6.0, size=(2.0, 1.25))
+    L, M = cotan_laplacian(V, F).toarray(), mass_matrix(V, F).diagonal()
+    exact = np.sort([np.pi**2 * ((i / 2.0) ** 2 + (j / 1.25) ** 2) for i in range(6) for j in range(6)])[1:6]
+    lowest = dict(eigvals_only=True, subset_by_index=(0, 5))
+    with_mass = scipy.linalg.eigh(L / np.sqrt(np.outer(M, M)), **lowest)[1:]
+    plain = scipy.linalg.eigh(L / M.mean(), **lowest)[1:]
+    assert np.all(np.abs(with_mass / exact - 1) < 0.03), with_mass / exact
+    assert np.max(np.abs(plain / exact - 1)) > 0.2, plain / exact
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"n_vertices": 10}, r"n_vertices must be in \[30, 200000\], got 10"),
+    ({"n_vertices": 100.0}, "n_vertices must be an integer"),
+    ({"grading": 0.5}, "grading must be a finite number >= 1, got 0.5"),
+    ({"grading": np.inf}, "grading must be a finite number"),
+    ({"size": (1.0, -1.0)}, "two positive side lengths"),
+    ({"size": 3.0}, r"size must be two side lengths \(a, b\), got 3.0"),
+    ({"jitter": 0.5}, r"jitter must be a number in \[0, 0.3\], got 0.5"),
+])
+def test_graded_rectangle_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        graded_rectangle(**kwargs)

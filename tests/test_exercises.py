@@ -1,8 +1,9 @@
 """The notebook exercise graders pass right answers and catch the usual wrong ones."""
 
 import numpy as np
+import pytest
 
-from dsm_lite.exercises import check_kabsch
+from dsm_lite.exercises import check_kabsch, check_triangle_laplacian
 from dsm_lite.mesh import kabsch
 
 
@@ -24,4 +25,48 @@ def test_check_kabsch_reports_exceptions_and_shapes_without_raising(capsys):
     assert not check_kabsch(lambda A, B: 1 / 0)
     assert "ZeroDivisionError" in capsys.readouterr().out
     assert not check_kabsch(lambda A, B: np.eye(2))
+    assert "expected a (3, 3) matrix" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------------------------
+# check_triangle_laplacian
+
+
+def triangle_laplacian_by_hand(P):
+    """The cotangent Laplacian of one triangle, written out corner by corner."""
+    L = np.zeros((3, 3))
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        u, w = P[i] - P[k], P[j] - P[k]
+        cot = u @ w / np.linalg.norm(np.cross(u, w))
+        L[i, j] = L[j, i] = -0.5 * cot
+    L[np.diag_indices(3)] = -L.sum(axis=1)
+    return L
+
+
+def test_check_triangle_laplacian_accepts_a_right_answer(capsys):
+    assert check_triangle_laplacian(triangle_laplacian_by_hand)
+    assert "correct" in capsys.readouterr().out
+    # The right isosceles triangle of its first case, by hand: cot 90° = 0, cot 45° = 1.
+    P = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    assert np.allclose(triangle_laplacian_by_hand(P), [[1, -0.5, -0.5], [-0.5, 0.5, 0], [-0.5, 0, 0.5]])
+
+
+@pytest.mark.parametrize("wrong, hint", [
+    (lambda P: -triangle_laplacian_by_hand(P), "opposite sign"),
+    (lambda P: 2 * triangle_laplacian_by_hand(P), "twice too large"),
+    (lambda P: triangle_laplacian_by_hand(P) - np.diag(np.diag(triangle_laplacian_by_hand(P))), "sum to zero"),
+    (lambda P: triangle_laplacian_by_hand(P[[1, 2, 0]]), "third corner"),
+    (lambda P: np.zeros((3, 3)), "placeholder"),
+])
+def test_check_triangle_laplacian_names_the_usual_mistakes(wrong, hint, capsys):
+    assert not check_triangle_laplacian(wrong)
+    out = capsys.readouterr().out
+    assert "not yet" in out and hint in out
+
+
+def test_check_triangle_laplacian_reports_exceptions_and_shapes_without_raising(capsys):
+    assert not check_triangle_laplacian(lambda P: P[0, 3])
+    assert "IndexError" in capsys.readouterr().out
+    assert not check_triangle_laplacian(lambda P: np.eye(2))
     assert "expected a (3, 3) matrix" in capsys.readouterr().out
