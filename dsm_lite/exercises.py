@@ -7,11 +7,15 @@ unfinished exercise still runs top to bottom.
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .datasets import SyntheticFaceModel
 from .laplacian import cotan_laplacian
 from .mesh import kabsch
+from .spectral import SpectralBasis
 
 
 def _report(name: str, errors: list[str]) -> bool:
@@ -116,3 +120,75 @@ def check_triangle_laplacian(fn, n_cases: int = 6, seed: int = 0) -> bool:
             hint = " (check that edge ij is weighted by the angle at the third corner, opposite it)"
         errors.append(f"case {case}: differs from the reference by {np.abs(answer - reference).max():.2g}{hint}")
     return _report("check_triangle_laplacian", errors)
+
+
+def check_projection(fn, seed: int = 0) -> bool:
+    """Grade a reader's low-pass projection ``fn(U, mass, P) -> X P`` against :meth:`SpectralBasis.project`.
+
+    Parameters
+    ----------
+    fn : callable
+        Takes ``U`` ((n, k) float64 array, M-orthonormal eigenvectors), ``mass`` ((n,) float64
+        array, the diagonal of M) and ``P`` ((n, c) float64 array) and returns the (n, c) low band
+        :math:`X P = U U^\\top M P`, without forming the (n, n) matrix X (nor M as a dense matrix).
+    seed : int
+        Seed of the random signals.
+
+    Returns
+    -------
+    passed : bool
+        Also printed as a one-line verdict.
+
+    Notes
+    -----
+    Runs on the eigenbasis (k = 30) of a 400-vertex synthetic face: random signals with 3 and 7
+    channels, and three eigenvectors (which the projection must return unchanged). The peak memory
+    allocated during each call (``tracemalloc``) must stay below a quarter of one dense (n, n)
+    float64 matrix; any product that builds :math:`U U^\\top` or :math:`\\operatorname{diag}(m)`
+    exceeds it. Common slips get a hint: the placeholder, leaving out M, returning the high band.
+
+    Used in: ``02_band_splitting.ipynb``.
+    """
+    model = SyntheticFaceModel(n_vertices=400, seed=seed)
+    basis = SpectralBasis.from_mesh(model.template, model.faces, 30)
+    U, mass = basis.eigenvectors, basis.mass
+    n = U.shape[0]
+    dense_bytes = n * n * 8
+    rng = np.random.default_rng(seed)
+    cases = {"a random (n, 3) signal": rng.normal(size=(n, 3)),
+             "a random (n, 7) signal": rng.normal(size=(n, 7)),
+             "eigenvectors 2-4 (in the span of U)": U[:, 2:5].copy()}
+    errors = []
+    for name, P in cases.items():
+        expected = basis.project(P)
+        started = not tracemalloc.is_tracing()
+        if started:
+            tracemalloc.start()
+        tracemalloc.reset_peak()
+        before = tracemalloc.get_traced_memory()[0]
+        try:
+            result = fn(U.copy(), mass.copy(), P.copy())
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"{name}: raised {type(err).__name__}: {err}")
+            continue
+        finally:
+            peak = tracemalloc.get_traced_memory()[1] - before
+            if started:
+                tracemalloc.stop()
+        result = np.asarray(result, dtype=float)
+        if result.shape != P.shape:
+            errors.append(f"{name}: expected shape {P.shape}, got {result.shape}")
+        elif not np.allclose(result, expected, atol=1e-10):
+            hint = ""
+            if not result.any():
+                hint = " (all zeros: still the placeholder?)"
+            elif np.allclose(result, U @ (U.T @ P), atol=1e-10):
+                hint = " (this is U Uᵀ P: the mass matrix M is missing)"
+            elif np.allclose(result, P - expected, atol=1e-10):
+                hint = " (this is the high band P - X P)"
+            errors.append(f"{name}: differs from the reference by {np.abs(result - expected).max():.2g}{hint}")
+        elif peak > dense_bytes / 4:
+            errors.append(f"{name}: right values, but the call allocated {peak / 1e6:.2f} MB, as much as an "
+                          f"(n, n) matrix ({dense_bytes / 1e6:.2f} MB): multiply right to left, "
+                          "U @ (U.T @ (mass[:, None] * P))")
+    return _report("check_projection", errors)

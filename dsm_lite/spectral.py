@@ -27,11 +27,11 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sla
 
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
-from dsm_lite.mesh import validate_mesh
+from dsm_lite.mesh import validate_mesh, vertex_normals
 
 from threadpoolctl import threadpool_limits
 
-__all__ = ["SpectralBasis", "eigenpairs", "count_eigenvalues_below"]
+__all__ = ["SpectralBasis", "eigenpairs", "count_eigenvalues_below", "default_k", "DEFAULT_SPLIT_FRACTION"]
 
 #: Meshes with at most this many vertices are solved densely by ``solver="auto"``.
 DENSE_MAX_VERTICES = 1500
@@ -495,6 +495,44 @@ def eigenpairs(L, mass, k, *, solver="auto", area=None, perimeter=0.0, min_block
 
 
 # --------------------------------------------------------------------------------------------
+# the default split
+
+#: The default low band holds this fraction of a mesh's vertex count in eigenvectors.
+DEFAULT_SPLIT_FRACTION = 0.04
+
+
+def default_k(n_vertices):
+    """The default split: how many eigenvectors the low band holds on a mesh of ``n_vertices``.
+
+    Parameters
+    ----------
+    n_vertices : int
+        Vertex count ``n >= 2``.
+
+    Returns
+    -------
+    k : int
+        ``round(0.04 n)`` clipped to ``[1, n - 1]``; 140 for the synthetic faces' 3,500 vertices.
+
+    Notes
+    -----
+    :math:`k = \\operatorname{round}(f n)` with :math:`f` = ``DEFAULT_SPLIT_FRACTION`` = 0.04.
+    A fixed fraction of :math:`n` cuts at a fixed wavelength in edge lengths at every resolution:
+    by Weyl's law :math:`\\lambda_k \\approx 4 \\pi k / A`, the eigenvector :math:`u_k` oscillates
+    with wavelength :math:`2\\pi / \\sqrt{\\lambda_k} = \\sqrt{\\pi A / k}`, and a triangulation with
+    edge length :math:`h` covers :math:`A \\approx n \\tfrac{\\sqrt 3}{2} h^2`, so the cut lies at
+    :math:`\\sqrt{\\pi \\sqrt 3 / (2 f)}\\, h \\approx 8.2\\, h` (the boundary term of Weyl's law
+    lengthens it on open meshes: 9.2 h measured on the synthetic faces). The paper's k = 500 on
+    meshes of 11,510 to 26,317 vertices is 2-4 % of n.
+
+    Used in: notebooks/02_band_splitting.ipynb and every later notebook.
+    """
+    if isinstance(n_vertices, bool) or not isinstance(n_vertices, (int, np.integer)) or n_vertices < 2:
+        raise ValueError(f"n_vertices must be an integer >= 2, got {n_vertices!r}")
+    return int(min(max(round(DEFAULT_SPLIT_FRACTION * int(n_vertices)), 1), n_vertices - 1))
+
+
+# --------------------------------------------------------------------------------------------
 # the basis object
 
 
@@ -804,12 +842,104 @@ class SpectralBasis:
 
         Used in: notebooks/02_band_splitting.ipynb
         """
+        return self._split_bands(P, self._band_edges(cutoffs), remainder=True)
+
+    def _band_edges(self, cutoffs):
+        """``[0, k_1, ..., k_J]`` from cutoffs, checked to be strictly increasing in [1, k]."""
         cuts = np.asarray(cutoffs)
         if (cuts.ndim != 1 or cuts.size == 0 or cuts.dtype.kind not in "iu"
                 or np.any(np.diff(cuts) <= 0) or cuts[0] <= 0 or cuts[-1] > self.k):
             raise ValueError(f"cutoffs must be strictly increasing integers in [1, {self.k}], "
                              f"got {list(np.atleast_1d(cutoffs))}")
-        return self._split_bands(P, np.concatenate([[0], cuts]), remainder=True)
+        return np.concatenate([[0], cuts])
+
+    def energy_fractions(self, P, cutoffs=None):
+        """Fraction of each signal's M-weighted energy that lies in each frequency band.
+
+        Parameters
+        ----------
+        P : (..., n, c) float array
+            Per-vertex signals, e.g. deformations (n, 3) or (B, n, 3); none may be zero.
+        cutoffs : sequence of int, optional
+            Band edges as for :meth:`bands`; default ``[self.k]``: the low and the high band.
+
+        Returns
+        -------
+        fractions : (..., J + 1) float64 array
+            Per signal, the energy of each of the bands of :meth:`bands` over the signal's energy;
+            they sum to 1, the last is the remainder above the last cutoff.
+
+        Raises
+        ------
+        ValueError
+            For a signal of zero energy (its fractions are undefined), or bad cutoffs.
+
+        Notes
+        -----
+        The energy is :math:`\\|P\\|_M^2 = \\operatorname{tr}(P^\\top M P)`. Since
+        :math:`U^\\top M U = I`, band :math:`j` (eigenvectors :math:`[k_{j-1}, k_j)`) holds
+        :math:`\\|C_{[k_{j-1}, k_j)}\\|_F^2` of it, with :math:`C = U^\\top M P`, and the remainder
+        (M-orthogonal to all of them) holds :math:`\\|P\\|_M^2 - \\|C_{[0, k_J)}\\|_F^2`, clipped at 0
+        against rounding. Costs one :meth:`coefficients` product; no band is synthesised.
+
+        Used in: notebooks/02_band_splitting.ipynb
+        """
+        P = self._checked(P)
+        edges = self._band_edges([self.k] if cutoffs is None else cutoffs)
+        per_vector = (self.coefficients(P) ** 2).sum(axis=-1)[..., :edges[-1]]
+        captured = np.add.reduceat(per_vector, edges[:-1], axis=-1)
+        total = np.einsum("...nc,n,...nc->...", P, self.mass, P)
+        zero = np.flatnonzero(np.ravel(total) == 0)
+        if zero.size:
+            raise ValueError(f"{zero.size} signal(s) of P have zero energy (first: flat index {zero[0]}), "
+                             "so their band fractions are undefined")
+        rest = np.maximum(total - captured.sum(axis=-1), 0.0)
+        return np.concatenate([captured, rest[..., None]], axis=-1) / total[..., None]
+
+    def band_meshes(self, P_hat, k=None, exaggeration=1.0):
+        """A mesh and its low- and high-band meshes at a split of ``k`` eigenvectors, for display.
+
+        Parameters
+        ----------
+        P_hat : (n, 3) float array
+            The mesh's deformation from the mean, :math:`\\hat P = P - \\bar P`, with
+            :math:`\\bar P` = ``self.vertices``, the mesh this basis was computed on.
+        k : int, optional
+            The split, in ``[1, self.k]``; default ``self.k``. A basis computed once at the
+            largest ``k`` a slider offers serves every smaller one (through :meth:`truncate`).
+        exaggeration : float
+            Positive factor on the high band of the third mesh (1: as it is), since its
+            deviation from the mean is often too small to see.
+
+        Returns
+        -------
+        meshes : (3, n, 3) float64 array
+            :math:`\\bar P + \\hat P`, :math:`\\bar P + X_k \\hat P` and
+            :math:`\\bar P + s\\,(I - X_k) \\hat P`, with ``s = exaggeration``.
+        normal_displacement : (3, n) float64 array
+            :math:`\\hat P`, :math:`X_k \\hat P` and :math:`(I - X_k) \\hat P` (never exaggerated)
+            projected on the unit vertex normals of :math:`\\bar P`: how far each vertex moves
+            out of (> 0) or into the mean surface, in the units of ``P_hat``.
+
+        Notes
+        -----
+        :math:`X_k = U_k U_k^\\top M` with :math:`U_k` the first :math:`k` eigenvectors, applied
+        as :meth:`split` does. On the synthetic faces (n = 3,500) a call at k = 500 costs about
+        5-10 ms in a plain process on two cores (2-3 times more inside a busy Jupyter kernel):
+        cheap enough for a slider.
+
+        Used in: notebooks/02_band_splitting.ipynb
+        """
+        P_hat = self._checked(P_hat, "P_hat")
+        if P_hat.shape != (self.n_vertices, 3):
+            raise ValueError(f"P_hat must have shape ({self.n_vertices}, 3) (one mesh), got {P_hat.shape}")
+        if not (np.isscalar(exaggeration) and np.isfinite(exaggeration) and exaggeration > 0):
+            raise ValueError(f"exaggeration must be a positive number, got {exaggeration!r}")
+        low, high = (self if k is None else self.truncate(k)).split(P_hat)
+        mean = self.vertices
+        meshes = np.stack([mean + P_hat, mean + low, mean + exaggeration * high])
+        normal = vertex_normals(mean, self.faces)
+        return meshes, np.einsum("bnc,nc->bn", np.stack([P_hat, low, high]), normal)
 
     # ---- persistence ---------------------------------------------------------------------
 

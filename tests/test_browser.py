@@ -176,3 +176,76 @@ def test_notebook_00_factor_sliders_reshape_the_face_in_jupyterlab(jupyter_lab, 
             20,
             "the mean-face view to show the unchanged mean face",
         )
+
+
+def red_fraction(pixels, tol=12):
+    """Fraction of the drawn (non-background) pixels that are clearly red rather than blue or white."""
+    background = pixels[0, 0].astype(np.int16)
+    rgb = pixels.astype(np.int16)
+    drawn = (np.abs(rgb - background) > tol).any(axis=-1)
+    return float((rgb[..., 0] > rgb[..., 2] + 30)[drawn].mean())
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_01_eigenvector_slider_recolours_the_face_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    shutil.copy(NOTEBOOKS / "01_laplacian_eigenbases.ipynb", jupyter_lab.root_dir)
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, "01_laplacian_eigenbases.ipynb", timeout=240)
+        canvases = widget_canvases(page, expected=1)
+        assert canvases.count() == 1, "the eigenvector demo is the notebook's one live view"
+        demo = canvases.nth(0)
+        demo.scroll_into_view_if_needed()
+        before = wait_for_drawing(demo, min_fraction=0.2)
+        assert 0.2 < red_fraction(before) < 0.8, "u_6 is positive on some of the face and negative elsewhere"
+
+        find_slider(page, "eigenvector").scroll_into_view_if_needed()
+        readout = float(drag_slider(page, "eigenvector", 0.3))
+        assert 40 <= readout <= 150, readout
+        demo.scroll_into_view_if_needed()
+        higher = wait_for_change(demo, before, min_fraction=0.05)
+
+        # Home is eigenvector 0, the constant: the whole face turns the top colour of the map.
+        find_slider(page, "eigenvector").scroll_into_view_if_needed()
+        assert float(press_slider(page, "eigenvector", "Home")) == 0.0
+        demo.scroll_into_view_if_needed()
+        wait_for_change(demo, higher, min_fraction=0.05)
+        poll(lambda: red_fraction(element_pixels(demo)) > 0.97, 20, "the constant eigenvector to paint the face red")
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_02_k_slider_resplits_the_bands_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    shutil.copy(NOTEBOOKS / "02_band_splitting.ipynb", jupyter_lab.root_dir)
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, "02_band_splitting.ipynb", timeout=180)
+        canvases = widget_canvases(page, expected=1)
+        assert canvases.count() == 1, "the band view [face, low band, high band ×10] is the only live view"
+        view = canvases.nth(0)
+        view.scroll_into_view_if_needed()
+        before = wait_for_drawing(view, min_fraction=0.2)
+        third = before.shape[1] // 3
+        face, low, high = (slice(j * third, (j + 1) * third) for j in range(3))
+
+        find_slider(page, "k").scroll_into_view_if_needed()
+        readout = float(drag_slider(page, "k", -0.25))  # from k = 140 on a track of 4..500
+        assert 4 <= readout <= 60, readout
+        view.scroll_into_view_if_needed()
+        after = wait_for_change(view, before, min_fraction=0.02)
+        # The split moved, the face did not. The low band only loses its finer shading (measured
+        # 6 % of its pixels change by more than 4 levels); the high band ×10 gains the broad shape.
+        assert changed_fraction(before[:, low], after[:, low], tol=4) > 0.02, "the low band must lose detail"
+        assert changed_fraction(before[:, high], after[:, high]) > 0.05, "the high band must gain the broad shape"
+        poll(
+            lambda: changed_fraction(before[:, face], element_pixels(view)[:, face]) < 0.005,
+            20,
+            "the face itself to stay as it was",
+        )
+
+        # Keyboard: back up to the largest split, where the high band is nearly the mean face.
+        assert float(press_slider(page, "k", "End")) == 500.0
+        view.scroll_into_view_if_needed()
+        at_500 = wait_for_change(view, after, min_fraction=0.02)
+        assert changed_fraction(before[:, face], at_500[:, face]) < 0.005

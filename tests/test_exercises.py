@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dsm_lite.exercises import check_kabsch, check_triangle_laplacian
+from dsm_lite.exercises import check_kabsch, check_projection, check_triangle_laplacian
 from dsm_lite.mesh import kabsch
 
 
@@ -70,3 +70,38 @@ def test_check_triangle_laplacian_reports_exceptions_and_shapes_without_raising(
     assert "IndexError" in capsys.readouterr().out
     assert not check_triangle_laplacian(lambda P: np.eye(2))
     assert "expected a (3, 3) matrix" in capsys.readouterr().out
+
+
+def reference_projection(U, mass, P):
+    return U @ (U.T @ (mass[:, None] * P))
+
+
+def test_check_projection_accepts_the_reference(capsys):
+    assert check_projection(reference_projection)
+    assert "check_projection: correct." in capsys.readouterr().out
+
+
+def test_check_projection_catches_the_placeholder_a_missing_mass_matrix_and_the_high_band(capsys):
+    assert not check_projection(lambda U, mass, P: np.zeros_like(P))
+    assert "still the placeholder?" in capsys.readouterr().out
+    assert not check_projection(lambda U, mass, P: U @ (U.T @ P))
+    assert "the mass matrix M is missing" in capsys.readouterr().out
+    assert not check_projection(lambda U, mass, P: P - reference_projection(U, mass, P))
+    assert "the high band" in capsys.readouterr().out
+
+
+def test_check_projection_catches_a_dense_projector_with_right_values(capsys):
+    def dense(U, mass, P):
+        X = U @ U.T @ np.diag(mass)  # the paper's dense X: right values, O(n²) memory
+        return X @ P
+
+    assert not check_projection(dense)
+    out = capsys.readouterr().out
+    assert "right values" in out and "as much as an (n, n) matrix" in out
+
+
+def test_check_projection_reports_exceptions_and_shapes_without_raising(capsys):
+    assert not check_projection(lambda U, mass, P: 1 / 0)
+    assert "ZeroDivisionError" in capsys.readouterr().out
+    assert not check_projection(lambda U, mass, P: P[:, :1])
+    assert "expected shape (400, 3), got (400, 1)" in capsys.readouterr().out

@@ -14,6 +14,7 @@ import trimesh
 import dsm_lite.spectral as spectral
 from conftest import grid_patch
 from dsm_lite.laplacian import cotan_laplacian, mass_matrix
+from dsm_lite.mesh import vertex_normals
 from dsm_lite.spectral import SpectralBasis, count_eigenvalues_below, eigenpairs
 
 
@@ -414,3 +415,113 @@ def test_barycentric_mass_basis_solves_its_own_problem(patch_mesh):
     np.testing.assert_allclose(basis.mass, M.diagonal())
     lam = la.eigh(cotan_laplacian(V, F).toarray(), M.toarray(), eigvals_only=True)[:20]
     np.testing.assert_allclose(basis.eigenvalues[1:], lam[1:], rtol=1e-8)
+
+
+# ------------------------------------------------------------------ default split, band energy, band meshes
+
+
+@pytest.mark.parametrize("n, k", [(3500, 140), (2500, 100), (11510, 460), (12, 1), (2, 1)])
+def test_default_k_is_four_percent_of_n(n, k):
+    assert spectral.default_k(n) == k
+    assert isinstance(spectral.default_k(np.int64(n)), int)
+
+
+@pytest.mark.parametrize("n", [1, 0, 2.5, True, "3500"])
+def test_default_k_refuses_a_bad_vertex_count(n):
+    with pytest.raises(ValueError, match=r"n_vertices must be an integer >= 2, got " + re.escape(repr(n))):
+        spectral.default_k(n)
+
+
+def test_energy_fraction_of_an_eigenvector_is_one_in_its_own_band(patch_mesh, patch_basis):
+    V, F = patch_mesh
+    _, _, _, U_all = dense_reference(V, F, 0)
+    U = patch_basis.eigenvectors
+    cutoffs = [5, 17, 40]
+    for column, band in [(U[:, 0], 0), (U[:, 3], 0), (U[:, 5], 1), (U[:, 20], 2), (U[:, 39], 2),
+                         (U_all[:, 60], 3), (U_all[:, 700], 3)]:
+        expected = np.zeros(4)
+        expected[band] = 1.0
+        np.testing.assert_allclose(patch_basis.energy_fractions(column[:, None], cutoffs), expected, atol=1e-9)
+
+
+def test_energy_fractions_sum_to_one_and_agree_with_dense_projectors(patch_basis, monkeypatch):
+    monkeypatch.setattr(spectral, "_CHUNK_COLUMNS", 7)
+    U, mass = patch_basis.eigenvectors, patch_basis.mass
+    M = np.diag(mass)
+    P = np.random.default_rng(6).normal(size=(2, 3, 784, 3))
+    cutoffs = [4, 25, 40]
+    fractions = patch_basis.energy_fractions(P, cutoffs)
+    assert fractions.shape == (2, 3, 4)
+    np.testing.assert_allclose(fractions.sum(axis=-1), 1.0, rtol=1e-12)
+    def energy(Q):
+        return np.trace(Q.T @ M @ Q)
+
+    edges = [0, *cutoffs]
+    for b, p in np.ndindex(2, 3):
+        signal = P[b, p]
+        total = energy(signal)
+        bands = [U[:, a:z] @ U[:, a:z].T @ M @ signal for a, z in zip(edges[:-1], edges[1:])]
+        dense = [energy(band) / total for band in bands] + [energy(signal - sum(bands)) / total]
+        np.testing.assert_allclose(fractions[b, p], dense, rtol=1e-9, atol=1e-14)
+
+
+def test_energy_fractions_default_to_the_low_and_high_band(patch_basis):
+    P = np.random.default_rng(7).normal(size=(784, 3))
+    low, high = patch_basis.split(P)
+    energy = (patch_basis.mass[:, None] * np.stack([low, high, P]) ** 2).sum(axis=(1, 2))
+    np.testing.assert_allclose(patch_basis.energy_fractions(P), energy[:2] / energy[2], rtol=1e-10)
+
+
+def test_energy_fractions_refuse_zero_signals_and_bad_cutoffs(patch_basis):
+    P = np.random.default_rng(8).normal(size=(3, 784, 3))
+    P[1] = 0.0
+    with pytest.raises(ValueError, match=r"1 signal\(s\) of P have zero energy \(first: flat index 1\)"):
+        patch_basis.energy_fractions(P)
+    with pytest.raises(ValueError, match=r"cutoffs must be strictly increasing integers in \[1, 40\]"):
+        patch_basis.energy_fractions(P[0], [10, 50])
+
+
+@pytest.fixture(scope="module")
+def flat_patch_basis():
+    V, F = grid_patch(n_side=20, seed=8)
+    V[:, 2] = 0.0  # flat: every vertex normal is +z
+    return SpectralBasis.from_mesh(V, F, 30)
+
+
+def test_band_meshes_of_a_normal_displacement_inside_the_low_band(flat_patch_basis):
+    # A bump along the (constant) normal shaped like eigenvector 3 lies wholly in the low band.
+    f = flat_patch_basis.eigenvectors[:, 3]
+    P_hat = np.zeros((flat_patch_basis.n_vertices, 3))
+    P_hat[:, 2] = f
+    meshes, normal = flat_patch_basis.band_meshes(P_hat, exaggeration=5.0)
+    mean = flat_patch_basis.vertices
+    np.testing.assert_allclose(meshes[0], mean + P_hat, atol=1e-14)
+    np.testing.assert_allclose(meshes[1], mean + P_hat, atol=1e-10)
+    np.testing.assert_allclose(meshes[2], mean, atol=1e-10)
+    np.testing.assert_allclose(normal, np.stack([f, f, 0 * f]), atol=1e-10)
+    # Cut below eigenvector 3, the same bump is all high band, shown five times as far out.
+    meshes, normal = flat_patch_basis.band_meshes(P_hat, k=3, exaggeration=5.0)
+    np.testing.assert_allclose(meshes[1], mean, atol=1e-10)
+    np.testing.assert_allclose(meshes[2], mean + 5.0 * P_hat, atol=1e-10)
+    np.testing.assert_allclose(normal, np.stack([f, 0 * f, f]), atol=1e-10)
+
+
+def test_band_meshes_match_split_of_a_truncated_basis(patch_basis):
+    P_hat = np.random.default_rng(9).normal(size=(784, 3))
+    mean = patch_basis.vertices
+    meshes, normal = patch_basis.band_meshes(P_hat, k=12, exaggeration=10.0)
+    low, high = patch_basis.truncate(12).split(P_hat)
+    np.testing.assert_allclose(meshes, np.stack([mean + P_hat, mean + low, mean + 10.0 * high]), atol=1e-12)
+    N = vertex_normals(mean, patch_basis.faces)
+    np.testing.assert_allclose(normal, [(P_hat * N).sum(1), (low * N).sum(1), (high * N).sum(1)], atol=1e-12)
+    np.testing.assert_allclose(normal[1] + normal[2], normal[0], atol=1e-12)
+
+
+def test_band_meshes_refuse_bad_arguments(patch_basis):
+    P_hat = np.zeros((784, 3))
+    with pytest.raises(ValueError, match=r"P_hat must have shape \(784, 3\) \(one mesh\), got \(2, 784, 3\)"):
+        patch_basis.band_meshes(np.zeros((2, 784, 3)))
+    with pytest.raises(ValueError, match=r"exaggeration must be a positive number, got 0"):
+        patch_basis.band_meshes(P_hat, exaggeration=0)
+    with pytest.raises(ValueError, match=r"k must be an integer in \[1, 40\], got 41"):
+        patch_basis.band_meshes(P_hat, k=41)
