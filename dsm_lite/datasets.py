@@ -25,9 +25,9 @@ the eyes and the tip of the nose.
 
 The facial parts have fixed sizes in millimetres, but the details' wavelength is set in edge
 lengths of the template (``DETAIL_WAVELENGTH``), so a finer template carries finer wrinkles.  The
-split at k = 4 % of n eigenvectors cuts at a wavelength of about 8 edge lengths at every
-resolution, so this keeps "low factors below the split, details above it" true from 2,500 to
-15,000 vertices alike.
+split at k = 4 % of n eigenvectors cuts at a wavelength of about 9 edge lengths at every
+resolution (9.2 measured on the default template, notebook 02), so this keeps "low factors below
+the split, details above it" true from 2,500 to 15,000 vertices alike.
 
 Used in: ``00_synthetic_faces.ipynb`` and every later notebook (their default data).
 """
