@@ -144,25 +144,45 @@ def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, la
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
+def run_project_notebook(page, lab, name, n_views, timeout):
+    """Copy ``notebooks/<name>`` into the server's root, run it in Lab, return its live views.
+
+    Each returned canvas has been scrolled into view and has drawn: element screenshots only see
+    what is scrolled into view, and a canvas may need a frame to draw after being shown.
+    """
+    shutil.copy(NOTEBOOKS / name, lab.root_dir)
+    run_notebook_in_lab(page, lab.base_url, lab.token, name, timeout=timeout)
+    canvases = widget_canvases(page, expected=n_views)
+    assert canvases.count() == n_views, f"{name} should have {n_views} live views"
+    views = [canvases.nth(i) for i in range(n_views)]
+    for view in views:
+        view.scroll_into_view_if_needed()
+        wait_for_drawing(view, min_fraction=0.2)
+    return views
+
+
+def move_slider(page, label, view, fraction=None, key=None):
+    """Drag the slider ``label`` by ``fraction`` of its track (or press ``key`` on it), then
+    scroll ``view`` back into sight; returns the slider's readout as a float."""
+    find_slider(page, label).scroll_into_view_if_needed()
+    readout = drag_slider(page, label, fraction) if key is None else press_slider(page, label, key)
+    view.scroll_into_view_if_needed()
+    return float(readout)
+
+
 @pytest.mark.browser
 @pytest.mark.slow
 def test_notebook_00_factor_sliders_reshape_the_face_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
     page = lab_page
-    shutil.copy(NOTEBOOKS / "00_synthetic_faces.ipynb", jupyter_lab.root_dir)
     with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
-        run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, "00_synthetic_faces.ipynb", timeout=180)
-        canvases = widget_canvases(page, expected=2)
-        assert canvases.count() == 2, "the mean face and the factor demo"
-        mean_view, demo = canvases.nth(0), canvases.nth(1)
-        mean_view.scroll_into_view_if_needed()  # element screenshots see only what is scrolled into view
-        mean_before = wait_for_drawing(mean_view, min_fraction=0.2)
+        mean_view, demo = run_project_notebook(page, jupyter_lab, "00_synthetic_faces.ipynb", 2, timeout=180)
+        mean_view.scroll_into_view_if_needed()
+        mean_before = element_pixels(mean_view)
         demo.scroll_into_view_if_needed()
-        demo_before = wait_for_drawing(demo, min_fraction=0.2)
+        demo_before = element_pixels(demo)
 
-        find_slider(page, "face_width").scroll_into_view_if_needed()
-        readout = float(drag_slider(page, "face_width", 0.4))
+        readout = move_slider(page, "face_width", demo, fraction=0.4)
         assert 1.5 <= readout <= 3.0, readout
-        demo.scroll_into_view_if_needed()
         wait_for_change(demo, demo_before, min_fraction=0.05)
         poll(
             lambda: drawn_width(element_pixels(demo)) > 1.04 * drawn_width(demo_before),
@@ -190,26 +210,17 @@ def red_fraction(pixels, tol=12):
 @pytest.mark.slow
 def test_notebook_01_eigenvector_slider_recolours_the_face_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
     page = lab_page
-    shutil.copy(NOTEBOOKS / "01_laplacian_eigenbases.ipynb", jupyter_lab.root_dir)
     with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
-        run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, "01_laplacian_eigenbases.ipynb", timeout=240)
-        canvases = widget_canvases(page, expected=1)
-        assert canvases.count() == 1, "the eigenvector demo is the notebook's one live view"
-        demo = canvases.nth(0)
-        demo.scroll_into_view_if_needed()
-        before = wait_for_drawing(demo, min_fraction=0.2)
+        (demo,) = run_project_notebook(page, jupyter_lab, "01_laplacian_eigenbases.ipynb", 1, timeout=240)
+        before = element_pixels(demo)
         assert 0.2 < red_fraction(before) < 0.8, "u_6 is positive on some of the face and negative elsewhere"
 
-        find_slider(page, "eigenvector").scroll_into_view_if_needed()
-        readout = float(drag_slider(page, "eigenvector", 0.3))
+        readout = move_slider(page, "eigenvector", demo, fraction=0.3)
         assert 40 <= readout <= 150, readout
-        demo.scroll_into_view_if_needed()
         higher = wait_for_change(demo, before, min_fraction=0.05)
 
         # Home is eigenvector 0, the constant: the whole face turns the top colour of the map.
-        find_slider(page, "eigenvector").scroll_into_view_if_needed()
-        assert float(press_slider(page, "eigenvector", "Home")) == 0.0
-        demo.scroll_into_view_if_needed()
+        assert move_slider(page, "eigenvector", demo, key="Home") == 0.0
         wait_for_change(demo, higher, min_fraction=0.05)
         poll(lambda: red_fraction(element_pixels(demo)) > 0.97, 20, "the constant eigenvector to paint the face red")
 
@@ -218,21 +229,15 @@ def test_notebook_01_eigenvector_slider_recolours_the_face_in_jupyterlab(jupyter
 @pytest.mark.slow
 def test_notebook_02_k_slider_resplits_the_bands_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
     page = lab_page
-    shutil.copy(NOTEBOOKS / "02_band_splitting.ipynb", jupyter_lab.root_dir)
     with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
-        run_notebook_in_lab(page, jupyter_lab.base_url, jupyter_lab.token, "02_band_splitting.ipynb", timeout=180)
-        canvases = widget_canvases(page, expected=1)
-        assert canvases.count() == 1, "the band view [face, low band, high band ×10] is the only live view"
-        view = canvases.nth(0)
-        view.scroll_into_view_if_needed()
-        before = wait_for_drawing(view, min_fraction=0.2)
+        # The one live view: [face, low band, high band ×10].
+        (view,) = run_project_notebook(page, jupyter_lab, "02_band_splitting.ipynb", 1, timeout=180)
+        before = element_pixels(view)
         third = before.shape[1] // 3
         face, low, high = (slice(j * third, (j + 1) * third) for j in range(3))
 
-        find_slider(page, "k").scroll_into_view_if_needed()
-        readout = float(drag_slider(page, "k", -0.25))  # from k = 140 on a track of 4..500
+        readout = move_slider(page, "k", view, fraction=-0.25)  # from k = 140 on a track of 4..500
         assert 4 <= readout <= 60, readout
-        view.scroll_into_view_if_needed()
         after = wait_for_change(view, before, min_fraction=0.02)
         # The split moved, the face did not. The low band only loses its finer shading (measured
         # 6 % of its pixels change by more than 4 levels); the high band ×10 gains the broad shape.
@@ -245,7 +250,6 @@ def test_notebook_02_k_slider_resplits_the_bands_in_jupyterlab(jupyter_lab, lab_
         )
 
         # Keyboard: back up to the largest split, where the high band is nearly the mean face.
-        assert float(press_slider(page, "k", "End")) == 500.0
-        view.scroll_into_view_if_needed()
+        assert move_slider(page, "k", view, key="End") == 500.0
         at_500 = wait_for_change(view, after, min_fraction=0.02)
         assert changed_fraction(before[:, face], at_500[:, face]) < 0.005
