@@ -36,6 +36,7 @@ notebooks: install
 
 bench: install
 	$(BIN)/python benchmarks/bench_spectral.py
+	$(BIN)/python benchmarks/bench_dr.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
