@@ -826,7 +826,7 @@ def train_val_test_split(n: int, fractions=(0.85, 0.05, 0.10), seed: int = 0):
         Disjoint and together ``0 .. n-1``.  The validation and test sizes are
         ``round(fraction * n)``; training gets the rest (200 -> 170 / 10 / 20).
 
-    Used in: ``04_vgae_training.ipynb``.
+    Used in: ``00_synthetic_faces.ipynb``.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be an integer >= 1, got {n!r}")

@@ -219,7 +219,7 @@ class Euclidean(Representation):
     -----
     The identity, :math:`F = P`; the "Euclidean" baseline of the paper's Table 3.
 
-    Used in: notebooks/04_vgae_training.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
 
     name = "euclidean"
@@ -256,7 +256,7 @@ class StandardisedEuclidean(Representation):
     ``SCALE_FLOOR``; the inverse is :math:`P = s F + \\mu`. Training features have mean 0 and
     standard deviation 1 in every coordinate whose :math:`\\sigma` is above the floor.
 
-    Used in: notebooks/04_vgae_training.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
 
     name = "standardised_euclidean"
@@ -321,7 +321,7 @@ class DRFeatures(Representation):
     :math:`\\mathrm{DR}^{-1}` integrates the gradients back (a Laplacian solve) and is lossy near
     the grid scale; ``refine`` steps remove most of that loss.
 
-    Used in: notebooks/03_dr_features.ipynb, notebooks/04_vgae_training.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
 
     name = "dr"
@@ -410,7 +410,7 @@ class NormalisedDR(DRFeatures):
     features fill :math:`[-1, 1]` in every channel, both ends attained. The inverse is
     :math:`\\mathrm{DR}^{-1}(h F + c)`; test meshes may fall slightly outside the interval.
 
-    Used in: notebooks/03_dr_features.ipynb, notebooks/04_vgae_training.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
 
     name = "normalised_dr"
@@ -491,7 +491,7 @@ def make_representation(name, dr=None, refine=0, weights=None):
     -------
     Representation
 
-    Used in: notebooks/04_vgae_training.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
     if name not in REPRESENTATIONS:
         raise ValueError(f"representation must be one of {sorted(REPRESENTATIONS)}, got {name!r}")
@@ -561,7 +561,7 @@ class BandPipeline:
     5.1e-5 with ``refine = 0`` and 3.4e-6 with ``refine = 5``, against 5.4e-5 and 3.4e-6 for a DR
     round trip of the high band alone.
 
-    Used in: notebooks/04_vgae_training.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
 
     def __init__(self, mean, faces, basis, dr, low_rep, high_rep, refine=DEFAULT_REFINE):
@@ -673,7 +673,7 @@ class BandPipeline:
             :math:`X \\hat P + \\bar P` and :math:`(I - X) \\hat P + \\bar P`; ``low + high - mean``
             is ``P``.
 
-        Used in: notebooks/04_vgae_training.ipynb
+        Used in: notebooks/03_dr_features.ipynb
         """
         return self._bands(self.basis, self.mean, self._meshes(P))
 
@@ -749,7 +749,7 @@ class BandPipeline:
             Computed as :math:`P'_\\text{high} + X (P'_\\text{low} - P'_\\text{high})`, one
             low-rank projection.
 
-        Used in: notebooks/05_multi_frequency_editing.ipynb
+        Used in: notebooks/03_dr_features.ipynb
         """
         P_low = _check_stack(P_low, self.n_vertices, 3, "P_low")
         P_high = _check_stack(P_high, self.n_vertices, 3, "P_high")

@@ -57,7 +57,7 @@ def l1_error(P, Q, reduce="mesh"):
 
     ``reduce="all"`` averages over meshes too, which equals the mean of the per-mesh values.
 
-    Used in: notebooks/06_evaluation.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
     if reduce not in ("mesh", "all"):
         raise ValueError(f"reduce must be 'mesh' or 'all', got {reduce!r}")
@@ -88,7 +88,7 @@ def masking(theta):
     m : float or array, same shape
         :math:`\\exp((z\\theta)^2)` with :math:`z` = ``MASKING_Z``: 1 at 0, ``MASKING_MAX`` at ±π.
 
-    Used in: notebooks/06_evaluation.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
     return np.exp((MASKING_Z * np.asarray(theta)) ** 2)
 
@@ -145,7 +145,7 @@ class DameMetric:
     invariant to a rigid motion or a uniform scale applied to both meshes. A degenerate face
     (zero area) has a zero normal and contributes a zero angle rather than NaN.
 
-    Used in: notebooks/06_evaluation.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
 
     def __init__(self, F, n_vertices=None):
@@ -366,7 +366,7 @@ def dame(P_ref, P, F):
     See :class:`DameMetric` for the formula. The edge tables of ``F`` are cached, so repeated
     calls on one connectivity cost only the angle computations.
 
-    Used in: notebooks/06_evaluation.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
     return _metric(F, _n_vertices(P_ref))(P_ref, P)
 
@@ -386,7 +386,7 @@ def dame_edge_map(P_ref, P, F):
     errors : (E,) or (B, E) float64 array
         :math:`|\\mathrm{wrap}(\\theta'_e - \\theta_e)|\\, m_e` per edge.
 
-    Used in: notebooks/06_evaluation.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
     metric = _metric(F, _n_vertices(P_ref))
     return metric.edges, metric.edge_map(P_ref, P)
@@ -404,6 +404,6 @@ def dame_vertex_map(P_ref, P, F):
     -------
     errors : (n,) or (B, n) float64 array
 
-    Used in: notebooks/06_evaluation.ipynb
+    Used in: notebooks/03_dr_features.ipynb
     """
     return _metric(F, _n_vertices(P_ref)).vertex_map(P_ref, P)

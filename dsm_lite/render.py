@@ -353,7 +353,7 @@ def render_grid(
     -------
     fig : matplotlib Figure
 
-    Used in: ``00_synthetic_faces.ipynb``, ``05_multi_frequency_editing.ipynb``.
+    Used in: ``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``.
     """
     Vs = validate_vertices(Vs)
     if Vs.ndim != 3:

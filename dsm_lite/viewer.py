@@ -10,7 +10,7 @@ A view is cheap to update: :meth:`MeshViewer.update` assigns new arrays to the e
 by :func:`dsm_lite.render.render_mesh`) in the notebook, so that a page read without a kernel
 (GitHub, nbviewer) still shows the mesh.
 
-Used in: every notebook with a 3D view (``00_synthetic_faces.ipynb``, ``05_multi_frequency_editing.ipynb``).
+Used in: every notebook with a 3D view (``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``).
 """
 
 from __future__ import annotations
@@ -466,7 +466,7 @@ def slider_panel(sliders, callback, continuous_update=True, description_width="8
     panel : SliderPanel
         An ``ipywidgets.VBox``; ``panel.sliders[name]`` is each slider, ``panel.values`` the values.
 
-    Used in: ``00_synthetic_faces.ipynb``, ``05_multi_frequency_editing.ipynb``.
+    Used in: ``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``.
     """
     return SliderPanel(sliders, callback, continuous_update=continuous_update, description_width=description_width)
 
@@ -557,6 +557,6 @@ def interactive_mesh(faces, compute, sliders, continuous_update=True, **viewer_k
         ``demo.viewer``, ``demo.sliders``, ``demo.widget``; displaying it shows the widget and a
         static PNG.
 
-    Used in: ``00_synthetic_faces.ipynb``, ``05_multi_frequency_editing.ipynb``.
+    Used in: ``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``.
     """
     return InteractiveMesh(faces, compute, sliders, continuous_update=continuous_update, **viewer_kwargs)
