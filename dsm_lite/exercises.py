@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .datasets import SyntheticFaceModel
+from .dr import polar_decomposition
 from .laplacian import cotan_laplacian
 from .mesh import kabsch
 from .spectral import SpectralBasis
@@ -192,3 +193,74 @@ def check_projection(fn, seed: int = 0) -> bool:
                           f"(n, n) matrix ({dense_bytes / 1e6:.2f} MB): multiply right to left, "
                           "U @ (U.T @ (mass[:, None] * P))")
     return _report("check_projection", errors)
+
+
+def check_polar(fn, n_cases: int = 6, seed: int = 0) -> bool:
+    """Grade a reader's polar decomposition ``fn(T) -> (R, S)`` against :func:`dsm_lite.dr.polar_decomposition`.
+
+    Parameters
+    ----------
+    fn : callable
+        Takes one (3, 3) float array ``T`` and returns the pair ``(R, S)`` of (3, 3) arrays with
+        ``T = R S``, ``R`` a proper rotation (``det R = +1``) and ``S`` symmetric.
+    n_cases : int
+        Cases to try, at least 4: a rotation, a symmetric positive definite stretch, a reflection
+        (``det T < 0``), then random matrices near the identity and in general position.
+    seed : int
+
+    Returns
+    -------
+    passed : bool
+        Also printed as a one-line verdict, with a hint for the usual mistakes (the placeholder,
+        the factors in the wrong order, a reflection left in ``R``, a product that is not ``T``).
+
+    Notes
+    -----
+    With :math:`T = U \\Sigma V^\\top` and :math:`D = \\operatorname{diag}(1, 1, \\det(U V^\\top))`
+    the reference is :math:`R = U D V^\\top`, :math:`S = V D \\Sigma V^\\top`; for distinct
+    singular values it is unique, so any correct implementation matches it to rounding.
+
+    Used in: ``03_dr_features.ipynb``.
+    """
+    rng = np.random.default_rng(seed)
+    rotation = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix()
+    Q = Rotation.random(random_state=rng).as_matrix()
+    fixed = [rotation,
+             Q @ np.diag([1.3, 0.9, 0.6]) @ Q.T,
+             rotation @ np.diag([1.2, 1.0, -0.7])]
+    errors = []
+    for case in range(n_cases):
+        if case < len(fixed):
+            T = fixed[case]
+        elif case % 2:
+            T = rng.normal(size=(3, 3))
+        else:
+            T = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
+        R_ref, S_ref = polar_decomposition(T)
+        try:
+            R, S = (np.asarray(X, dtype=float) for X in fn(T.copy()))
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if R.shape != (3, 3) or S.shape != (3, 3):
+            errors.append(f"case {case}: expected two (3, 3) matrices, got shapes {R.shape} and {S.shape}")
+            continue
+        if np.allclose(R, R_ref, atol=1e-8) and np.allclose(S, S_ref, atol=1e-8):
+            continue
+        if np.allclose(R, np.eye(3)) and np.allclose(S, np.eye(3)) and not np.allclose(T, np.eye(3)):
+            hint = " (R = S = I: still the placeholder?)"
+        elif np.allclose(S @ R, T, atol=1e-8) and not np.allclose(R @ S, T, atol=1e-8):
+            hint = " (S R = T: that is the left polar decomposition; here T = R S, stretch first)"
+        elif np.linalg.det(R) < 0:
+            hint = " (det R = -1: a reflection; flip the last singular direction so R stays a rotation)"
+        elif not np.allclose(R.T @ R, np.eye(3), atol=1e-8):
+            hint = " (R is not orthogonal)"
+        elif not np.allclose(S, S.T, atol=1e-8):
+            hint = " (S is not symmetric)"
+        elif not np.allclose(R @ S, T, atol=1e-8):
+            hint = f" (R S differs from T by {np.abs(R @ S - T).max():.2g})"
+        else:
+            hint = " (R S = T, but S should be V D Σ Vᵀ: symmetric, with the sign flip on its smallest direction)"
+        errors.append(f"case {case}: differs from the reference by "
+                      f"{max(np.abs(R - R_ref).max(), np.abs(S - S_ref).max()):.2g}{hint}")
+    return _report("check_polar", errors)

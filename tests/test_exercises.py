@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from dsm_lite.exercises import check_kabsch, check_projection, check_triangle_laplacian
+from dsm_lite.dr import polar_decomposition
+from dsm_lite.exercises import check_kabsch, check_polar, check_projection, check_triangle_laplacian
 from dsm_lite.mesh import kabsch
 
 
@@ -105,3 +106,49 @@ def test_check_projection_reports_exceptions_and_shapes_without_raising(capsys):
     assert "ZeroDivisionError" in capsys.readouterr().out
     assert not check_projection(lambda U, mass, P: P[:, :1])
     assert "expected shape (400, 3), got (400, 1)" in capsys.readouterr().out
+
+
+def polar_by_svd(T):
+    U, sigma, Vt = np.linalg.svd(T)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt, Vt.T @ D @ np.diag(sigma) @ Vt
+
+
+def test_check_polar_accepts_the_reference_and_an_svd_by_hand(capsys):
+    assert check_polar(polar_decomposition)
+    assert check_polar(polar_by_svd)
+    assert capsys.readouterr().out.count("check_polar: correct.") == 2
+    # By hand: a rotation about z times a stretch along x decomposes into exactly those factors.
+    c, s = np.cos(0.4), np.sin(0.4)
+    R_z = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R, S = polar_by_svd(R_z @ np.diag([2.0, 1.0, 1.0]))
+    assert np.allclose(R, R_z) and np.allclose(S, np.diag([2.0, 1.0, 1.0]))
+
+
+def test_check_polar_catches_a_missing_reflection_fix(capsys):
+    def without_fix(T):
+        U, sigma, Vt = np.linalg.svd(T)
+        return U @ Vt, Vt.T @ np.diag(sigma) @ Vt
+
+    assert not check_polar(without_fix)
+    out = capsys.readouterr().out
+    assert "case 2" in out and "det R = -1" in out
+
+
+@pytest.mark.parametrize("wrong, hint", [
+    (lambda T: (np.eye(3), np.eye(3)), "placeholder"),
+    (lambda T: (polar_by_svd(T.T)[0].T, polar_by_svd(T.T)[1]), "left polar decomposition"),
+    (lambda T: (polar_by_svd(T)[0], polar_by_svd(T)[1] + np.triu(np.full((3, 3), 0.1), 1)), "not symmetric"),
+    (lambda T: (polar_by_svd(T)[0], 2 * polar_by_svd(T)[1]), "R S differs from T"),
+])
+def test_check_polar_names_the_usual_mistakes(wrong, hint, capsys):
+    assert not check_polar(wrong)
+    out = capsys.readouterr().out
+    assert "not yet" in out and hint in out
+
+
+def test_check_polar_reports_exceptions_and_shapes_without_raising(capsys):
+    assert not check_polar(lambda T: 1 / 0)
+    assert "ZeroDivisionError" in capsys.readouterr().out
+    assert not check_polar(lambda T: (np.eye(2), np.eye(3)))
+    assert "expected two (3, 3) matrices" in capsys.readouterr().out
