@@ -27,13 +27,12 @@ Conventions
   assembly does not depend on that choice: ``(I - X)`` removes any translation of ``P'_high``.
 """
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from dsm_lite._io import atomic_savez
 from dsm_lite.dr import N_FEATURES, DeformationRepresentation
 from dsm_lite.mesh import validate_mesh
 from dsm_lite.spectral import SpectralBasis, default_k
@@ -808,8 +807,6 @@ class BandPipeline:
         (``low.*``, ``high.*``). Written to a temporary file beside the destination and renamed
         into place (``os.replace``), so a crash never leaves a truncated file.
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {
             "version": np.int64(_FILE_VERSION), "mean": self.mean, "faces": self.faces,
             "eigenvalues": self.basis.eigenvalues, "eigenvectors": self.basis.eigenvectors,
@@ -819,15 +816,7 @@ class BandPipeline:
         }
         for band, rep in (("low", self.low_rep), ("high", self.high_rep)):
             arrays.update({f"{band}.{key}": value for key, value in rep.state_dict().items()})
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_savez(path, **arrays)
 
     @classmethod
     def load(cls, path, faces=None):

@@ -14,14 +14,14 @@ Conventions
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse
 import trimesh
+
+from dsm_lite._io import atomic_write
 
 MESH_SUFFIXES = (".obj", ".ply", ".off")
 
@@ -320,18 +320,6 @@ def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{path}: {err}") from None
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _binary_ply(V: np.ndarray, F: np.ndarray) -> bytes:
     # trimesh writes PLY positions as float32, which would lose half the digits of every
     # coordinate; this writer keeps doubles (trimesh reads them back as such).
@@ -379,8 +367,8 @@ def save_mesh(path, V, F) -> Path:
         data = mesh.export(file_type="obj", digits=17, include_normals=False, include_texture=False)
     else:
         data = mesh.export(file_type="off", digits=17)
-    _atomic_write(path, data.encode() if isinstance(data, str) else data)
-    return path
+    data = data.encode() if isinstance(data, str) else data
+    return atomic_write(path, lambda f: f.write(data))
 
 
 # --------------------------------------------------------------------------------------------

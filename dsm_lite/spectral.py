@@ -14,7 +14,6 @@ eigenvalue is lost or found twice where slices meet.
 """
 
 import os
-import tempfile
 import warnings
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
@@ -26,6 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sla
 
+from dsm_lite._io import atomic_savez
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
 from dsm_lite.mesh import validate_mesh, vertex_normals
 
@@ -960,19 +960,9 @@ class SpectralBasis:
         Written to a temporary file in the destination's folder and renamed into place
         (``os.replace``), so a crash never leaves a truncated basis behind.
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, version=np.int64(_FILE_VERSION), eigenvalues=self.eigenvalues,
-                         eigenvectors=self.eigenvectors, mass=self.mass, vertices=self.vertices,
-                         faces=self.faces, n_components=np.int64(self.n_components))
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_savez(path, version=np.int64(_FILE_VERSION), eigenvalues=self.eigenvalues,
+                            eigenvectors=self.eigenvectors, mass=self.mass, vertices=self.vertices,
+                            faces=self.faces, n_components=np.int64(self.n_components))
 
     @classmethod
     def load(cls, path, faces=None):
