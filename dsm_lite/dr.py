@@ -34,7 +34,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.spatial.transform import Rotation
 
 from dsm_lite.laplacian import corner_cotangents
-from dsm_lite.mesh import edge_face_counts, validate_mesh
+from dsm_lite.mesh import check_finite, edge_face_counts, validate_mesh
 
 __all__ = [
     "DeformationRepresentation",
@@ -431,12 +431,7 @@ class DeformationRepresentation:
         if X.shape[-2] != self.n_vertices:
             raise ValueError(f"{name} has {X.shape[-2]} vertices but the reference has {self.n_vertices} "
                              f"(shape {X.shape}); meshes must share the reference's connectivity")
-        bad = ~np.isfinite(X)
-        if bad.any():
-            where = tuple(int(k) for k in np.argwhere(bad)[0])
-            raise ValueError(f"{name} must be finite, got {X[where]} at index {where} "
-                             f"({int(bad.any(axis=-1).sum())} vertices affected)")
-        return X
+        return check_finite(X, name)
 
     def _batched(self, X, fn, out_width, centre=None):
         """Apply ``fn`` ((b, n, w) [, (b, 1, 3) centroids] -> (b, n, out_width)) over the leading

@@ -34,7 +34,7 @@ import numpy as np
 
 from dsm_lite._io import atomic_savez
 from dsm_lite.dr import N_FEATURES, DeformationRepresentation
-from dsm_lite.mesh import validate_mesh
+from dsm_lite.mesh import check_finite, validate_mesh
 from dsm_lite.spectral import SpectralBasis, default_k
 
 __all__ = [
@@ -71,15 +71,6 @@ def _as_float(X, name):
         raise ValueError(f"{name} must be a numeric array, got {type(X).__name__}: {err}") from None
 
 
-def _check_finite(X, name):
-    bad = ~np.isfinite(X)
-    if bad.any():
-        where = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"{name} must be finite, got {X[where]} at index {where} "
-                         f"({int(bad.sum())} non-finite entries)")
-    return X
-
-
 def _check_stack(X, n_vertices, n_channels, name):
     """``X`` as float64 of shape (..., n_vertices, n_channels), finite; a clear error otherwise."""
     X = _as_float(X, name)
@@ -89,7 +80,7 @@ def _check_stack(X, n_vertices, n_channels, name):
     if n_vertices is not None and X.shape[-2] != n_vertices:
         raise ValueError(f"{name} has {X.shape[-2]} vertices (shape {X.shape}) but this was fitted on "
                          f"meshes of {n_vertices} vertices; data must share the fitted connectivity")
-    return _check_finite(X, name)
+    return check_finite(X, name)
 
 
 def _check_same_faces(faces, stored, what):
@@ -290,7 +281,7 @@ class StandardisedEuclidean(Representation):
         if mean.shape != shape or std.shape != shape or not np.all(std >= 0):
             raise ValueError(f"standardiser state must hold mean and non-negative std of shape {shape}, "
                              f"got {mean.shape} and {std.shape}")
-        self.mean, self.std = _check_finite(mean, "mean"), _check_finite(std, "std")
+        self.mean, self.std = check_finite(mean, "mean"), check_finite(std, "std")
         self.scale = _floored(self.std)
         return self
 
@@ -452,7 +443,7 @@ class NormalisedDR(DRFeatures):
 
     def load_state_dict(self, state):
         super().load_state_dict(state)
-        lo, hi = (_check_finite(_as_float(state[key], key), key) for key in ("minimum", "maximum"))
+        lo, hi = (check_finite(_as_float(state[key], key), key) for key in ("minimum", "maximum"))
         if lo.shape != (N_FEATURES,) or hi.shape != (N_FEATURES,) or np.any(hi < lo):
             raise ValueError(f"normaliser state must hold minimum <= maximum of shape ({N_FEATURES},), "
                              f"got {lo.shape} and {hi.shape}")

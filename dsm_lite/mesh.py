@@ -34,6 +34,24 @@ AREA_RTOL = 1e-14
 # validation
 
 
+def check_finite(X: np.ndarray, name: str) -> np.ndarray:
+    """Return ``X`` if every entry is finite; otherwise a ValueError naming the first bad entry.
+
+    Parameters
+    ----------
+    X : (..., c) float array
+        Per-vertex values with the channels last (positions, features).
+    name : str
+        What to call the array in the message.
+    """
+    bad = ~np.isfinite(X)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        affected = int(bad.any(axis=-1).sum()) if X.ndim > 1 else int(bad.sum())
+        raise ValueError(f"{name} must be finite, got {X[where]} at index {where} ({affected} rows affected)")
+    return X
+
+
 def validate_vertices(V, name: str = "vertices") -> np.ndarray:
     """Check vertex positions and return them as float64.
 
@@ -59,14 +77,7 @@ def validate_vertices(V, name: str = "vertices") -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array, got {type(V).__name__}: {err}") from None
     if V.ndim not in (2, 3) or V.shape[-1] != 3 or V.shape[-2] == 0:
         raise ValueError(f"{name} must have shape (n, 3) or (B, n, 3) with n >= 1, got {V.shape}")
-    bad = ~np.isfinite(V)
-    if bad.any():
-        where = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(
-            f"{name} must be finite, got {V[where]} at index {where} "
-            f"({int(bad.any(axis=-1).sum())} vertices affected)"
-        )
-    return V
+    return check_finite(V, name)
 
 
 def validate_faces(F, n_vertices: int) -> np.ndarray:
