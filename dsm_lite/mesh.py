@@ -71,6 +71,8 @@ def validate_vertices(V, name: str = "vertices") -> np.ndarray:
     ValueError
         If the shape is not (n, 3) or (B, n, 3), or a coordinate is NaN or infinite.
     """
+    if np.iscomplexobj(V):
+        raise ValueError(f"{name} must be real, got a complex array of shape {np.shape(V)}")
     try:
         V = np.asarray(V, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -288,6 +290,23 @@ def _check_suffix(path: Path) -> str:
     return suffix[1:]
 
 
+def _declared_face_count(path: Path, file_type: str) -> int | None:
+    """How many faces the file itself declares (before any triangulation), or None if unknown."""
+    with open(path, "rb") as f:
+        if file_type == "obj":
+            return sum(1 for line in f if line.split(maxsplit=1)[:1] == [b"f"])
+        if file_type == "ply":
+            for line in f:
+                words = line.split()
+                if words[:2] == [b"element", b"face"] and len(words) == 3:
+                    return int(words[2])
+                if words[:1] == [b"end_header"]:
+                    return None
+            return None
+        words = [w for line in f for w in line.split(b"#")[0].split()][:4]  # OFF: "OFF nv nf ne"
+        return int(words[2]) if len(words) >= 3 and words[0].endswith(b"OFF") else None
+
+
 def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     """Load a triangle mesh, keeping its vertex order and faces exactly as stored.
 
@@ -306,8 +325,8 @@ def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     FileNotFoundError
         If the file does not exist.
     ValueError
-        If the format is unsupported, the file holds no single triangle mesh, or the mesh fails
-        :func:`validate_mesh`.
+        If the format is unsupported, the file holds no single triangle mesh, holds quads or
+        other polygons, or the mesh fails :func:`validate_mesh`.
 
     Notes
     -----
@@ -325,6 +344,14 @@ def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"could not read {path} as a {file_type.upper()} mesh: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{path} holds no triangle mesh")
+    declared = _declared_face_count(path, file_type)
+    if declared is not None and declared != len(mesh.faces):
+        # trimesh splits quads and polygons into triangles, which would silently change the
+        # connectivity (and differ from how other tools triangulate them).
+        raise ValueError(
+            f"{path} has polygons with more than 3 vertices ({declared} faces read as "
+            f"{len(mesh.faces)} triangles); only triangle meshes are supported: triangulate it first"
+        )
     try:
         return validate_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
     except ValueError as err:
@@ -518,11 +545,13 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
     rigidly moved copies of a data set returns the same meshes up to one global rigid motion.
     Used in: ``00_synthetic_faces.ipynb``.
     """
+    if np.ndim(P) != 3 or np.shape(P)[0] == 0:
+        raise ValueError(f"align takes a stack of B >= 1 meshes of shape (B, n, 3), got {np.shape(P)}")
     P = validate_vertices(P)
-    if P.ndim != 3:
-        raise ValueError(f"align takes a stack of meshes of shape (B, n, 3), got {P.shape}")
-    if max_iter < 1:
-        raise ValueError(f"max_iter must be at least 1, got {max_iter}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if not (np.isscalar(tol) and tol >= 0):
+        raise ValueError(f"tol must be a number >= 0, got {tol!r}")
     centroids = P.mean(axis=1)
     Q = P - centroids[:, None, :]
     if reference is None:
@@ -532,11 +561,14 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
         if reference.shape != Q.shape[1:]:
             raise ValueError(f"reference must have shape {Q.shape[1:]}, got {reference.shape}")
         target = reference - reference.mean(axis=0)
+        if np.linalg.matrix_rank(target, tol=1e-9 * max(np.abs(target).max(), 1e-300)) < 2:
+            raise ValueError("reference must not lie on a line or at a point: it defines no orientation")
+    sizes = np.linalg.norm(Q, axis=(1, 2))
+    if (sizes == 0).any():
+        raise ValueError(f"mesh {int(np.argmax(sizes == 0))} has all its vertices at one point; nothing to align")
 
     mean = Q[0]
-    size = np.linalg.norm(mean)
-    if size == 0:
-        raise ValueError("the first mesh has all its vertices at one point; nothing to align")
+    size = sizes[0]
     for iteration in range(1, max_iter + 1):
         R = kabsch(Q, mean[None])
         new_mean = (Q @ np.swapaxes(R, -1, -2)).mean(axis=0)

@@ -27,7 +27,7 @@ import scipy.sparse.linalg as sla
 
 from dsm_lite._io import atomic_savez
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
-from dsm_lite.mesh import validate_mesh, vertex_normals
+from dsm_lite.mesh import check_finite, validate_mesh, vertex_normals
 
 from threadpoolctl import threadpool_limits
 
@@ -709,17 +709,17 @@ class SpectralBasis:
     # ---- projection ----------------------------------------------------------------------
 
     def _checked(self, P, name="P"):
-        """``P`` as float64 of shape (..., n, c), with a message naming what is wrong."""
+        """``P`` as float64 of shape (..., n, c) with c >= 1, with a message naming what is wrong."""
+        if np.iscomplexobj(P):
+            raise ValueError(f"{name} must be real, got a complex array of shape {np.shape(P)}")
         try:
             P = np.asarray(P, dtype=np.float64)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{name} must be a numeric array: {err}") from None
-        if P.ndim < 2 or P.shape[-2] != self.n_vertices:
-            raise ValueError(f"{name} must have shape (..., {self.n_vertices}, c) "
+        if P.ndim < 2 or P.shape[-2] != self.n_vertices or P.shape[-1] == 0:
+            raise ValueError(f"{name} must have shape (..., {self.n_vertices}, c) with c >= 1 "
                              f"(n = {self.n_vertices} vertices), got {P.shape}")
-        if not np.all(np.isfinite(P)):
-            raise ValueError(f"{name} must be finite")
-        return P
+        return check_finite(P, name)
 
     def _chunks(self, P):
         """Yield (slice, M P as (n, b·c)) over chunks of the batch axis of ``P`` (B, n, c)."""

@@ -123,6 +123,22 @@ def test_save_is_atomic_and_leaves_no_temporary(tmp_path, patch):
     np.testing.assert_array_equal(load_mesh(tmp_path / "a.ply")[0], 2 * V)
 
 
+QUAD_FILES = {
+    ".obj": "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n",
+    ".off": "OFF\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n",
+    ".ply": "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n",
+}
+
+
+@pytest.mark.parametrize("suffix", sorted(QUAD_FILES))
+def test_loading_quads_is_refused_rather_than_silently_triangulated(tmp_path, suffix):
+    path = tmp_path / f"quad{suffix}"
+    path.write_text(QUAD_FILES[suffix])
+    with pytest.raises(ValueError, match=r"quad\.\w+ has polygons with more than 3 vertices \(1 faces read as 2"):
+        load_mesh(path)
+
+
 def test_io_errors(tmp_path, patch):
     V, F = patch
     with pytest.raises(FileNotFoundError, match="no mesh file at"):
@@ -212,7 +228,21 @@ def test_align_new_maps_a_moved_member_onto_its_aligned_self(shape_stack):
 
 def test_align_errors(shape_stack):
     P, _ = shape_stack
-    with pytest.raises(ValueError, match=r"stack of meshes of shape \(B, n, 3\), got \(100, 3\)"):
+    with pytest.raises(ValueError, match=r"B >= 1 meshes .*got \(0, 100, 3\)"):
+        align(P[:0])
+    with pytest.raises(ValueError, match=r"max_iter must be an integer >= 1, got 2.5"):
+        align(P, max_iter=2.5)
+    with pytest.raises(ValueError, match=r"tol must be a number >= 0, got -1"):
+        align(P, tol=-1)
+    with pytest.raises(ValueError, match=r"reference must not lie on a line"):
+        align(P, reference=np.outer(np.arange(100.0), [1.0, 2.0, 3.0]))
+    collapsed = P.copy()
+    collapsed[3] = 7.0
+    with pytest.raises(ValueError, match=r"mesh 3 has all its vertices at one point"):
+        align(collapsed)
+    with pytest.raises(ValueError, match=r"vertices must be real, got a complex array"):
+        align(P + 1j)
+    with pytest.raises(ValueError, match=r"stack of B >= 1 meshes of shape \(B, n, 3\), got \(100, 3\)"):
         align(P[0])
     with pytest.raises(ValueError, match=r"reference must have shape \(100, 3\), got \(99, 3\)"):
         align(P, reference=P[0, :99])

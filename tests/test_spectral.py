@@ -317,10 +317,19 @@ def test_bad_cutoffs_are_refused(cutoffs, patch_basis):
         patch_basis.bands(np.zeros((784, 3)), cutoffs)
 
 
-@pytest.mark.parametrize("shape", [(783, 3), (3,), (5, 3, 784)])
+@pytest.mark.parametrize("shape", [(783, 3), (3,), (5, 3, 784), (784, 0)])
 def test_wrong_signal_shape_is_named(shape, patch_basis):
-    with pytest.raises(ValueError, match=r"P must have shape \(\.\.\., 784, c\).*got " + re.escape(str(shape))):
+    with pytest.raises(ValueError, match=r"P must have shape \(\.\.\., 784, c\) with c >= 1.*got " + re.escape(str(shape))):
         patch_basis.project(np.zeros(shape))
+
+
+def test_complex_and_non_finite_signals_are_refused(patch_basis):
+    with pytest.raises(ValueError, match=r"P must be real, got a complex array of shape \(784, 3\)"):
+        patch_basis.split(np.zeros((784, 3)) + 1j)
+    P = np.zeros((2, 784, 3))
+    P[1, 9, 2] = np.nan
+    with pytest.raises(ValueError, match=r"P must be finite, got nan at index \(1, 9, 2\)"):
+        patch_basis.bands(P, [5])
 
 
 def test_projection_never_allocates_a_dense_n_by_n_matrix():
