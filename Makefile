@@ -11,11 +11,13 @@ NBVAL  := --nbval-lax --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cel
 
 install: $(STAMP)
 
-# torch is installed first and pinned: an unpinned torch can pull a multi-GB CUDA build.
+# torch is installed first and pinned. TORCH_INDEX=https://download.pytorch.org/whl/cpu takes the
+# CPU build where PyPI's default would be a multi-GB CUDA build.
+TORCH_INDEX ?=
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 

@@ -591,9 +591,10 @@ class DeformationRepresentation:
         the error shrinks by :math:`1 - g` per step. On a regular grid its modes are sinusoids
         and a wavelength of 4 edges (:math:`g \\approx 0.6`) is recovered to 0.3 % in 5 steps;
         on an irregular triangulation some modes near the grid scale have :math:`g \\ll 1` and
-        converge slowly. High band of the synthetic faces (k = 4 % of n), error relative to its
-        deviation from the mean, for ``refine`` = 0, 1, 2, 3, 4, 5: 19.6, 6.3, 3.3, 2.2, 1.7,
-        1.5 %. Each step costs one encode and one decode.
+        converge slowly. High band of the 200 default synthetic faces (k = 4 % of n, the mean
+        of all 200 as reference), error relative to its deviation from the mean, for
+        ``refine`` = 0, 1, 2, 3, 4, 5: 19.6, 6.3, 3.3, 2.2, 1.7, 1.5 % (notebook 03 measures its
+        20 test faces against the training mean). Each step costs one encode and one decode.
 
         Used in: notebooks/03_dr_features.ipynb
         """

@@ -14,6 +14,7 @@ import contextlib
 import io
 import json
 import os
+import shutil
 import secrets
 import signal
 import socket
@@ -29,7 +30,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-CHROMIUM = "/usr/bin/chromium"
+#: The browser: ``$DSM_CHROMIUM`` if set, else the first Chromium or Chrome on the PATH
+#: (Debian's package installs ``/usr/bin/chromium``).
+CHROMIUM = os.environ.get("DSM_CHROMIUM") or next(
+    (found for name in ("chromium", "chromium-browser", "google-chrome") if (found := shutil.which(name))),
+    "/usr/bin/chromium",
+)
 CHROMIUM_ARGS = [
     "--headless",
     "--no-sandbox",
@@ -49,7 +55,7 @@ def require_chromium():
     """Skip the calling test when Chromium is missing, or fail if ``DSM_REQUIRE_BROWSER=1``."""
     if os.path.exists(CHROMIUM):
         return
-    reason = f"{CHROMIUM} not found (install Debian's chromium package)"
+    reason = f"{CHROMIUM} not found (install Chromium, e.g. Debian's chromium package, or set DSM_CHROMIUM)"
     if os.environ.get(REQUIRE_ENV) == "1":
         pytest.fail(f"{reason}, and {REQUIRE_ENV}=1 requires the browser tests to run")
     pytest.skip(reason)
