@@ -34,7 +34,7 @@ import numpy as np
 
 from dsm_lite._io import atomic_savez
 from dsm_lite.dr import N_FEATURES, DeformationRepresentation
-from dsm_lite.mesh import check_finite, validate_mesh
+from dsm_lite.mesh import check_finite, check_same_faces, validate_mesh
 from dsm_lite.spectral import SpectralBasis, default_k
 
 __all__ = [
@@ -81,18 +81,6 @@ def _check_stack(X, n_vertices, n_channels, name):
         raise ValueError(f"{name} has {X.shape[-2]} vertices (shape {X.shape}) but this was fitted on "
                          f"meshes of {n_vertices} vertices; data must share the fitted connectivity")
     return check_finite(X, name)
-
-
-def _check_same_faces(faces, stored, what):
-    faces = np.asarray(faces)
-    if faces.shape != stored.shape:
-        raise ValueError(f"faces of shape {faces.shape} differ from {what}, "
-                         f"faces of shape {stored.shape}")
-    differ = np.flatnonzero(np.any(faces != stored, axis=1))
-    if differ.size:
-        f = int(differ[0])
-        raise ValueError(f"faces differ from {what} at {differ.size} faces "
-                         f"(first: face {f} is {faces[f].tolist()}, stored {stored[f].tolist()})")
 
 
 def _floored(scale):
@@ -637,7 +625,7 @@ class BandPipeline:
 
     def check_faces(self, faces):
         """Raise ``ValueError`` unless ``faces`` (m, 3) equal the fitted ones, naming the first difference."""
-        _check_same_faces(faces, self.faces, "the pipeline's connectivity")
+        check_same_faces(faces, self.faces, "the pipeline's connectivity")
 
     # ---- bands ---------------------------------------------------------------------------
 
@@ -851,7 +839,7 @@ class BandPipeline:
                              f"this dsm_lite reads version {_FILE_VERSION}")
         mean, stored_faces = arrays["mean"], arrays["faces"]
         if faces is not None:
-            _check_same_faces(faces, stored_faces, f"the connectivity saved in {path}")
+            check_same_faces(faces, stored_faces, f"the connectivity saved in {path}")
         basis = SpectralBasis(arrays["eigenvalues"], arrays["eigenvectors"], arrays["mass"], mean,
                               stored_faces, int(arrays["n_components"]))
         dr = DeformationRepresentation(mean, stored_faces, normal_weight=float(arrays["normal_weight"]))

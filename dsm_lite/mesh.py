@@ -148,6 +148,34 @@ def edge_face_counts(F) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([keys // n, keys % n]), counts
 
 
+def check_same_faces(faces, stored, what: str) -> None:
+    """Refuse ``faces`` unless they equal ``stored`` exactly (same triangles, same order).
+
+    Parameters
+    ----------
+    faces : (m, 3) int array_like
+        The connectivity a caller wants to use.
+    stored : (m, 3) int array
+        The connectivity something was built on (a saved basis, a fitted pipeline).
+    what : str
+        What ``stored`` belongs to, for the message ("the basis saved in x.npz").
+
+    Raises
+    ------
+    ValueError
+        Naming the shapes, or the number of differing faces and the first of them.
+    """
+    faces = np.asarray(faces)
+    if faces.shape != stored.shape:
+        raise ValueError(f"faces of shape {faces.shape} do not match in shape: they differ from "
+                         f"{what}, which has faces of shape {stored.shape}")
+    differ = np.flatnonzero(np.any(faces != stored, axis=1))
+    if differ.size:
+        f = int(differ[0])
+        raise ValueError(f"faces differ from {what} at {differ.size} faces "
+                         f"(first: face {f} is {faces[f].tolist()}, stored {stored[f].tolist()})")
+
+
 def validate_mesh(V, F, *, check_area: bool = True, check_manifold: bool = True):
     """Check a mesh (or a stack of meshes sharing faces) at a public entry point.
 

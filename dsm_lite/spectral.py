@@ -27,7 +27,7 @@ import scipy.sparse.linalg as sla
 
 from dsm_lite._io import atomic_savez
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
-from dsm_lite.mesh import check_finite, validate_mesh, vertex_normals
+from dsm_lite.mesh import check_finite, check_same_faces, validate_mesh, vertex_normals
 
 from threadpoolctl import threadpool_limits
 
@@ -1002,21 +1002,9 @@ class SpectralBasis:
             raise ValueError(f"{path} has format version {int(arrays['version'])}, "
                              f"this dsm_lite reads version {_FILE_VERSION}")
         if faces is not None:
-            _check_same_faces(arrays["faces"], faces, path)
+            check_same_faces(faces, arrays["faces"], f"the basis saved in {path}")
         return cls(arrays["eigenvalues"], arrays["eigenvectors"], arrays["mass"],
                    arrays["vertices"], arrays["faces"], int(arrays["n_components"]))
-
-
-def _check_same_faces(stored, faces, path):
-    faces = np.asarray(faces)
-    if faces.shape != stored.shape:
-        raise ValueError(f"faces of shape {faces.shape} do not match the basis saved in {path}, "
-                         f"which has faces of shape {stored.shape}")
-    differ = np.flatnonzero(np.any(faces != stored, axis=1))
-    if differ.size:
-        f = int(differ[0])
-        raise ValueError(f"faces differ from those of the basis saved in {path} at {differ.size} "
-                         f"faces (first: face {f} is {faces[f].tolist()}, saved {stored[f].tolist()})")
 
 
 def _components(F, n):
