@@ -1,0 +1,331 @@
+"""How hard is a data set?  Linear baselines, band energies and the cost of linearity, measured.
+
+A data set that a few principal components reconstruct exactly cannot tell two models apart: the
+first version of the bundled faces was such a set (15 components held 99.99 % of its variance).
+:func:`difficulty` measures what matters for the method's claims on held-out *people*:
+
+* how much of the mean face's error (L1 and DAME, as the paper reports them) whole-mesh PCA
+  leaves with more and more components, on whole meshes and on each frequency band;
+* how much of the generated detail alone (identity and expression at the mean) PCA leaves: if a
+  few patterns spanned it, any model could copy them;
+* how the energy of each family of factors divides between the bands, and what share of the high
+  band each detail family (and the random skin) carries;
+* what linear interpolation costs on a rotation: halfway between a closed and a fully open jaw in
+  vertex space is not the half-open jaw, while the deformation representation, which stores the
+  rotation, round-trips the open jaw almost exactly.
+
+Used in: ``00_synthetic_faces.ipynb`` and the README's table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dsm_lite.datasets import (
+    AGE,
+    DETAIL_FACTORS,
+    EXPRESSION_FACTORS,
+    IDENTITY_FACTORS,
+    JAW_MAX_ANGLE,
+    FaceDataset,
+    SyntheticFaceModel,
+    sample_identities,
+    synthetic_faces,
+    train_val_test_split,
+)
+from dsm_lite.dr import DeformationRepresentation
+from dsm_lite.features import DEFAULT_REFINE
+from dsm_lite.mesh import align
+from dsm_lite.metrics import dame, l1_error
+from dsm_lite.spectral import SpectralBasis, default_k
+
+__all__ = ["DifficultyReport", "difficulty", "pca_fit", "pca_reconstruct", "family_deformations"]
+
+#: Component counts the report tries by default (capped at the training set's rank).
+COMPONENTS = (1, 4, 16, 32, 64, 128)
+
+
+def pca_fit(X, n_components: int):
+    """Principal components of row vectors.
+
+    Parameters
+    ----------
+    X : (B, d) float array
+        One sample per row (a mesh flattened to ``3 n`` coordinates).
+    n_components : int
+        How many to keep, at most ``B - 1`` (``B`` samples span ``B - 1`` directions about their
+        mean).
+
+    Returns
+    -------
+    mean : (d,) float64 array
+    components : (n_components, d) float64 array
+        Orthonormal rows, in order of decreasing variance.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[0] < 2:
+        raise ValueError(f"X must have shape (B, d) with B >= 2, got {X.shape}")
+    if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or not (
+            0 <= n_components <= X.shape[0] - 1):
+        raise ValueError(f"n_components must be an integer in [0, {X.shape[0] - 1}], got {n_components!r}")
+    mean = X.mean(axis=0)
+    _, _, Vt = np.linalg.svd(X - mean, full_matrices=False)
+    return mean, Vt[:n_components]
+
+
+def pca_reconstruct(X, mean, components):
+    """Project rows of ``X`` (B, d) onto ``mean + span(components)``: the best linear fit."""
+    X = np.asarray(X, dtype=np.float64)
+    centred = X - mean
+    return mean + (centred @ components.T) @ components
+
+
+def family_deformations(model: SyntheticFaceModel, factors: dict) -> dict:
+    """Each family's displacement from the template on its own, for every mesh.
+
+    Parameters
+    ----------
+    model : SyntheticFaceModel
+    factors : dict of str -> (B,) array
+        Parameters of B meshes (a data set's ``factors``).
+
+    Returns
+    -------
+    deformations : dict of str -> (B, n, 3) float64 array
+        ``"identity"`` (identity factors alone), ``"expression"`` (expressions alone, on the mean
+        identity), ``"age"`` (age alone: its volume loss), every detail family at its depth, shape
+        and the mesh's own age and expression (which deepen it), and ``"all details"``.  Each is
+        ``generate(family's parameters) - generate(the same without the family)``, the template for
+        all but the details.
+    """
+    shape = {name: factors[name] for name in model.detail_parameters}
+    coupling = {name: factors[name] for name in EXPRESSION_FACTORS + (AGE,)}
+    template = model.template
+    out = {
+        "identity": model.generate({name: factors[name] for name in IDENTITY_FACTORS}) - template,
+        "expression": model.generate({name: factors[name] for name in EXPRESSION_FACTORS}) - template,
+        "age": model.generate({AGE: factors[AGE]}) - template,
+    }
+    # Details ride on the expression (a smile moves and deepens the folds), so each family is
+    # measured against the same expression and age without it.
+    plain = model.generate(coupling)
+    for name in DETAIL_FACTORS:
+        out[name] = model.generate(coupling | shape | {name: factors[name]}) - plain
+    out["all details"] = model.generate(coupling | shape | {name: factors[name] for name in DETAIL_FACTORS}) - plain
+    return out
+
+
+@dataclass
+class DifficultyReport:
+    """What :func:`difficulty` measured.  Errors are means over the held-out meshes.
+
+    Attributes
+    ----------
+    components : tuple of int
+        The PCA sizes tried.
+    mean_face : dict
+        ``{"L1": ..., "DAME": ...}`` of the training mean as the prediction of every held-out
+        mesh: L1 x 10^-3 and DAME x 10^-2 in the aligned frame (the paper's units).
+    pca : dict of str -> (len(components),) array
+        ``"L1"``, ``"DAME"`` of whole-mesh Euclidean PCA, and ``"L1 share"``, ``"DAME share"``:
+        the same over the mean face's.
+    bands : dict of str -> dict
+        For ``"low"`` and ``"high"``: PCA fitted to that band's deformations alone, with the
+        band's mean as reference: ``"L1"``, ``"DAME"``, their shares and ``"energy left"`` (the
+        held-out band energy PCA leaves, over the band's energy about the training mean).
+    detail_energy_left : (len(components),) array
+        The share of held-out detail energy (detail alone, identity and expression at the mean)
+        that PCA fitted on other people's detail leaves.
+    family_bands : dict of str -> (float, float)
+        Each family's energy share in the low and the high band (``family_deformations``, summed
+        over the data set).
+    high_band_share : dict of str -> float
+        Each family's high-band energy over the data set's (the families overlap and interact, so
+        the shares need not sum to 1).
+    jaw : dict
+        ``"chin miss mm"``: the distance at the chin between the vertex-space midpoint of a closed
+        and a fully open jaw and the jaw opened half way; ``"dr error"`` and ``"dr error plain"``:
+        DR round-trip error of the open jaw against the closed face, with and without refinement,
+        over the open jaw's displacement.
+    settings : dict
+        The call's arguments and the resulting split sizes.
+    """
+
+    components: tuple
+    mean_face: dict
+    pca: dict
+    bands: dict
+    detail_energy_left: np.ndarray
+    family_bands: dict
+    high_band_share: dict
+    jaw: dict
+    settings: dict = field(default_factory=dict)
+
+    def markdown(self) -> str:
+        """The report as three markdown tables (PCA by components; band energies; the jaw)."""
+        c = self.components
+        head = "| components | " + " | ".join(str(k) for k in c) + " |\n|---|" + "---|" * len(c) + "\n"
+        rows = [
+            ("whole mesh, L1 left", self.pca["L1 share"]),
+            ("whole mesh, DAME left", self.pca["DAME share"]),
+            ("low band, energy left", self.bands["low"]["energy left"]),
+            ("high band, energy left", self.bands["high"]["energy left"]),
+            ("detail alone, energy left", self.detail_energy_left),
+        ]
+        pca = head + "".join(f"| {name} | " + " | ".join(f"{100 * v:.1f} %" for v in values) + " |\n"
+                             for name, values in rows)
+        families = "| family | low band | high band | share of the high band |\n|---|---|---|---|\n" + "".join(
+            f"| {name} | {100 * low:.1f} % | {100 * high:.1f} % | "
+            + (f"{100 * self.high_band_share[name]:.1f} % |" if name in self.high_band_share else "– |") + "\n"
+            for name, (low, high) in self.family_bands.items())
+        jaw = (f"Vertex-space midpoint of a closed and a {JAW_MAX_ANGLE:g}° open jaw: {self.jaw['chin miss mm']:.2f} mm "
+               f"from the {JAW_MAX_ANGLE / 2:g}° jaw at the chin. DR round trip of the open jaw: "
+               f"{100 * self.jaw['dr error plain']:.1f} % without refinement, "
+               f"{100 * self.jaw['dr error']:.2f} % with {self.settings['refine']} steps.\n")
+        mean = (f"Mean face on held-out people: L1 {self.mean_face['L1']:.2f} ×10⁻³, "
+                f"DAME {self.mean_face['DAME']:.3f} ×10⁻².\n")
+        return mean + "\n" + pca + "\n" + families + "\n" + jaw
+
+
+def _energy_left(test, rec, mean):
+    return float(((test - rec) ** 2).sum() / ((test - mean) ** 2).sum())
+
+
+def _pca_curve(train, test, components):
+    """Reconstructions of ``test`` (T, d) by PCA of ``train`` at each size in ``components``."""
+    mean, basis = pca_fit(train, max(components))
+    return mean, [pca_reconstruct(test, mean, basis[:k]) for k in components]
+
+
+def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fraction: float = 0.25,
+               n_detail_people: int = 400, k: int | None = None, refine: int = DEFAULT_REFINE,
+               seed: int = 0) -> DifficultyReport:
+    """Measure how hard a synthetic data set is for linear models, on held-out people.
+
+    Parameters
+    ----------
+    ds : FaceDataset, optional
+        Synthetic faces (with their ``model`` and ``factors``); default
+        ``synthetic_faces(400, seed=0)``: 80 people in 5 expressions.
+    components : sequence of int
+        PCA sizes to try; each at most the number of training meshes minus one.
+    test_fraction : float
+        Share of the people held out, in ``(0, 1)``; PCA is fitted on the others.
+    n_detail_people : int
+        People drawn (``sample_identities``) to measure the detail alone, split the same way.
+    k : int, optional
+        Eigenvectors in the low band; default ``default_k(n)``.
+    refine : int
+        DR refinement steps for the jaw round trip.
+    seed : int
+        Seeds the split of people and the detail draw.
+
+    Returns
+    -------
+    DifficultyReport
+
+    Notes
+    -----
+    Meshes are aligned as the pipeline aligns them (``align`` to the template: one scale for the
+    whole set), so L1 and DAME are in the paper's units.  Whole-mesh PCA is fitted on the training
+    people's meshes flattened to :math:`3n` coordinates; a held-out mesh's reconstruction is its
+    projection onto the mean plus the first components.  Per band, the band of every mesh is
+    taken with the eigenbasis of the training mean (:math:`\\hat P = P - \\bar P` split as in the
+    pipeline) and PCA runs on that band alone.  Energies are sums of squares of coordinates; band
+    energies use the mass matrix (``SpectralBasis.energy_fractions``).
+    """
+    if ds is None:
+        ds = synthetic_faces(400, seed=0)
+    if ds.model is None or not ds.factors:
+        raise ValueError("difficulty needs a synthetic data set (with its model and factors), "
+                         "not a loaded folder")
+    if not 0.0 < test_fraction < 1.0:
+        raise ValueError(f"test_fraction must lie in (0, 1), got {test_fraction}")
+    model = ds.model
+    components = tuple(int(c) for c in components)
+    train, _, test = train_val_test_split(ds, (1.0 - test_fraction, 0.0, test_fraction), seed=seed)
+    if max(components) > len(train) - 1:
+        raise ValueError(f"components up to {max(components)} need at least {max(components) + 1} training "
+                         f"meshes, got {len(train)}")
+    P, _ = align(ds.vertices, reference=model.template)
+    F = ds.faces
+    n = ds.n_vertices
+    flat = P.reshape(len(P), -1)
+
+    # whole-mesh PCA against the mean face
+    mean, recs = _pca_curve(flat[train], flat[test], components)
+    truth = P[test]
+    mean_mesh = mean.reshape(n, 3)
+
+    def scores(Q):
+        return float(l1_error(truth, Q, reduce="all") * 1e3), float(np.mean(dame(truth, Q, F)) * 1e2)
+
+    ref_l1, ref_dame = scores(np.broadcast_to(mean_mesh, truth.shape))
+    pca_scores = np.array([scores(r.reshape(truth.shape)) for r in recs])
+    pca = {"L1": pca_scores[:, 0], "DAME": pca_scores[:, 1],
+           "L1 share": pca_scores[:, 0] / ref_l1, "DAME share": pca_scores[:, 1] / ref_dame}
+
+    # per band, with the training mean's eigenbasis
+    basis = SpectralBasis.from_mesh(mean_mesh, F, default_k(n) if k is None else k)
+    low, high = basis.split(P - mean_mesh)
+    bands = {}
+    for name, band in (("low", low), ("high", high)):
+        X = band.reshape(len(P), -1)
+        band_mean, band_recs = _pca_curve(X[train], X[test], components)
+        band_truth = mean_mesh + band[test]
+        ref = mean_mesh + band_mean.reshape(n, 3)
+        l1_ref = l1_error(band_truth, np.broadcast_to(ref, band_truth.shape), reduce="all")
+        dame_ref = np.mean(dame(band_truth, np.broadcast_to(ref, band_truth.shape), F))
+        l1 = np.array([l1_error(band_truth, mean_mesh + r.reshape(band_truth.shape),
+                                reduce="all") for r in band_recs])
+        dm = np.array([np.mean(dame(band_truth, mean_mesh + r.reshape(band_truth.shape), F)) for r in band_recs])
+        bands[name] = {"L1": l1 * 1e3, "DAME": dm * 1e2, "L1 share": l1 / l1_ref, "DAME share": dm / dame_ref,
+                       "energy left": np.array([_energy_left(X[test], r, band_mean) for r in band_recs])}
+
+    # the detail alone, on many people, split the same way
+    people = sample_identities(n_detail_people, seed + 1)
+    detail_only = {name: people[name] for name in model.detail_parameters + DETAIL_FACTORS + (AGE,)}
+    D = (model.generate(detail_only) - model.generate({AGE: people[AGE]})).reshape(n_detail_people, -1)
+    d_train, _, d_test = train_val_test_split(n_detail_people, (1.0 - test_fraction, 0.0, test_fraction), seed=seed)
+    d_mean, d_recs = _pca_curve(D[d_train], D[d_test], components)
+    detail_left = np.array([_energy_left(D[d_test], r, d_mean) for r in d_recs])
+
+    # energy of each family in each band, with the template's eigenbasis (the default split)
+    template_basis = SpectralBasis.from_mesh(model.template, F, default_k(n) if k is None else k)
+    parts = family_deformations(model, ds.factors)
+    family_bands, high_energy = {}, {}
+    for name, Dm in parts.items():
+        energy = np.einsum("bnc,n,bnc->b", Dm, template_basis.mass, Dm)
+        live = energy > 0
+        if not live.any():
+            continue
+        fractions = template_basis.energy_fractions(Dm[live])
+        low_share = float((fractions[:, 0] * energy[live]).sum() / energy[live].sum())
+        family_bands[name] = (low_share, 1.0 - low_share)
+        high_energy[name] = float(((1.0 - fractions[:, 0]) * energy[live]).sum())
+    whole = model.generate(ds.factors) - model.template
+    whole_energy = np.einsum("bnc,n,bnc->b", whole, template_basis.mass, whole)
+    whole_high = float(((1.0 - template_basis.energy_fractions(whole)[:, 0]) * whole_energy).sum())
+    high_share = {name: energy / whole_high for name, energy in high_energy.items()}
+
+    # the jaw: a rotation is not linear in positions
+    closed = model.template
+    opened = model.generate({"jaw_open": 1.0})
+    half = model.generate({"jaw_open": 0.5})
+    chin = int(np.argmin(closed[:, 1] - 1e3 * (np.abs(closed[:, 0]) > 5.0)))  # lowest midline vertex
+    miss = float(np.linalg.norm(0.5 * (closed + opened) - half, axis=1)[chin])
+    dr = DeformationRepresentation(closed, F)
+    features = dr.encode(opened)
+    centre = opened.mean(axis=0)  # DR stores no translation: place the result where the truth is
+    size = np.linalg.norm(opened - closed)
+    jaw = {"chin miss mm": miss,
+           "dr error": float(np.linalg.norm(dr.decode(features, refine=refine, centroid=centre) - opened) / size),
+           "dr error plain": float(np.linalg.norm(dr.decode(features, centroid=centre) - opened) / size)}
+
+    settings = {"meshes": len(ds), "people": int(len(np.unique(ds.identity))) if ds.identity is not None else len(ds),
+                "train meshes": len(train), "test meshes": len(test), "n_vertices": n, "k": basis.k,
+                "refine": refine, "detail people": n_detail_people, "seed": seed}
+    return DifficultyReport(components, {"L1": ref_l1, "DAME": ref_dame}, pca, bands, detail_left,
+                            family_bands, high_share, jaw, settings)
