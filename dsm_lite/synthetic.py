@@ -101,8 +101,10 @@ AGE = "age"
 
 #: Shape parameters of the details: ``name: (low, high, default)``, drawn uniformly per face.
 #: Spacings are wavelengths in edge lengths of the template; offsets are in mm, angles in degrees;
-#: counts are the (continuous) number of lines a family spans; ``skin_seed`` (an integer) draws
-#: the skin field.
+#: counts are the (continuous) number of lines a family spans; ``wrinkle_irregularity`` scales how
+#: far each line strays from the family's regular pattern (0: evenly spaced lines of one length and
+#: depth) in the way the integer ``wrinkle_seed`` draws; ``skin_seed`` (an integer) draws the skin
+#: field.
 DETAIL_SHAPE = {
     "forehead_spacing": (5.5, 7.0, 6.25),
     "forehead_count": (2.0, 3.5, 3.0),
@@ -124,6 +126,7 @@ DETAIL_SHAPE = {
     "nasolabial_curve": (-1.0, 1.0, 0.0),
     "nasolabial_length": (0.7, 1.3, 1.0),
     "nasolabial_asymmetry": (-3.0, 3.0, 0.0),
+    "wrinkle_irregularity": (0.5, 1.0, 0.75),
 }
 SKIN_SEED, WRINKLE_SEED = "skin_seed", "wrinkle_seed"
 
@@ -329,10 +332,11 @@ def _jaw_weight(t):
 MAX_LINES = {"forehead": 5, "glabella": 2, "crows": 4}
 
 
-def _line_variation(seeds):
-    """Each person's own irregularity of every line, drawn from their ``wrinkle_seed``: (C, E)
-    arrays of offsets across the line (in wavelengths), shifts along it (mm), length factors,
-    depth factors and turns (degrees), for each family of ``MAX_LINES``."""
+def _line_variation(seeds, irregularity):
+    """Each person's own irregularity of every line, drawn from their ``wrinkle_seed`` and scaled
+    by their ``wrinkle_irregularity`` (C, 1): (C, E) arrays of offsets across the line (in
+    wavelengths), shifts along it (mm), length factors, depth factors and turns (degrees), for
+    each family of ``MAX_LINES``."""
     out = {}
     for family, E in MAX_LINES.items():
         sides = 2 if family != "forehead" else 1
@@ -340,13 +344,13 @@ def _line_variation(seeds):
         for seed in seeds:
             rng = np.random.default_rng([int(seed), 11, len(out)])
             rows.append(rng.uniform(0.0, 1.0, (5, sides * E)))
-        u = np.stack(rows)  # (C, 5, elements)
+        u = 2.0 * np.stack(rows) - 1.0  # (C, 5, elements), uniform in [-1, 1]
         out[family] = {
-            "across": 0.8 * u[:, 0] - 0.4,
-            "along": 40.0 * u[:, 1] - 20.0,
-            "length": 0.4 + 1.0 * u[:, 2],
-            "depth": 0.4 + 0.6 * u[:, 3],
-            "turn": 24.0 * u[:, 4] - 12.0,
+            "across": 0.2 * irregularity * u[:, 0],
+            "along": 20.0 * irregularity * u[:, 1],
+            "length": 1.0 + 0.6 * irregularity * u[:, 2],
+            "depth": 1.0 - 0.3 * irregularity * (1.0 + u[:, 3]),
+            "turn": 12.0 * irregularity * u[:, 4],
         }
     return out
 
@@ -399,7 +403,7 @@ def _glabella_lines(s, t, d, count, angle, offset, brow, vary):
     d3 = d[..., None]
     t0 = (34.0 + offset + brow)[..., None]
     lean = np.tan(np.deg2rad(side[:, None] * (angle[..., None] + vary["turn"][..., None])))
-    position = side[:, None] * (0.35 + 0.6 * j[:, None] + 0.25 * vary["across"][..., None]) * d3
+    position = side[:, None] * (0.35 + j[:, None] + 0.5 * vary["across"][..., None]) * d3
     along = t - t0 - vary["along"][..., None] * 0.25
     across = s - position - lean * along
     weight = (vary["depth"] * _count_weight(j, count))[..., None]
@@ -407,9 +411,9 @@ def _glabella_lines(s, t, d, count, angle, offset, brow, vary):
 
 
 def _crows_feet(s, t, d, count, angle, radius, asymmetry, spread, vary):
-    """Fans of ``count`` lines radiating from the outer corner of each eye, about ``d`` apart at
-    ``radius`` mm from the corner, turned by ``angle`` (degrees; the left fan by ``asymmetry``
-    degrees more), each line with its own turn, extent and depth (``vary``)."""
+    """Fans of ``count`` lines radiating from the outer corner of each eye, from ``radius`` mm out
+    (where they are ``d`` apart, and further apart beyond), turned by ``angle`` (degrees; the left
+    fan by ``asymmetry`` degrees more), each line with its own turn, extent and depth (``vary``)."""
     E = MAX_LINES["crows"]
     j = np.arange(2 * E) % E
     side = np.where(np.arange(2 * E) < E, 1.0, -1.0)
@@ -420,9 +424,10 @@ def _crows_feet(s, t, d, count, angle, radius, asymmetry, spread, vary):
     turn = angle[..., None] + 0.5 * (1.0 - side[:, None]) * asymmetry[..., None] + vary["turn"][..., None]
     ray = np.deg2rad(turn) + (j[:, None] - 0.5 * (count3 - 1.0)) * d3 / r3
     phi = np.arctan2(dy, dx) - ray
-    across, along = r * np.sin(phi), r * np.cos(phi) - r3 - 0.25 * vary["along"][..., None]
+    half = 0.4 * r3 * vary["length"][..., None]
+    across, along = r * np.sin(phi), r * np.cos(phi) - r3 - half - 0.1 * vary["along"][..., None]
     weight = (vary["depth"] * _count_weight(j, count))[..., None]
-    fan = _grooves(across, along, 0.45 * r3 * vary["length"][..., None], d3) * (np.cos(phi) > 0)
+    fan = _grooves(across, along, half, d3) * (np.cos(phi) > 0)
     return (weight * fan).sum(axis=-2)
 
 
@@ -661,9 +666,14 @@ def _triangulate(uv, n_lattice, segments):
     return F
 
 
+#: Length (mm) of lip next to each mouth corner whose jaw weight is left free.
+_CORNER_FREE = 8.0
+
+
 def _jaw_skinning(uv, F, side):
     """Smooth jaw skinning weights: 1 on the lower lip and chin, 0 above the mouth, biharmonic in
-    between (on the flat parameter mesh, so they do not depend on the face's shape).
+    between (on the flat parameter mesh, so they do not depend on the face's shape), free near
+    the mouth corners.
 
     ``side`` is +1 on the slit's upper copies, -1 on its lower copies and 0 elsewhere.  Biharmonic
     weights join the fixed regions with continuous slopes (harmonic ones would kink there); they
@@ -673,10 +683,13 @@ def _jaw_skinning(uv, F, side):
     V = np.column_stack([uv, np.zeros(len(uv))])
     L = cotan_laplacian(V, F)
     Q = (L @ scipy.sparse.diags(1.0 / mass_matrix(V, F).diagonal()) @ L).tocsr()
-    inside = (np.abs(s) < MOUTH_CORNER - 3.0) & (side == 0)
+    # The lips are pinned only away from the corners, so that the weight turns round each corner
+    # over several edges rather than jumping at the corner vertex (a strain no surface
+    # representation could carry).
+    inside = np.abs(s) < MOUTH_CORNER - _CORNER_FREE
     beyond = np.maximum(np.abs(s) - MOUTH_CORNER, 0.0)
-    one = (side < 0) | (inside & (t < MOUTH_T)) | (t < MOUTH_T - 8.0 - 0.8 * beyond)
-    zero = (side > 0) | (inside & (t > MOUTH_T)) | (t > -28.0)
+    one = (inside & ((side < 0) | ((side == 0) & (t < MOUTH_T)))) | (t < MOUTH_T - 8.0 - 0.8 * beyond)
+    zero = (inside & ((side > 0) | ((side == 0) & (t > MOUTH_T)))) | (t > -28.0)
     fixed = one | zero
     w = one.astype(np.float64)
     free = ~fixed
@@ -901,7 +914,7 @@ class SyntheticFaceModel:
             "skin_texture": lambda g: _skin_field(s, t, h * DETAIL_WAVELENGTH * 0.95, g[SKIN_SEED][:, 0]),
         }
         g = {**{name: f[name] for name in self.detail_parameters}, **e}
-        vary = _line_variation(f[WRINKLE_SEED][:, 0])
+        vary = _line_variation(f[WRINKLE_SEED][:, 0], f["wrinkle_irregularity"])
         patterns = {}
         for name, family in families.items():
             if np.any(f[name] != 0.0):

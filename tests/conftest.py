@@ -48,3 +48,9 @@ def shape_stack():
         ]
     )
     return P, F
+
+
+@pytest.fixture(scope="session")
+def igl():
+    """libigl, the independent oracle for the Laplacian and mass matrices."""
+    return pytest.importorskip("igl")

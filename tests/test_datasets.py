@@ -7,14 +7,24 @@ import scipy.sparse.linalg
 
 from dsm_lite.datasets import (
     AGE_DETAIL_GAIN,
-    DETAIL_WAVELENGTH,
+    DETAIL_DEPTH,
+    DETAIL_SHAPE,
+    EXCLUSIVE_EXPRESSIONS,
+    EXPRESSION_DETAIL_GAIN,
+    EXPRESSION_FACTORS,
+    EXPRESSION_RANGE,
+    JAW_MAX_ANGLE,
     FaceDataset,
     SyntheticFaceModel,
     graded_rectangle,
     load_mesh_folder,
+    sample_expressions,
+    sample_factors,
+    sample_identities,
     synthetic_faces,
     train_val_test_split,
 )
+from dsm_lite.synthetic import JAW_HINGE, MOUTH_CORNER, MOUTH_T, _slit_distance
 from dsm_lite.laplacian import cotan_laplacian, mass_matrix
 from dsm_lite.mesh import edge_face_counts, face_areas, face_normals, save_mesh, validate_mesh, vertex_normals
 
@@ -43,8 +53,8 @@ def region(model, predicate):
 # template
 
 
-@pytest.mark.parametrize("n", [200, 999, 3500, 15000])
-def test_template_has_exactly_the_requested_vertices_and_is_a_valid_disc(n):
+@pytest.mark.parametrize("n", [200, 999, 3500, 15000, 50000])
+def test_template_has_exactly_the_requested_vertices_and_is_a_disc_with_a_mouth_slit(n):
     model = SyntheticFaceModel(n)
     V, F = validate_mesh(model.template, model.faces)
     assert V.shape == (n, 3) and V.dtype == np.float64
@@ -53,11 +63,70 @@ def test_template_has_exactly_the_requested_vertices_and_is_a_valid_disc(n):
     assert np.unique(F).size == n  # no unreferenced vertex
     edges, counts = edge_face_counts(F)
     assert counts.max() == 2
-    assert n - len(edges) + len(F) == 1  # Euler characteristic of a disc
+    assert n - len(edges) + len(F) == 0  # Euler characteristic of a disc with one hole
     # Consistent orientation: every directed edge occurs once, so neighbours traverse it oppositely.
     directed = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     assert len(np.unique(directed, axis=0)) == len(directed)
     assert (face_normals(V, F)[:, 2] > 0).all()  # facing the viewer at +z
+    # Two boundary loops: the rim, and the slit between the lips (both copies of its vertices).
+    boundary = np.unique(edges[counts == 1])
+    slit = np.concatenate([model.slit_upper, model.slit_lower])
+    assert np.isin(slit, boundary).all()
+    assert len(model.slit_upper) == len(model.slit_lower) >= 1
+
+
+def test_the_slit_copies_coincide_at_rest_and_part_when_the_jaw_opens(model):
+    up, low = model.slit_upper, model.slit_lower
+    np.testing.assert_array_equal(model.uv[up], model.uv[low])
+    np.testing.assert_array_equal(model.template[up], model.template[low])
+    # no face joins the two lips across the slit
+    joined = np.isin(model.faces, up).any(axis=1) & np.isin(model.faces, low).any(axis=1)
+    assert not joined.any()
+    # the slit runs between the mouth corners, on the line between the lips
+    s, t = model.uv[up].T
+    assert np.abs(s).max() < MOUTH_CORNER and np.allclose(t, MOUTH_T)
+    opened = model.generate({"jaw_open": 1.0})
+    gap = np.linalg.norm(opened[up] - opened[low], axis=1)
+    assert gap.max() > 25.0  # a wide open mouth at the middle (mm)
+    assert gap[np.argmin(np.abs(s))] == pytest.approx(gap.max(), rel=0.1)
+
+
+def test_jaw_weights_are_one_on_the_lower_lip_zero_on_the_upper_and_smooth(model):
+    w = model.jaw_weights
+    assert w.min() >= 0.0 and w.max() <= 1.0
+    np.testing.assert_array_equal(w[model.slit_lower], 1.0)
+    np.testing.assert_array_equal(w[model.slit_upper], 0.0)
+    assert w[nearest(model, 0, -85)] == 1.0 and w[nearest(model, 0, 0)] == 0.0
+    # smooth: away from the slit, neighbouring weights differ by little
+    edges, _ = edge_face_counts(model.faces)
+    far = (_slit_distance(model.uv[edges[:, 0]]) > 4 * model.edge_length)
+    assert np.abs(np.diff(w[edges[far]], axis=1)).max() < 0.2
+
+
+def test_jaw_opening_is_a_rotation_of_the_lower_face_about_the_hinge(model):
+    # Where the weight is 1 the mesh turns rigidly by the documented angle about the hinge axis.
+    for value in (0.4, 1.0):
+        opened = model.generate({"jaw_open": value})
+        rigid = model.jaw_weights == 1.0
+        A, B = model.template[rigid], opened[rigid]
+        angle = np.deg2rad(JAW_MAX_ANGLE * value)
+        hinge = np.array([0.0, *JAW_HINGE])
+        c, s_ = np.cos(angle), np.sin(angle)
+        R = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+        np.testing.assert_allclose(B, (A - hinge) @ R.T + hinge, atol=1e-9)
+        # and the upper face does not move at all
+        still = model.jaw_weights == 0.0
+        np.testing.assert_array_equal(opened[still], model.template[still])
+
+
+def test_vertex_interpolation_misses_the_half_open_jaw(model):
+    closed, opened, half = (model.generate({"jaw_open": a}) for a in (0.0, 1.0, 0.5))
+    chin = nearest(model, 0, -88)
+    miss = np.linalg.norm(0.5 * (closed + opened)[chin] - half[chin])
+    # the chord of a 25 degree arc of radius r falls r (1 - cos 12.5 deg) short of the arc
+    r = np.linalg.norm(closed[chin, 1:] - np.array(JAW_HINGE))
+    assert miss == pytest.approx(r * (1 - np.cos(np.deg2rad(JAW_MAX_ANGLE / 2))), rel=1e-6)
+    assert miss > 1.0
 
 
 def test_template_triangles_are_well_shaped(model):
@@ -91,17 +160,17 @@ def test_model_is_deterministic_per_seed():
 def test_generate_shapes_and_mean(small_model):
     m = small_model
     assert np.array_equal(m.generate(), m.template)
-    assert np.array_equal(m.generate({name: 0.0 for name in m.factor_names}), m.template)
+    assert np.array_equal(m.generate(m.defaults()), m.template)
     assert m.generate({"chin": 1.0}).shape == (800, 3)
     assert m.generate({"chin": [1.0, 2.0], "age": 0.5}).shape == (2, 800, 3)
     assert m.generate({"chin": [1.0]}).shape == (1, 800, 3)
+    assert set(m.defaults()) == set(m.parameter_names)
 
 
 def test_generate_batch_matches_one_at_a_time(small_model):
-    rng = np.random.default_rng(0)
-    factors = {name: rng.uniform(0, 1, 5) for name in small_model.factor_names}
+    factors = sample_factors(12, n_expressions=3, seed=4)
     batch = small_model.generate(factors)
-    for b in range(5):
+    for b in range(12):
         single = small_model.generate({name: v[b] for name, v in factors.items()})
         np.testing.assert_allclose(batch[b], single, rtol=0, atol=1e-12)
 
@@ -141,6 +210,18 @@ def test_nose_size_swells_the_nose_only(model):
     assert np.abs(D[far]).max() < 0.01
 
 
+def test_eye_spacing_moves_the_eyes_apart_nonlinearly(model):
+    # Moving the right eye outwards deepens the surface on its outer side and fills its inner
+    # side; the displacement is not linear in the factor (a moved bump is not a scaled one).
+    D1, D2 = model.factor_deformation("eye_spacing", 1.0), model.factor_deformation("eye_spacing", 2.0)
+    assert np.abs(D2 - 2 * D1).max() > 0.05 * np.abs(D1).max()
+    height = normal_height(model, D2)
+    s, t = model.uv.T
+    eye = (s > 10) & (s < 60) & (t > 8) & (t < 25)
+    deeper, filled = s[eye][np.argmin(height[eye])], s[eye][np.argmax(height[eye])]
+    assert deeper > 32.0 > filled and height[eye].min() < -0.5
+
+
 def test_chin_and_cheek_fullness_push_outwards(model):
     N = vertex_normals(model.template, model.faces)
     chin, cheek = nearest(model, 0, -80), nearest(model, 40, -22)
@@ -149,8 +230,6 @@ def test_chin_and_cheek_fullness_push_outwards(model):
 
 
 def test_brow_height_raises_the_brow_ridge(model):
-    # Moving a ridge up pushes the surface out above its crest (t = 30 over the eyes) and lets it
-    # fall back below.
     N = vertex_normals(model.template, model.faces)
     D = (model.factor_deformation("brow_height") * N).sum(axis=1)
     above, crest, below = (nearest(model, 28, t) for t in (37, 30, 23))
@@ -164,7 +243,51 @@ def test_forehead_slope_tilts_the_forehead_back(model):
     assert np.abs(D[below]).max() < 0.01
 
 
-def test_detail_factors_are_small_local_and_linear(model):
+def test_mouth_corners_move_along_curved_paths(model):
+    corner = nearest(model, MOUTH_CORNER, MOUTH_T)
+    for name, up in (("smile", True), ("frown", False)):
+        path = np.stack([model.generate({name: a})[corner] for a in np.linspace(0, 1, 9)])
+        step = path[-1] - path[0]
+        assert (step[1] > 3.0) if up else (step[1] < -3.0), name
+        assert step[0] > (2.0 if up else 0.0), name  # outwards
+        # curved: the midpoint lies off the chord between the ends
+        off = np.linalg.norm(path[4] - 0.5 * (path[0] + path[-1]))
+        assert off > 0.05 * np.linalg.norm(step), name
+
+
+def test_expressions_act_where_they_should(model):
+    N = vertex_normals(model.template, model.faces)
+    brow, forehead_top = nearest(model, 28, 32), nearest(model, 0, 92)
+    raised = model.factor_deformation("brow_raise")
+    assert raised[brow, 1] > 4.0 and abs(raised[forehead_top, 1]) < 0.5 * raised[brow, 1]
+    puff = model.factor_deformation("cheek_puff")
+    cheek = nearest(model, 44, -44)
+    assert puff[cheek] @ N[cheek] > 5.0
+    pout = model.factor_deformation("pucker")
+    lip = nearest(model, 0, MOUTH_T + 3)
+    assert pout[lip] @ N[lip] > 4.0
+    inner = nearest(model, 12, 30)
+    knit = model.factor_deformation("brow_furrow")
+    assert knit[inner, 0] < -1.0  # towards the midline
+    lids = model.factor_deformation("squint")
+    lower_lid = nearest(model, 32, 6)
+    assert lids[lower_lid, 1] > 1.5
+    lower = region(model, lambda s, t: t < -30)
+    for name in ("brow_raise", "brow_furrow", "squint"):
+        assert np.abs(model.factor_deformation(name)[lower]).max() < 0.05, name
+
+
+def test_expressions_keep_every_triangle_the_right_way_round(model):
+    # Extreme combinations still give a valid surface: no triangle flips against the template.
+    full = {name: 1.0 for name in model.expression_factors}
+    for combo in (full, {**full, "jaw_open": 0.0}, {"smile": 1.0, "jaw_open": 1.0, "squint": 1.0},
+                  {"pucker": 1.0, "brow_furrow": 1.0, "brow_raise": 1.0}):
+        P = model.generate(combo | {"face_width": 2.0, "jaw_width": -2.0, "eye_spacing": 2.0})
+        n0, n1 = face_normals(model.template, model.faces), face_normals(P, model.faces)
+        assert (np.einsum("fc,fc->f", n0, n1) > 0.0).all(), combo
+
+
+def test_detail_factors_are_small_local_and_linear_in_depth(model):
     supports = {
         "forehead_lines": lambda s, t: t < 20,
         "glabella_lines": lambda s, t: (np.abs(s) > 40) | (t < 0),
@@ -180,18 +303,66 @@ def test_detail_factors_are_small_local_and_linear(model):
             assert np.abs(D[outside]).max() < 0.01 * np.abs(D).max(), name
 
 
-def test_detail_wavelength_is_about_six_edges():
-    # The forehead lines along the midline cross zero every half wavelength.
+def normal_height(model, D):
+    return (D * vertex_normals(model.template, model.faces)).sum(axis=1)
+
+
+def test_detail_shape_parameters_move_space_and_count_the_lines(model):
+    """The forehead lines' zero crossings on the midline: offset moves them, spacing spaces them,
+    count adds lines (each one a groove between raised shoulders)."""
+    s, t = model.uv.T
+    pick = (np.abs(s) < model.edge_length) & (t > 40) & (t < 92)
+    order = np.argsort(t[pick])
+
+    def grooves(**shape):
+        params = {"forehead_lines": 1.0, "forehead_tilt": 0.0, "forehead_bow": 0.0,
+                  "wrinkle_irregularity": 0.0} | shape
+        h = normal_height(model, model.generate(params) - model.template)[pick][order]
+        y = t[pick][order]
+        minima = (h[1:-1] < h[:-2]) & (h[1:-1] < h[2:]) & (h[1:-1] < -0.15)
+        return y[1:-1][minima]
+
+    base = grooves()
+    assert len(base) == 3  # the default count
+    moved = grooves(forehead_offset=5.0)
+    assert len(moved) == 3 and np.median(moved - base) == pytest.approx(5.0, abs=model.edge_length)
+    wide, narrow = np.diff(grooves(forehead_spacing=7.0)).mean(), np.diff(grooves(forehead_spacing=5.5)).mean()
+    assert wide > narrow + 2.0
+    assert len(grooves(forehead_count=2.0)) == 2
+
+
+def test_irregularity_moves_each_line_its_own_way(model):
+    regular = {"forehead_lines": 1.0, "wrinkle_irregularity": 0.0}
+    a, b = (model.generate(regular | {"wrinkle_seed": seed}) for seed in (1, 2))
+    np.testing.assert_array_equal(a, b)  # without irregularity the seed does nothing
+    a, b = (model.generate(regular | {"wrinkle_seed": seed, "wrinkle_irregularity": 1.0}) for seed in (1, 2))
+    assert np.abs(a - b).max() > 0.2
+
+
+def test_every_person_has_other_wrinkles(model):
+    people = sample_identities(6, seed=0)
+    detail = {name: people[name] for name in model.detail_parameters + model.high_factors}
+    D = model.generate(detail) - model.template
+    H = np.stack([normal_height(model, d) for d in D])
+    corr = np.corrcoef(H)
+    assert np.abs(corr[np.triu_indices(6, 1)]).max() < 0.7  # not one pattern rescaled
+
+
+def test_detail_wavelengths_stay_within_what_dr_carries():
+    # The forehead lines along the midline: minima (grooves) at least about 5 edges apart.
     for n in (2500, 8000):
         m = SyntheticFaceModel(n)
         s, t = m.uv.T
-        pick = (np.abs(s) < m.edge_length) & (t > 50) & (t < 75)
+        pick = (np.abs(s) < m.edge_length) & (t > 40) & (t < 92)
         order = np.argsort(t[pick])
-        height = (m.factor_deformation("forehead_lines") * vertex_normals(m.template, m.faces)).sum(1)
-        y, h = t[pick][order], height[pick][order]
-        crossings = y[:-1][np.sign(h[:-1]) != np.sign(h[1:])]
-        spacing = np.diff(crossings).mean()
-        assert spacing == pytest.approx(0.5 * DETAIL_WAVELENGTH * m.edge_length, rel=0.25)
+        for spacing in (DETAIL_SHAPE["forehead_spacing"][0], DETAIL_SHAPE["forehead_spacing"][1]):
+            D = m.generate({"forehead_lines": 1.0, "forehead_spacing": spacing, "forehead_tilt": 0.0,
+                            "forehead_bow": 0.0, "wrinkle_irregularity": 0.0}) - m.template
+            h = normal_height(m, D)[pick][order]
+            y = t[pick][order]
+            minima = y[1:-1][(h[1:-1] < h[:-2]) & (h[1:-1] < h[2:]) & (h[1:-1] < -0.15)]
+            assert np.diff(minima).mean() == pytest.approx(spacing * m.edge_length, rel=0.15)
+    assert min(spec[0] for name, spec in DETAIL_SHAPE.items() if name.endswith("_spacing")) >= 5.5
 
 
 def test_age_removes_cheek_and_jaw_volume(model):
@@ -213,14 +384,28 @@ def test_age_deepens_details_by_the_documented_coupling(coupling):
         np.testing.assert_allclose(old, (1 + AGE_DETAIL_GAIN * coupling * age) * young, atol=1e-10)
 
 
+@pytest.mark.parametrize("coupling", [0.0, 1.0])
+def test_expressions_deepen_their_own_wrinkles(coupling):
+    m = SyntheticFaceModel(800, expression_coupling=coupling)
+    for detail, gains in EXPRESSION_DETAIL_GAIN.items():
+        for expression, gain in gains.items():
+            amp = m.detail_amplitude({detail: 1.0, expression: [0.0, 0.5, 1.0]})[detail]
+            expected = DETAIL_DEPTH[detail] * (1 + gain * coupling * np.array([0.0, 0.5, 1.0]))
+            np.testing.assert_allclose(amp, expected)
+            # and the mesh: the wrinkle rides on the expression, deeper by that factor
+            with_ = m.generate({detail: 1.0, expression: 1.0}) - m.generate({expression: 1.0})
+            without = m.factor_deformation(detail)
+            scale = np.linalg.norm(with_) / np.linalg.norm(without)
+            assert scale == pytest.approx(1 + gain * coupling, rel=0.15), (detail, expression)
+
+
 def test_age_volume_loss_does_not_depend_on_coupling():
     a, b = SyntheticFaceModel(800, age_coupling=0.0), SyntheticFaceModel(800, age_coupling=1.0)
     np.testing.assert_array_equal(a.factor_deformation("age"), b.factor_deformation("age"))
 
 
 @pytest.mark.slow
-def test_band_energy_low_factors_below_and_details_above_four_percent(model):
-    igl = pytest.importorskip("igl")
+def test_band_energy_identity_and_expression_below_details_above_four_percent(model, igl):
     V, F = model.template, model.faces
     L = -igl.cotmatrix(V, F)
     mass = igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI).diagonal()
@@ -231,7 +416,7 @@ def test_band_energy_low_factors_below_and_details_above_four_percent(model):
         return ((U.T @ (mass[:, None] * D)) ** 2).sum() / (mass[:, None] * D**2).sum()
 
     for name in model.low_factors + ("age",):
-        assert low_fraction(model.factor_deformation(name)) > 0.8, name
+        assert low_fraction(model.factor_deformation(name)) > 0.85, name
     for name in model.high_factors:
         assert low_fraction(model.factor_deformation(name)) < 0.2, name
 
@@ -241,6 +426,8 @@ def test_generate_rejects_bad_factors(small_model):
         small_model.generate({"nose_lenght": 1.0, "zzz": 0.0, "chin": 1.0})
     with pytest.raises(ValueError, match="age must lie in"):
         small_model.generate({"age": 1.5})
+    with pytest.raises(ValueError, match=r"jaw_open must lie in \[0, 1\]"):
+        small_model.generate({"jaw_open": -0.1})
     with pytest.raises(ValueError, match="share one length"):
         small_model.generate({"chin": [1, 2], "age": [0.1, 0.2, 0.3]})
     with pytest.raises(ValueError, match="finite"):
@@ -249,8 +436,16 @@ def test_generate_rejects_bad_factors(small_model):
         small_model.generate({"chin": np.zeros((2, 2))})
     with pytest.raises(ValueError, match="dict"):
         small_model.generate([("chin", 1.0)])
+    with pytest.raises(ValueError, match="detail depth crows_feet must be >= 0"):
+        small_model.generate({"crows_feet": -1.0})
+    with pytest.raises(ValueError, match="forehead_spacing must be > 0"):
+        small_model.generate({"forehead_spacing": 0.0})
+    with pytest.raises(ValueError, match="skin_seed must hold non-negative integers"):
+        small_model.generate({"skin_seed": 1.5})
     with pytest.raises(ValueError, match="unknown factor name 'nose'"):
         small_model.factor_deformation("nose")
+    with pytest.raises(ValueError, match="a detail shape parameter"):
+        small_model.factor_deformation("forehead_spacing")
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -258,6 +453,7 @@ def test_generate_rejects_bad_factors(small_model):
     ({"n_vertices": 60000}, "got 60000"),
     ({"n_vertices": 3500.0}, "integer"),
     ({"age_coupling": 1.5}, "age_coupling"),
+    ({"expression_coupling": -0.5}, "expression_coupling must be a number in"),
 ])
 def test_model_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -277,20 +473,52 @@ def test_synthetic_faces_shapes_and_types(faces):
     assert isinstance(faces, FaceDataset) and len(faces) == 40 and faces.n_vertices == 1200
     assert faces.vertices.shape == (40, 1200, 3) and faces.vertices.dtype == np.float64
     assert faces.faces.dtype == np.int64 and np.array_equal(faces.faces, faces.model.faces)
-    assert list(faces.factors) == list(SyntheticFaceModel.factor_names)
+    assert list(faces.factors) == list(SyntheticFaceModel.parameter_names)
     assert all(v.shape == (40,) and v.dtype == np.float64 for v in faces.factors.values())
     assert faces.rotations.shape == (40, 3, 3) and faces.translations.shape == (40, 3)
-    assert faces.names[:2] == ["face_0000", "face_0001"] and len(set(faces.names)) == 40
+    assert faces.names[:2] == ["face_0000_expr_0", "face_0000_expr_1"] and len(set(faces.names)) == 40
     validate_mesh(faces.vertices, faces.faces)
 
 
+def test_identities_times_expressions(faces):
+    # 40 meshes, 5 expressions each: 8 people; a person's meshes share every non-expression value
+    np.testing.assert_array_equal(faces.identity, np.repeat(np.arange(8), 5))
+    np.testing.assert_array_equal(faces.expression, np.tile(np.arange(5), 8))
+    for name in SyntheticFaceModel.parameter_names:
+        values = faces.factors[name].reshape(8, 5)
+        if name in EXPRESSION_FACTORS:
+            assert np.all(values[:, 0] == 0.0), name  # expression 0 is neutral
+        else:
+            assert np.all(values == values[:, :1]), name
+    expressive = np.stack([faces.factors[name] for name in EXPRESSION_FACTORS], axis=1)[faces.expression > 0]
+    assert (expressive > 0).any(axis=1).all()  # every other expression uses at least one factor
+
+
+def test_expression_draws_combine_but_respect_exclusions():
+    x = sample_expressions(4000, n_expressions=5, seed=3)
+    X = np.stack([x[name] for name in EXPRESSION_FACTORS], axis=1)
+    active = X > 0
+    used = active[np.arange(4000) % 5 > 0]
+    assert 0.25 < used.mean() < 0.45
+    assert (used.sum(axis=1) >= 2).mean() > 0.4  # combined expressions are common
+    lo, hi = EXPRESSION_RANGE
+    assert X[active].min() >= lo and X.max() <= hi
+    column = {name: i for i, name in enumerate(EXPRESSION_FACTORS)}
+    for a, b in EXCLUSIVE_EXPRESSIONS:
+        assert not (active[:, column[a]] & active[:, column[b]]).any(), (a, b)
+
+
 def test_synthetic_faces_factor_distributions():
-    f = synthetic_faces(n_meshes=400, n_vertices=300, seed=1).factors
-    for name in SyntheticFaceModel.low_factors:
-        assert abs(f[name].mean()) < 0.2 and 0.8 < f[name].std() < 1.2, name
-    for name in SyntheticFaceModel.high_factors:
+    f = synthetic_faces(n_meshes=2000, n_vertices=300, seed=1, n_expressions=5).factors
+    people = slice(None, None, 5)
+    for name in SyntheticFaceModel.identity_factors:
+        assert abs(f[name][people].mean()) < 0.2 and 0.8 < f[name][people].std() < 1.2, name
+    for name in SyntheticFaceModel.detail_factors:
         assert f[name].min() >= 0.5 and f[name].max() <= 1.0, name
+    for name, (low, high, _) in DETAIL_SHAPE.items():
+        assert f[name].min() >= low and f[name].max() <= high and np.ptp(f[name]) > 0.8 * (high - low), name
     assert 0 <= f["age"].min() < 0.05 and 0.95 < f["age"].max() <= 1
+    assert len(np.unique(f["skin_seed"][people])) == 400
 
 
 def test_synthetic_faces_are_deterministic_per_seed():
@@ -307,6 +535,7 @@ def test_the_first_faces_do_not_depend_on_how_many_are_drawn(faces):
     fewer = synthetic_faces(n_meshes=7, n_vertices=1200, seed=5)
     np.testing.assert_array_equal(fewer.vertices, faces.vertices[:7])
     np.testing.assert_array_equal(fewer.rotations, faces.rotations[:7])
+    np.testing.assert_array_equal(fewer.identity, faces.identity[:7])
     assert all(np.array_equal(fewer.factors[k], faces.factors[k][:7]) for k in fewer.factors)
 
 
@@ -331,16 +560,26 @@ def test_unrigid_faces_are_the_generator_output():
 
 def test_subset_keeps_everything_in_step(faces):
     sub = faces.subset(np.array([3, 7]))
-    assert len(sub) == 2 and sub.names == ["face_0003", "face_0007"]
+    assert len(sub) == 2 and sub.names == ["face_0000_expr_3", "face_0001_expr_2"]
     np.testing.assert_array_equal(sub.vertices, faces.vertices[[3, 7]])
     np.testing.assert_array_equal(sub.factors["age"], faces.factors["age"][[3, 7]])
     np.testing.assert_array_equal(sub.rotations, faces.rotations[[3, 7]])
+    np.testing.assert_array_equal(sub.identity, [0, 1])
+    np.testing.assert_array_equal(sub.expression, [3, 2])
 
 
-@pytest.mark.parametrize("kwargs", [{"n_meshes": 0}, {"n_meshes": 2.5}, {"n_vertices": 10},
-                                    {"age_coupling": -0.1}, {"max_angle": 200.0}, {"max_shift": -1.0}])
-def test_synthetic_faces_rejects_bad_arguments(kwargs):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("kwargs, match", [
+    ({"n_meshes": 0}, "n_meshes must be an integer >= 1, got 0"),
+    ({"n_meshes": 2.5}, "n_meshes must be an integer"),
+    ({"n_expressions": 0}, "n_expressions must be an integer >= 1"),
+    ({"n_vertices": 10}, r"n_vertices must be in \[200, 50000\]"),
+    ({"age_coupling": -0.1}, "age_coupling"),
+    ({"expression_coupling": 2.0}, "expression_coupling"),
+    ({"max_angle": 200.0}, r"max_angle must be in \[0, 180\]"),
+    ({"max_shift": -1.0}, "max_shift must be >= 0"),
+])
+def test_synthetic_faces_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
         synthetic_faces(**{"n_meshes": 2, "n_vertices": 300, **kwargs})
 
 
@@ -410,6 +649,27 @@ def test_split_sizes_disjoint_and_covering():
     assert [len(p) for p in train_val_test_split(7, (0.5, 0.25, 0.25))] == [3, 2, 2]
 
 
+def test_split_keeps_each_person_in_one_part():
+    ds = synthetic_faces(200, 300, seed=0)
+    train, val, test = train_val_test_split(ds)
+    assert (len(train), len(val), len(test)) == (170, 10, 20)
+    people = [set(ds.identity[part]) for part in (train, val, test)]
+    assert not (people[0] & people[1] or people[0] & people[2] or people[1] & people[2])
+    assert [len(p) for p in people] == [34, 2, 4]
+    # the same split from the identity array; an int treats every item as its own person
+    for a, b in zip(train_val_test_split(ds.identity), (train, val, test)):
+        np.testing.assert_array_equal(a, b)
+    loaded = FaceDataset(vertices=ds.vertices[:20], faces=ds.faces)
+    for a, b in zip(train_val_test_split(loaded), train_val_test_split(20)):
+        np.testing.assert_array_equal(a, b)
+    # uneven groups: the parts hold whole people
+    groups = np.array([0, 0, 0, 1, 2, 2, 3, 3, 3, 3, 4])
+    train, val, test = train_val_test_split(groups, (0.6, 0.2, 0.2), seed=1)
+    assert sorted(np.concatenate([train, val, test]).tolist()) == list(range(11))
+    for part in (val, test):
+        assert len(set(groups[part])) == 1 and set(np.flatnonzero(groups == groups[part][0])) == set(part)
+
+
 def test_split_is_deterministic_per_seed():
     a, b, c = train_val_test_split(50, seed=1), train_val_test_split(50, seed=1), train_val_test_split(50, seed=2)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
@@ -418,10 +678,12 @@ def test_split_is_deterministic_per_seed():
 
 @pytest.mark.parametrize("args, match", [
     ((0,), "n must be an integer >= 1"),
-    ((10.0,), "n must be an integer"),
+    ((10.0,), "an integer n >= 1, got 10.0"),
     ((10, (0.5, 0.5)), "three non-negative"),
     ((10, (1.2, -0.1, -0.1)), "three non-negative"),
     ((10, (0.5, 0.3, 0.3)), "sum to 1"),
+    ((np.array([0.5, 1.5]),), "1-D int array of identities"),
+    ((np.zeros((2, 2), dtype=int),), "1-D int array of identities"),
 ])
 def test_split_rejects_bad_arguments(args, match):
     with pytest.raises(ValueError, match=match):
