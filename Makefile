@@ -42,6 +42,7 @@ notebooks: install
 bench: install
 	$(BIN)/python benchmarks/bench_spectral.py
 	$(BIN)/python benchmarks/bench_dr.py
+	$(BIN)/python benchmarks/bench_datasets.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -95,21 +95,22 @@ def family_deformations(model: SyntheticFaceModel, factors: dict) -> dict:
     -------
     deformations : dict of str -> (B, n, 3) float64 array
         ``"identity"`` (identity factors alone), ``"expression"`` (expressions alone, on the mean
-        identity), ``"age"`` (age alone: its volume loss), every detail family at its depth, shape
-        and the mesh's own age and expression (which deepen it), and ``"all details"``.  Each is
-        ``generate(family's parameters) - generate(the same without the family)``, the template for
-        all but the details.
+        identity), ``"age"`` (age alone: its volume loss), every detail family at its depth and
+        shape on the mesh's own face (whose identity places it and whose age and expression deepen
+        it), and ``"all details"``.  Each is ``generate(with the family) - generate(without it)``:
+        against the template for the first three, against the mesh without its details for the
+        others.
     """
     shape = {name: factors[name] for name in model.detail_parameters}
-    coupling = {name: factors[name] for name in EXPRESSION_FACTORS + (AGE,)}
+    coupling = {name: factors[name] for name in IDENTITY_FACTORS + EXPRESSION_FACTORS + (AGE,)}
     template = model.template
     out = {
         "identity": model.generate({name: factors[name] for name in IDENTITY_FACTORS}) - template,
         "expression": model.generate({name: factors[name] for name in EXPRESSION_FACTORS}) - template,
         "age": model.generate({AGE: factors[AGE]}) - template,
     }
-    # Details ride on the expression (a smile moves and deepens the folds), so each family is
-    # measured against the same expression and age without it.
+    # Details ride on the face (the brow carries the forehead lines, a smile moves and deepens the
+    # folds), so each family is measured against the same face without it.
     plain = model.generate(coupling)
     for name in DETAIL_FACTORS:
         out[name] = model.generate(coupling | shape | {name: factors[name]}) - plain

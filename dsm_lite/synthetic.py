@@ -3,9 +3,10 @@
 The paper's face scans are not public, so ``dsm_lite`` generates faces.  They are built to be as
 hard as scans in the ways the method's claims depend on:
 
-* **identity** factors (face width and length, jaw, chin, cheeks, nose size, projection and
-  length, eye spacing, lips, brow, forehead) are broad deformations, some of them parts that move
-  (the eyes, the nose tip), so they are not linear in the vertex positions;
+* **identity** factors (face width and length, jaw, chin, cheeks, nose size and projection, eye
+  spacing, lips, brow, forehead) are broad deformations, some of them parts that move (the eyes,
+  the brow ridge), so they are not all linear in the vertex positions; the identity also places
+  the wrinkles (the brow carries the forehead lines, the eyes the crow's feet);
 * **expressions** are motions: the jaw turns about a hinge (up to ``JAW_MAX_ANGLE`` degrees,
   skinned with smooth weights, through a mouth slit cut between the lips), the mouth corners move
   along curved paths (smile, frown, pucker), the brows rise and knit, the eyes squint and the

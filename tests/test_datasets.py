@@ -94,8 +94,12 @@ def test_the_slit_copies_coincide_at_rest_and_part_when_the_jaw_opens(model):
 def test_jaw_weights_are_one_on_the_lower_lip_zero_on_the_upper_and_smooth(model):
     w = model.jaw_weights
     assert w.min() >= 0.0 and w.max() <= 1.0
-    np.testing.assert_array_equal(w[model.slit_lower], 1.0)
-    np.testing.assert_array_equal(w[model.slit_upper], 0.0)
+    middle = np.abs(model.uv[model.slit_upper, 0]) < MOUTH_CORNER - 8.0
+    np.testing.assert_array_equal(w[model.slit_lower[middle]], 1.0)
+    np.testing.assert_array_equal(w[model.slit_upper[middle]], 0.0)
+    # towards the corners the two lips' weights meet gradually
+    gap = w[model.slit_lower] - w[model.slit_upper]
+    assert (gap > 0).all() and gap[~middle].min() < 0.8
     assert w[nearest(model, 0, -85)] == 1.0 and w[nearest(model, 0, 0)] == 0.0
     # smooth: away from the slit, neighbouring weights differ by little
     edges, _ = edge_face_counts(model.faces)

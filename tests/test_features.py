@@ -225,7 +225,8 @@ def test_assembly_recovers_the_mesh_and_ignores_high_band_translation(pipe, data
     low, high = pipe.split(P_test)
     np.testing.assert_allclose(pipe.assemble(low, high), P_test, rtol=0, atol=1e-12)
     shifted = high + np.array([0.3, -0.2, 0.1])
-    np.testing.assert_allclose(pipe.assemble(low, shifted), P_test, rtol=0, atol=1e-12)
+    # a translation lies in the span of the eigenvectors only to the eigensolver's accuracy
+    np.testing.assert_allclose(pipe.assemble(low, shifted), P_test, rtol=0, atol=1e-11)
 
 
 def test_high_band_translation_convention(pipe, data):
