@@ -315,7 +315,8 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     closed = model.template
     opened = model.generate({"jaw_open": 1.0})
     half = model.generate({"jaw_open": 0.5})
-    chin = int(np.argmin(closed[:, 1] - 1e3 * (np.abs(closed[:, 0]) > 5.0)))  # lowest midline vertex
+    midline = np.flatnonzero(np.abs(closed[:, 0]) < 5.0)
+    chin = int(midline[np.argmin(closed[midline, 1])])  # the lowest vertex near the midline
     miss = float(np.linalg.norm(0.5 * (closed + opened) - half, axis=1)[chin])
     dr = DeformationRepresentation(closed, F)
     features = dr.encode(opened)
