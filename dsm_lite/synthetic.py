@@ -451,12 +451,15 @@ def _nasolabial_folds(s, t, d, offset, curve, length, asymmetry):
     return profile * np.exp(-0.5 * ((t - top + 19.0) / (11.0 * length)) ** 2)
 
 
+def _rim_fade(s, t):
+    """1 over the face, falling to 0 just inside the outer rim: no detail reaches the outline."""
+    return _sigmoid((0.9 - np.hypot(s / HALF_WIDTH, t / HALF_HEIGHT)) / 0.04)
+
+
 def _skin_field(s, t, d, seeds, n_waves=32):
     """Band-limited noise of unit RMS per face: plane waves with random directions, wavelengths
     (``d`` to 1.3 ``d``) and phases, drawn from each face's ``skin_seed``."""
     out = np.empty((len(seeds), len(s)))
-    rim = np.hypot(s / HALF_WIDTH, t / HALF_HEIGHT)
-    fade = _sigmoid((0.9 - rim) / 0.04)
     for b, seed in enumerate(seeds):
         rng = np.random.default_rng([int(seed), 7])
         direction = rng.uniform(0.0, 2.0 * np.pi, n_waves)
@@ -464,7 +467,7 @@ def _skin_field(s, t, d, seeds, n_waves=32):
         phase = rng.uniform(0.0, 2.0 * np.pi, n_waves)
         k = (2.0 * np.pi / length)[:, None] * np.stack([np.cos(direction), np.sin(direction)], axis=1)
         waves = np.cos(k[:, :1] * s + k[:, 1:] * t + phase[:, None])
-        out[b] = np.sqrt(2.0 / n_waves) * waves.sum(axis=0) * fade
+        out[b] = np.sqrt(2.0 / n_waves) * waves.sum(axis=0)
     return out
 
 
@@ -740,8 +743,11 @@ class SyntheticFaceModel:
         The two copies of a slit vertex share their ``uv``.
     slit_upper, slit_lower : (q,) int64 arrays
         The slit's inner vertices on the upper and on the lower lip, pairwise: at rest (mouth
-        closed) ``template[slit_upper] == template[slit_lower]``.  The two corner vertices are
-        shared.
+        closed) ``template[slit_upper] == template[slit_lower]``.
+    slit_corners : (2,) int64 array
+        The two mouth-corner vertices, shared by both lips.
+    rim : (r,) int64 array
+        The vertices of the outer boundary, in order around it.
     jaw_weights : (n,) float64 array
         Skinning weights of the jaw rotation, in ``[0, 1]``.
     template : (n, 3) float64 array
@@ -810,6 +816,8 @@ class SyntheticFaceModel:
         self.faces = _triangulate(self.uv, n_lattice, segments)
         self.slit_upper = np.arange(n_lattice + 1, n_lattice + segments, dtype=np.int64)
         self.slit_lower = np.arange(n_lattice + segments + 1, n_lattice + 2 * segments, dtype=np.int64)
+        self.slit_corners = np.array([n_lattice, n_lattice + segments], dtype=np.int64)
+        self.rim = np.arange(n_lattice + 2 * segments, self.n_vertices, dtype=np.int64)
         side = np.zeros(self.n_vertices)
         side[self.slit_upper], side[self.slit_lower] = 1.0, -1.0
         self.jaw_weights = _jaw_skinning(self.uv, self.faces, side)
@@ -823,6 +831,7 @@ class SyntheticFaceModel:
         self._tilt = _forehead_tilt(t)
         self._jaw_width_weight = _jaw_weight(t)
         self._expression_shapes = _expression_shapes(s, t)
+        self._rim_fade = _rim_fade(s, t)
         self.template = self.generate({})
 
     def __repr__(self):
@@ -919,7 +928,7 @@ class SyntheticFaceModel:
         patterns = {}
         for name, family in families.items():
             if np.any(f[name] != 0.0):
-                patterns[name] = np.broadcast_to(family(g), (len(f[name]), len(s)))
+                patterns[name] = np.broadcast_to(family(g) * self._rim_fade, (len(f[name]), len(s)))
         return patterns
 
     def detail_amplitude(self, factors) -> dict:

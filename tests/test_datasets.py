@@ -70,8 +70,14 @@ def test_template_has_exactly_the_requested_vertices_and_is_a_disc_with_a_mouth_
     assert (face_normals(V, F)[:, 2] > 0).all()  # facing the viewer at +z
     # Two boundary loops: the rim, and the slit between the lips (both copies of its vertices).
     boundary = np.unique(edges[counts == 1])
-    slit = np.concatenate([model.slit_upper, model.slit_lower])
-    assert np.isin(slit, boundary).all()
+    slit = np.concatenate([model.slit_upper, model.slit_lower, model.slit_corners])
+    np.testing.assert_array_equal(np.sort(np.concatenate([slit, model.rim])), boundary)
+    ring = edges[counts == 1]
+    on_rim = np.isin(ring, model.rim).all(axis=1)
+    assert on_rim.sum() == len(model.rim)  # the rim is one closed loop through its vertices
+    # ... visited in order: consecutive rim vertices share a boundary edge
+    pairs = np.sort(np.column_stack([model.rim, np.roll(model.rim, -1)]), axis=1)
+    assert {tuple(p) for p in pairs} == {tuple(p) for p in np.sort(ring[on_rim], axis=1)}
     assert len(model.slit_upper) == len(model.slit_lower) >= 1
 
 
@@ -301,6 +307,7 @@ def test_detail_factors_are_small_local_and_linear_in_depth(model):
     for name in model.high_factors:
         D = model.factor_deformation(name)
         assert 0.05 < np.abs(D).max() < 1.0, name  # identity factors move several mm
+        assert np.abs(D[model.rim]).max() < 0.01 * np.abs(D).max(), name  # the outline stays smooth
         np.testing.assert_allclose(model.factor_deformation(name, 2.0), 2 * D, atol=1e-12)
         if name in supports:
             outside = region(model, supports[name])
