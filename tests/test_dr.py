@@ -407,7 +407,7 @@ def test_high_band_of_the_faces_round_trips_with_refinement(face):
     centroid = high.mean(axis=1)
     errors = [np.linalg.norm(dr.decode(f, refine=r, centroid=centroid) - high) / np.linalg.norm(high - mean)
               for r in (0, 1, 3, 5)]
-    # measured 23.2 %, 8.7 %, 3.0 %, 1.7 % on these 8 faces (two of them with an open jaw)
+    # measured 23.2 %, 8.7 %, 3.0 %, 1.7 % on these 8 faces (one of them with the jaw half open)
     assert errors[0] > 0.1                     # the plain inverse damps the details
     assert np.all(np.diff(errors) < 0)
     assert errors[-1] < 0.02
