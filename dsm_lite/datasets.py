@@ -261,6 +261,15 @@ def sample_factors(n_meshes: int, n_expressions: int = 5, seed: int = 0) -> dict
     return {name: values[name] for name in SyntheticFaceModel.parameter_names}
 
 
+def _check_pose_limits(max_angle, max_shift):
+    for name, value, high in (("max_angle", max_angle, 180.0), ("max_shift", max_shift, np.inf)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        if not (np.isfinite(value) and 0.0 <= value <= high):
+            limit = "in [0, 180] degrees" if high == 180.0 else "finite and >= 0"
+            raise ValueError(f"{name} must be {limit}, got {value}")
+
+
 def sample_poses(n_meshes: int, seed: int = 0, max_angle: float = 30.0, max_shift: float = 40.0):
     """Random rigid poses for ``n_meshes`` meshes; the first ``k`` do not depend on ``n_meshes``.
 
@@ -280,6 +289,8 @@ def sample_poses(n_meshes: int, seed: int = 0, max_angle: float = 30.0, max_shif
         Proper rotations.
     translations : (n_meshes, 3) float64 array
     """
+    n_meshes = _check_count(n_meshes, "n_meshes")
+    _check_pose_limits(max_angle, max_shift)
     rng = _streams(seed)
     axis = rng["pose_axis"].standard_normal((n_meshes, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
@@ -343,10 +354,7 @@ def synthetic_faces(
     """
     n_meshes = _check_count(n_meshes, "n_meshes")
     n_expressions = _check_count(n_expressions, "n_expressions")
-    if not 0.0 <= max_angle <= 180.0:
-        raise ValueError(f"max_angle must be in [0, 180] degrees, got {max_angle}")
-    if not max_shift >= 0.0:
-        raise ValueError(f"max_shift must be >= 0, got {max_shift}")
+    _check_pose_limits(max_angle, max_shift)
     model = SyntheticFaceModel(n_vertices, seed=model_seed, age_coupling=age_coupling,
                                expression_coupling=expression_coupling)
     factors = sample_factors(n_meshes, n_expressions, seed)
@@ -448,8 +456,14 @@ def train_val_test_split(data, fractions=(0.85, 0.05, 0.10), seed: int = 0):
     train_idx, val_idx, test_idx : int64 arrays of item indices, each sorted
         Disjoint and together ``0 .. B-1``; no person has meshes in two of them, so the test
         people are unseen in training, as in the paper's data sets.  The validation and test parts
-        get ``round(fraction * people)`` people, training the rest (the default 40 people in 5
-        expressions: 34 / 2 / 4 people, 170 / 10 / 20 meshes).
+        get ``floor(fraction * people + 0.5)`` people (rounding halves up), training the rest (the
+        default 40 people in 5 expressions: 34 / 2 / 4 people, 170 / 10 / 20 meshes).
+
+    Raises
+    ------
+    ValueError
+        For bad fractions, or fractions that leave the training part, or a part with a non-zero
+        share, without a single person.
 
     Used in: ``00_synthetic_faces.ipynb`` and every notebook that trains or evaluates.
     """
@@ -473,8 +487,12 @@ def train_val_test_split(data, fractions=(0.85, 0.05, 0.10), seed: int = 0):
     people, person = np.unique(groups, return_inverse=True)
     n = len(people)
     n_val, n_test = (int(np.floor(f * n + 0.5)) for f in fractions[1:])
-    if n_val + n_test > n:
-        raise ValueError(f"fractions {fractions.tolist()} leave no room for {n} people")
+    if n_val + n_test >= n:
+        raise ValueError(f"fractions {fractions.tolist()} leave no training people out of {n}")
+    for name, count, share in (("validation", n_val, fractions[1]), ("test", n_test, fractions[2])):
+        if share > 0 and count == 0:
+            raise ValueError(f"a {name} share of {share:g} of {n} people rounds to none; "
+                             "use more people or a larger share")
     order = np.random.default_rng(seed).permutation(n)
     parts = np.split(order, [n_val, n_val + n_test])
     val, test, train = (np.flatnonzero(np.isin(person, part)).astype(np.int64) for part in parts)

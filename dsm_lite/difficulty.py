@@ -178,8 +178,7 @@ class DifficultyReport:
         pca = head + "".join(f"| {name} | " + " | ".join(f"{100 * v:.1f} %" for v in values) + " |\n"
                              for name, values in rows)
         families = "| family | low band | high band | share of the high band |\n|---|---|---|---|\n" + "".join(
-            f"| {name} | {100 * low:.1f} % | {100 * high:.1f} % | "
-            + (f"{100 * self.high_band_share[name]:.1f} % |" if name in self.high_band_share else "– |") + "\n"
+            f"| {name} | {100 * low:.1f} % | {100 * high:.1f} % | {100 * self.high_band_share[name]:.1f} % |\n"
             for name, (low, high) in self.family_bands.items())
         jaw = (f"Vertex-space midpoint of a closed and a {JAW_MAX_ANGLE:g}° open jaw: {self.jaw['chin miss mm']:.2f} mm "
                f"from the {JAW_MAX_ANGLE / 2:g}° jaw at the chin. DR round trip of the open jaw: "
@@ -227,10 +226,19 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     -------
     DifficultyReport
 
+    Raises
+    ------
+    ValueError
+        For a data set without its generator (a loaded folder), a ``test_fraction`` outside
+        ``(0, 1)`` or one that leaves no held-out person, too few detail people, or component
+        counts that are not integers within what the training sets can span.
+
     Notes
     -----
-    Meshes are aligned as the pipeline aligns them (``align`` to the template: one scale for the
-    whole set), so L1 and DAME are in the paper's units.  Whole-mesh PCA is fitted on the training
+    Meshes are aligned as the pipeline aligns them: ``align`` (to the template, one scale for the
+    whole set) on the training meshes, and the held-out meshes into that frame with
+    ``Alignment.align_new``, so that nothing of them leaks into the fit; L1 and DAME are in the
+    paper's units.  Whole-mesh PCA is fitted on the training
     people's meshes flattened to :math:`3n` coordinates; a held-out mesh's reconstruction is its
     projection onto the mean plus the first components.  Per band, the band of every mesh is
     taken with the eigenbasis of the training mean (:math:`\\hat P = P - \\bar P` split as in the
@@ -244,13 +252,27 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
                          "not a loaded folder")
     if not 0.0 < test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in (0, 1), got {test_fraction}")
+    if isinstance(n_detail_people, bool) or not isinstance(n_detail_people, (int, np.integer)) or n_detail_people < 2:
+        raise ValueError(f"n_detail_people must be an integer >= 2, got {n_detail_people!r}")
     model = ds.model
+    shares = (1.0 - test_fraction, 0.0, test_fraction)
+    train, _, test = train_val_test_split(ds, shares, seed=seed)
+    d_train, _, d_test = train_val_test_split(int(n_detail_people), shares, seed=seed)
+    most = min(len(train), len(d_train)) - 1
+    try:
+        components = tuple(components)
+    except TypeError:
+        raise ValueError(f"components must be a sequence of integers, got {components!r}") from None
+    bad = [c for c in components if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 0 <= c <= most]
+    if not components or bad:
+        raise ValueError(f"components must be a non-empty sequence of integers in [0, {most}] (the training "
+                         f"set's {len(train)} meshes and {len(d_train)} detail people bound them), got "
+                         f"{list(components)}")
     components = tuple(int(c) for c in components)
-    train, _, test = train_val_test_split(ds, (1.0 - test_fraction, 0.0, test_fraction), seed=seed)
-    if max(components) > len(train) - 1:
-        raise ValueError(f"components up to {max(components)} need at least {max(components) + 1} training "
-                         f"meshes, got {len(train)}")
-    P, _ = align(ds.vertices, reference=model.template)
+    # Align as the pipeline does: on the training meshes only, the held-out ones into their frame.
+    P = np.empty_like(ds.vertices)
+    P[train], alignment = align(ds.vertices[train], reference=model.template)
+    P[test] = alignment.align_new(ds.vertices[test])[0]
     F = ds.faces
     n = ds.n_vertices
     flat = P.reshape(len(P), -1)
@@ -289,7 +311,6 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     people = sample_identities(n_detail_people, seed + 1)
     detail_only = {name: people[name] for name in model.detail_parameters + DETAIL_FACTORS + (AGE,)}
     D = (model.generate(detail_only) - model.generate({AGE: people[AGE]})).reshape(n_detail_people, -1)
-    d_train, _, d_test = train_val_test_split(n_detail_people, (1.0 - test_fraction, 0.0, test_fraction), seed=seed)
     d_mean, d_recs = _pca_curve(D[d_train], D[d_test], components)
     detail_left = np.array([_energy_left(D[d_test], r, d_mean) for r in d_recs])
 

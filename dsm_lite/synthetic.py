@@ -179,6 +179,8 @@ EXPRESSION_DETAIL_GAIN = {
 }
 #: Volume (peak depth, mm) that age 1 removes from each cheek and each side of the jaw.
 AGE_CHEEK_LOSS, AGE_JAW_LOSS = 3.5, 2.5
+#: Largest identity factor ``generate`` accepts, in standard deviations.
+MAX_IDENTITY = 5.0
 #: Vertex counts a model accepts: fewer cannot hold a face, more is a memory accident.
 MIN_VERTICES, MAX_VERTICES = 200, 50_000
 #: People and meshes generated at once; they bound the temporary arrays of ``generate``.
@@ -845,8 +847,8 @@ class SyntheticFaceModel:
 
     def defaults(self) -> dict:
         """The value ``generate`` uses for each parameter it is not given: 0 for every factor (the
-        mean identity, a neutral expression, no detail, age 0), the middle of each detail shape
-        range (``DETAIL_SHAPE``) and skin seed 0."""
+        mean identity, a neutral expression, no detail, age 0), each detail shape parameter's
+        default (the third entry of ``DETAIL_SHAPE``) and wrinkle and skin seeds 0."""
         values = {name: 0.0 for name in self.factor_names}
         values.update({name: spec[2] for name, spec in DETAIL_SHAPE.items()})
         values[SKIN_SEED] = values[WRINKLE_SEED] = 0.0
@@ -884,10 +886,21 @@ class SyntheticFaceModel:
         for name in DETAIL_FACTORS:
             if name in arrays and np.any(arrays[name] < 0.0):
                 raise ValueError(f"detail depth {name} must be >= 0, got {arrays[name]}")
+        for name in IDENTITY_FACTORS:
+            if name in arrays and np.any(np.abs(arrays[name]) > MAX_IDENTITY):
+                raise ValueError(f"identity factor {name} must lie in [-{MAX_IDENTITY:g}, {MAX_IDENTITY:g}] "
+                                 f"standard deviations (further out the surface can fold), got {arrays[name]}")
         for name in DETAIL_SHAPE:
-            if (name.endswith("_spacing") or name.endswith("_count") or name.endswith("_radius")
-                    or name.endswith("_length")) and name in arrays and np.any(arrays[name] <= 0.0):
+            if (name.endswith(("_spacing", "_count", "_radius", "_length", "_width"))
+                    and name in arrays and np.any(arrays[name] <= 0.0)):
                 raise ValueError(f"{name} must be > 0, got {arrays[name]}")
+        for family, most in MAX_LINES.items():
+            name = f"{family}_count"
+            if name in arrays and np.any(arrays[name] > most):
+                raise ValueError(f"{name} must be at most {most} (the lines the family draws), got {arrays[name]}")
+        irregularity = arrays.get("wrinkle_irregularity")
+        if irregularity is not None and np.any((irregularity < 0.0) | (irregularity > 1.0)):
+            raise ValueError(f"wrinkle_irregularity must lie in [0, 1], got {irregularity}")
         for name in (SKIN_SEED, WRINKLE_SEED):
             seed = arrays.get(name)
             if seed is not None and np.any((seed < 0) | (seed != np.round(seed))):
@@ -1005,11 +1018,14 @@ class SyntheticFaceModel:
         e = {name: IDENTITY_EFFECT[name] * f[name] for name in ("face_width", "face_length", "jaw_width")}
         P[..., 0] *= (1.0 + e["face_width"]) * (1.0 + e["jaw_width"] * self._jaw_width_weight)
         P[..., 1] *= 1.0 + e["face_length"]
-        angle = np.deg2rad(JAW_MAX_ANGLE) * f["jaw_open"][:, 0]
-        if np.any(angle != 0.0):
+        # only the meshes whose jaw opens are turned, so that a closed jaw is bit for bit the
+        # same whatever else is in the batch
+        rows = np.flatnonzero(f["jaw_open"][:, 0])
+        if len(rows):
+            angle = np.deg2rad(JAW_MAX_ANGLE) * f["jaw_open"][rows, 0]
             hinge = np.array([0.0, *JAW_HINGE])
-            turned = (P - hinge) @ np.swapaxes(_rotation_about_x(angle), 1, 2) + hinge
-            P += self.jaw_weights[:, None] * (turned - P)
+            turned = (P[rows] - hinge) @ np.swapaxes(_rotation_about_x(angle), 1, 2) + hinge
+            P[rows] += self.jaw_weights[:, None] * (turned - P[rows])
         return P
 
     def generate(self, factors=None) -> np.ndarray:
@@ -1032,9 +1048,11 @@ class SyntheticFaceModel:
         Raises
         ------
         ValueError
-            For an unknown name, a non-finite value, arrays of different lengths, an age or
-            expression outside ``[0, 1]``, a negative depth, a non-positive spacing, count, radius
-            or length, or a skin seed that is not a non-negative integer.
+            For an unknown name, a non-finite value, arrays of different lengths, an identity
+            factor beyond ``MAX_IDENTITY`` standard deviations, an age, expression or
+            ``wrinkle_irregularity`` outside ``[0, 1]``, a negative depth, a non-positive spacing,
+            count, radius, length or width, a count above the family's ``MAX_LINES``, or a skin or
+            wrinkle seed that is not a non-negative integer.
         """
         f, batched = self._parse(factors)
         B = next(iter(f.values())).shape[0]

@@ -21,6 +21,7 @@ from dsm_lite.datasets import (
     sample_expressions,
     sample_factors,
     sample_identities,
+    sample_poses,
     synthetic_faces,
     train_val_test_split,
 )
@@ -180,9 +181,10 @@ def test_generate_shapes_and_mean(small_model):
 def test_generate_batch_matches_one_at_a_time(small_model):
     factors = sample_factors(12, n_expressions=3, seed=4)
     batch = small_model.generate(factors)
+    assert (factors["jaw_open"] > 0).any() and (factors["jaw_open"] == 0).any()
     for b in range(12):
         single = small_model.generate({name: v[b] for name, v in factors.items()})
-        np.testing.assert_allclose(batch[b], single, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(batch[b], single)  # bit for bit, whatever shares the batch
 
 
 def test_face_width_and_length_scale_the_extents(model):
@@ -453,6 +455,16 @@ def test_generate_rejects_bad_factors(small_model):
         small_model.generate({"forehead_spacing": 0.0})
     with pytest.raises(ValueError, match="skin_seed must hold non-negative integers"):
         small_model.generate({"skin_seed": 1.5})
+    with pytest.raises(ValueError, match="wrinkle_seed must hold non-negative integers"):
+        small_model.generate({"wrinkle_seed": -1})
+    with pytest.raises(ValueError, match=r"identity factor chin must lie in \[-5, 5\] standard deviations"):
+        small_model.generate({"chin": [0.0, -6.0]})
+    with pytest.raises(ValueError, match=r"wrinkle_irregularity must lie in \[0, 1\], got 2.0"):
+        small_model.generate({"wrinkle_irregularity": 2.0})
+    with pytest.raises(ValueError, match=r"forehead_count must be at most 5 \(the lines the family draws\)"):
+        small_model.generate({"forehead_count": 9.0})
+    with pytest.raises(ValueError, match="forehead_width must be > 0"):
+        small_model.generate({"forehead_width": 0.0})
     with pytest.raises(ValueError, match="unknown factor name 'nose'"):
         small_model.factor_deformation("nose")
     with pytest.raises(ValueError, match="a detail shape parameter"):
@@ -542,12 +554,13 @@ def test_synthetic_faces_are_deterministic_per_seed():
     assert not np.array_equal(a.model.uv, synthetic_faces(6, 500, seed=2, model_seed=1).model.uv)
 
 
-def test_the_first_faces_do_not_depend_on_how_many_are_drawn(faces):
-    fewer = synthetic_faces(n_meshes=7, n_vertices=1200, seed=5)
-    np.testing.assert_array_equal(fewer.vertices, faces.vertices[:7])
-    np.testing.assert_array_equal(fewer.rotations, faces.rotations[:7])
-    np.testing.assert_array_equal(fewer.identity, faces.identity[:7])
-    assert all(np.array_equal(fewer.factors[k], faces.factors[k][:7]) for k in fewer.factors)
+@pytest.mark.parametrize("k", [1, 7])
+def test_the_first_faces_do_not_depend_on_how_many_are_drawn(faces, k):
+    fewer = synthetic_faces(n_meshes=k, n_vertices=1200, seed=5)
+    np.testing.assert_array_equal(fewer.vertices, faces.vertices[:k])
+    np.testing.assert_array_equal(fewer.rotations, faces.rotations[:k])
+    np.testing.assert_array_equal(fewer.identity, faces.identity[:k])
+    assert all(np.array_equal(fewer.factors[name], faces.factors[name][:k]) for name in fewer.factors)
 
 
 def test_poses_are_proper_rotations_and_undo_exactly(faces):
@@ -562,11 +575,12 @@ def test_poses_are_proper_rotations_and_undo_exactly(faces):
     assert np.abs(faces.vertices - faces.unposed()).max() > 10.0
 
 
-def test_unrigid_faces_are_the_generator_output():
-    ds = synthetic_faces(5, 400, seed=0, rigid=False)
-    np.testing.assert_array_equal(ds.vertices, ds.model.generate(ds.factors))
-    np.testing.assert_array_equal(ds.rotations, np.broadcast_to(np.eye(3), (5, 3, 3)))
-    assert not ds.translations.any()
+def test_unrigid_faces_are_the_posed_ones_with_their_poses_undone():
+    still, posed = synthetic_faces(5, 400, seed=0, rigid=False), synthetic_faces(5, 400, seed=0)
+    np.testing.assert_allclose(still.vertices, posed.unposed(), atol=1e-10)
+    np.testing.assert_array_equal(still.rotations, np.broadcast_to(np.eye(3), (5, 3, 3)))
+    assert not still.translations.any()
+    assert (still.vertices[:, :, 2].max(axis=1) > 10).all()  # every face looks along +z
 
 
 def test_subset_keeps_everything_in_step(faces):
@@ -587,11 +601,24 @@ def test_subset_keeps_everything_in_step(faces):
     ({"age_coupling": -0.1}, "age_coupling"),
     ({"expression_coupling": 2.0}, "expression_coupling"),
     ({"max_angle": 200.0}, r"max_angle must be in \[0, 180\]"),
-    ({"max_shift": -1.0}, "max_shift must be >= 0"),
+    ({"max_shift": -1.0}, "max_shift must be finite and >= 0, got -1.0"),
+    ({"max_shift": np.inf}, "max_shift must be finite and >= 0, got inf"),
+    ({"max_angle": "30"}, "max_angle must be a number, got '30'"),
 ])
 def test_synthetic_faces_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         synthetic_faces(**{"n_meshes": 2, "n_vertices": 300, **kwargs})
+
+
+@pytest.mark.parametrize("args, match", [
+    ((-1,), "n_meshes must be an integer >= 1, got -1"),
+    ((2.5,), "n_meshes must be an integer >= 1, got 2.5"),
+    ((3, 0, -5.0), r"max_angle must be in \[0, 180\] degrees, got -5.0"),
+    ((3, 0, 30.0, np.nan), "max_shift must be finite and >= 0, got nan"),
+])
+def test_sample_poses_rejects_bad_arguments(args, match):
+    with pytest.raises(ValueError, match=match):
+        sample_poses(*args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -693,6 +720,8 @@ def test_split_is_deterministic_per_seed():
     ((10, (0.5, 0.5)), "three non-negative"),
     ((10, (1.2, -0.1, -0.1)), "three non-negative"),
     ((10, (0.5, 0.3, 0.3)), "sum to 1"),
+    ((2, (0.1, 0.45, 0.45)), "leave no training people out of 2"),
+    ((10, (0.9, 0.04, 0.06)), "a validation share of 0.04 of 10 people rounds to none"),
     ((np.array([0.5, 1.5]),), "1-D int array of identities"),
     ((np.zeros((2, 2), dtype=int),), "1-D int array of identities"),
 ])

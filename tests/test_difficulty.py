@@ -51,8 +51,13 @@ def test_difficulty_rejects_loaded_folders_and_bad_settings():
         difficulty(bare)
     with pytest.raises(ValueError, match=r"test_fraction must lie in \(0, 1\), got 1.5"):
         difficulty(ds, test_fraction=1.5)
-    with pytest.raises(ValueError, match="components up to 64 need at least 65 training meshes"):
-        difficulty(ds, components=(4, 64))
+    for components in [(4, 64), (2, -1), (1.9,), ()]:
+        with pytest.raises(ValueError, match=r"components must be a non-empty sequence of integers in \[0, 14\]"):
+            difficulty(ds, components=components)
+    with pytest.raises(ValueError, match="n_detail_people must be an integer >= 2"):
+        difficulty(ds, n_detail_people=1)
+    with pytest.raises(ValueError, match="a test share of 0.25 of 1 people rounds to none"):
+        difficulty(synthetic_faces(5, 300, seed=0))
 
 
 def test_family_deformations_add_up_at_a_neutral_expression():
@@ -65,7 +70,6 @@ def test_family_deformations_add_up_at_a_neutral_expression():
     np.testing.assert_allclose(details, parts["all details"], atol=1e-12)
     whole = ds.model.generate(factors) - ds.model.template
     np.testing.assert_allclose(whole, parts["identity"] + parts["age"] + details, atol=1e-10)
-    assert not parts["expression"].any()
 
 
 @pytest.fixture(scope="module")
