@@ -1,5 +1,7 @@
 """Shared fixtures: small meshes built from scratch, independent of the data set generator."""
 
+import os
+
 import numpy as np
 import pytest
 import scipy.spatial
@@ -52,5 +54,15 @@ def shape_stack():
 
 @pytest.fixture(scope="session")
 def igl():
-    """libigl, the independent oracle for the Laplacian and mass matrices."""
-    return pytest.importorskip("igl")
+    """libigl, the independent oracle for the Laplacian and mass matrices.
+
+    Skipped with a message when it is not installed, except where ``DSM_REQUIRE_IGL=1`` (CI sets
+    it, as it sets ``DSM_REQUIRE_BROWSER``): there a missing oracle fails instead of hiding tests.
+    """
+    try:
+        import igl as module
+    except ImportError as error:
+        if os.environ.get("DSM_REQUIRE_IGL") == "1":
+            pytest.fail(f"libigl is required (DSM_REQUIRE_IGL=1) but cannot be imported: {error}")
+        pytest.skip(f"libigl not installed ({error}); install the test extras: pip install -e '.[test]'")
+    return module

@@ -9,7 +9,6 @@ import trimesh
 from conftest import grid_patch
 from dsm_lite.laplacian import corner_cotangents, cotan_laplacian, mass_matrix
 
-igl = pytest.importorskip("igl")
 
 
 def obtuse_mesh(n_points=150, seed=3):
@@ -174,7 +173,7 @@ def test_similarity_invariance():
 
 
 @pytest.mark.parametrize("name", MESHES)
-def test_matches_libigl(name):
+def test_matches_libigl(name, igl):
     V, F = MESHES[name]
     L = cotan_laplacian(V, F)
     L_igl = -igl.cotmatrix(V, F)

@@ -44,5 +44,7 @@ def test_readme_commands_exist_and_ci_runs_the_test_command():
         assert re.search(rf"^{command.split()[1]}:", makefile, re.M)
     ci = (ROOT / ".ci" / "run").read_text()
     assert re.search(r"^make test$", ci, re.M)
+    # the oracles and the browser cannot be silently skipped in CI
+    assert re.search(r"^export .*DSM_REQUIRE_BROWSER=1", ci, re.M) and re.search(r"^export .*DSM_REQUIRE_IGL=1", ci, re.M)
     lab = re.search(r"^lab:.*\n\t(.*)$", makefile, re.M).group(1)
     assert "127.0.0.1" in lab and "token" not in lab.lower()  # keeps token auth, localhost only
