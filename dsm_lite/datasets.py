@@ -379,21 +379,26 @@ def synthetic_faces(
     )
 
 
-def load_mesh_folder(path, pattern: str = "*") -> FaceDataset:
-    """Load a folder of OBJ/PLY/OFF meshes that share one connectivity, sorted by file name.
+def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> FaceDataset:
+    """Load a folder of OBJ/PLY/OFF meshes that share one connectivity, sorted by file path.
 
     Parameters
     ----------
     path : str or os.PathLike
         The folder.
     pattern : str
-        Glob pattern the file names must match (e.g. ``"*.obj"``); only mesh suffixes count.
+        Glob pattern, relative to the folder, the files must match (e.g. ``"*.obj"``, or
+        ``"**/*.ply"`` to take subfolders too); only mesh suffixes count.
+    fix_winding : bool
+        Repair inconsistently wound faces on load instead of refusing them
+        (:func:`dsm_lite.mesh.load_mesh`); every file is repaired alike, so the faces stay shared.
 
     Returns
     -------
     FaceDataset
-        ``vertices`` (B, n, 3), the shared ``faces``, ``names`` the file stems; no factors, poses
-        or model.
+        ``vertices`` (B, n, 3), the shared ``faces``, ``names`` each file's path relative to the
+        folder without its suffix (``"face_01"``, ``"person_3/face_01"``), so that files of two
+        subfolders never share a name; no factors, poses or model.
 
     Raises
     ------
@@ -402,8 +407,10 @@ def load_mesh_folder(path, pattern: str = "*") -> FaceDataset:
     NotADirectoryError
         If ``path`` is a file.
     ValueError
-        If no mesh file matches, or a mesh's vertex count or faces differ from the first file's
-        (naming that file).
+        If no mesh file matches, two files would get one name (the same mesh in two formats), a
+        mesh fails :func:`dsm_lite.mesh.load_mesh` (inconsistent winding included, unless
+        ``fix_winding``), or its vertex count or faces differ from the first file's (naming that
+        file).
 
     Used in: ``00_synthetic_faces.ipynb`` (bring your own data).
     """
@@ -415,13 +422,20 @@ def load_mesh_folder(path, pattern: str = "*") -> FaceDataset:
     files = sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
     if not files:
         raise ValueError(f"no {'/'.join(MESH_SUFFIXES)} files matching {pattern!r} in {folder}")
-    V0, F0 = load_mesh(files[0])
+    relative = [p.relative_to(folder) for p in files]
+    names = [r.with_suffix("").as_posix() for r in relative]
+    first_with = {}
+    for r, name in zip(relative, names):
+        if first_with.setdefault(name, r) != r:
+            raise ValueError(f"{first_with[name]} and {r} would both be named {name!r} (the same mesh in "
+                             "two formats?); pick one with pattern=")
+    V0, F0 = load_mesh(files[0], fix_winding=fix_winding)
     stack = [V0]
-    for file in files[1:]:
-        V, F = load_mesh(file)
+    for file, r in zip(files[1:], relative[1:]):
+        V, F = load_mesh(file, fix_winding=fix_winding)
         if V.shape[0] != V0.shape[0]:
             raise ValueError(
-                f"{file.name} has {V.shape[0]} vertices but {files[0].name} has {V0.shape[0]}; "
+                f"{r} has {V.shape[0]} vertices but {relative[0]} has {V0.shape[0]}; "
                 "all meshes must share one connectivity"
             )
         if F.shape != F0.shape or not np.array_equal(F, F0):
@@ -429,13 +443,13 @@ def load_mesh_folder(path, pattern: str = "*") -> FaceDataset:
                 what = f"{F.shape[0]} faces against {F0.shape[0]}"
             else:
                 f = int(np.flatnonzero((F != F0).any(axis=1))[0])
-                what = f"face {f} is {F[f].tolist()} there and {F0[f].tolist()} in {files[0].name}"
+                what = f"face {f} is {F[f].tolist()} there and {F0[f].tolist()} in {relative[0]}"
             raise ValueError(
-                f"{file.name} has different faces from {files[0].name} ({what}); "
+                f"{r} has different faces from {relative[0]} ({what}); "
                 "all meshes must share one connectivity"
             )
         stack.append(V)
-    return FaceDataset(vertices=np.stack(stack), faces=F0, names=[p.stem for p in files])
+    return FaceDataset(vertices=np.stack(stack), faces=F0, names=names)
 
 
 def train_val_test_split(data, fractions=(0.85, 0.05, 0.10), seed: int = 0):

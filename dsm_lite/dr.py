@@ -44,6 +44,7 @@ __all__ = [
     "fit_weights",
     "N_FEATURES",
     "NORMAL_WEIGHT",
+    "STRETCH_FLOOR",
     "WEIGHT_FLOOR",
 ]
 
@@ -60,6 +61,11 @@ NORMAL_WEIGHT = 0.1
 #: Edge weights are at least this fraction of the mean absolute cotangent weight (see
 #: :func:`fit_weights`), so that every edge of a ring takes part in the fit and the integration.
 WEIGHT_FLOOR = 1e-3
+#: Smallest eigenvalue of a stretch ``S`` that :meth:`DeformationRepresentation.decode` integrates;
+#: below it (a singular or indefinite ``S``, which would collapse a one-ring or turn it inside out)
+#: the eigenvalue is raised to it. The high bands of the 200 default synthetic faces have
+#: eigenvalues in [0.64, 1.56], far above it.
+STRETCH_FLOOR = 1e-2
 
 _UPPER = np.triu_indices(3)
 # Batches are encoded and decoded this many vertices (meshes × n) at a time, bounding the
@@ -177,6 +183,32 @@ def features_to_gradients(features):
     return (R @ S).reshape(features.shape[:-1] + (3, 3))
 
 
+def _proper_stretch(features):
+    """``features`` (..., 9) with every stretch's eigenvalues raised to at least ``STRETCH_FLOOR``.
+
+    Positive definiteness of ``S - STRETCH_FLOOR·I`` is tested by its leading principal minors
+    (Sylvester), so that only the few failing stretches pay for an eigendecomposition.
+    """
+    f = features[..., 3:]
+    a, b, c, d, e, g = np.moveaxis(f, -1, 0)      # upper triangle 00, 01, 02, 11, 12, 22 of S - I
+    shift = 1.0 - STRETCH_FLOOR                    # diagonal of S - STRETCH_FLOOR·I is that of S - I plus this
+    a, d, g = a + shift, d + shift, g + shift
+    det = a * (d * g - e * e) - b * (b * g - e * c) + c * (b * e - d * c)
+    bad = ~((a > 0) & (a * d - b * b > 0) & (det > 0))
+    if not bad.any():
+        return features
+    upper = f[bad]
+    S = np.empty((len(upper), 3, 3))
+    S[:, _UPPER[0], _UPPER[1]] = upper
+    S[:, _UPPER[1], _UPPER[0]] = upper
+    S += np.eye(3)
+    lam, Q = np.linalg.eigh(S)
+    S = (Q * np.maximum(lam, STRETCH_FLOOR)[:, None, :]) @ np.swapaxes(Q, -1, -2)
+    out = features.copy()
+    out[bad, 3:] = (S - np.eye(3))[:, _UPPER[0], _UPPER[1]]
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # reference-mesh quantities
 
@@ -277,8 +309,9 @@ class DeformationRepresentation:
     V_ref : (n, 3) float array
         Reference vertex positions (in ``dsm_lite``, the aligned mean face).
     F : (m, 3) int array
-        Triangles shared by the reference and every mesh to encode; a connected, edge-manifold
-        mesh, with or without boundary.
+        Triangles shared by the reference and every mesh to encode; a connected, edge-manifold,
+        consistently wound mesh (:func:`dsm_lite.mesh.check_consistent_winding`), with or without
+        boundary.
     normal_weight : float
         Weight of the normal pair relative to the ring's mean edge weight
         (``NORMAL_WEIGHT``).
@@ -346,7 +379,7 @@ class DeformationRepresentation:
     """
 
     def __init__(self, V_ref, F, *, normal_weight=NORMAL_WEIGHT):
-        V, F = validate_mesh(V_ref, F)
+        V, F = validate_mesh(V_ref, F, check_winding=True)
         if V.ndim != 2:
             raise ValueError(f"V_ref must have shape (n, 3) (one reference mesh), got {V.shape}")
         if not (np.isfinite(normal_weight) and normal_weight > 0):
@@ -517,7 +550,7 @@ class DeformationRepresentation:
         return x + (centroid - x.mean(axis=1, keepdims=True))
 
     def _decode(self, features, centroid):
-        return self._integrate(features_to_gradients(features), centroid)
+        return self._integrate(features_to_gradients(_proper_stretch(features)), centroid)
 
     def integrate(self, T, centroid=None):
         """Vertex positions whose edges best follow given per-vertex gradients.
@@ -595,6 +628,20 @@ class DeformationRepresentation:
         of all 200 as reference), error relative to its deviation from the mean, for
         ``refine`` = 0, 1, 2, 3, 4, 5: 19.6, 6.3, 3.3, 2.2, 1.7, 1.5 % (notebook 03 measures its
         20 test faces against the training mean). Each step costs one encode and one decode.
+
+        **Stretches that are not positive definite.** :math:`T_i = \\exp(r_i) S_i` keeps the
+        orientation of the ring only when :math:`S_i` is positive definite, as :meth:`encode`
+        gives it wherever the deformed ring is not mirrored. A network's output, or :meth:`encode`
+        at a locally mirrored vertex (:func:`polar_decomposition` puts the reflection into
+        :math:`S`), can have :math:`S_i` singular or indefinite. Such a stretch is projected, not
+        refused: with :math:`S_i = Q \\Lambda Q^\\top`, decode integrates
+
+        .. math::
+            \\tilde S_i = Q \\max(\\Lambda, s_\\min) Q^\\top, \\qquad s_\\min = \\texttt{STRETCH\\_FLOOR} = 10^{-2},
+
+        the symmetric matrix nearest to :math:`S_i` (Frobenius norm) with no eigenvalue below
+        :math:`s_\\min`. Features whose stretches all have eigenvalues above :math:`s_\\min` decode
+        unchanged; the refinement steps use the same rule.
 
         Used in: notebooks/03_dr_features.ipynb
         """

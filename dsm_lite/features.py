@@ -27,6 +27,7 @@ Conventions
   assembly does not depend on that choice: ``(I - X)`` removes any translation of ``P'_high``.
 """
 
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -34,7 +35,7 @@ import numpy as np
 
 from dsm_lite._io import atomic_savez
 from dsm_lite.dr import N_FEATURES, DeformationRepresentation
-from dsm_lite.mesh import check_finite, check_same_faces, validate_mesh
+from dsm_lite.mesh import DsmLiteWarning, check_finite, check_same_faces, validate_mesh
 from dsm_lite.spectral import SpectralBasis, default_k
 
 __all__ = [
@@ -47,14 +48,25 @@ __all__ = [
     "REPRESENTATIONS",
     "BandPipeline",
     "DEFAULT_REFINE",
+    "FRAME_TOLERANCE",
+    "FrameWarning",
     "SCALE_FLOOR",
 ]
 
 #: Per-coordinate standard deviations and per-channel half-ranges below this fraction of the
 #: largest one are raised to it, so that a coordinate or channel that (almost) never varies in
-#: training gives finite features instead of a division by zero. Training features of such a
-#: coordinate are then (nearly) constant instead of having unit spread; the inverse stays exact.
-SCALE_FLOOR = 1e-6
+#: training gives small, finite features instead of a division by (nearly) zero. A vertex that
+#: never moves in training turns a deviation ``d`` into the feature ``d / (SCALE_FLOOR · max σ)``:
+#: 1.5-2.3 for ``d = 1e-4`` on aligned synthetic faces (largest σ 0.043-0.066). Its training
+#: features are then (nearly) constant instead of having unit spread; the inverse stays exact.
+#: On the default synthetic faces aligned to the template (notebook 03's training split) 2 of the
+#: 10,500 low-band coordinates fall below it: they move by about 6 µm, the largest by 7.7 mm.
+SCALE_FLOOR = 1e-3
+#: :meth:`BandPipeline.encode` warns (:class:`FrameWarning`) for a mesh whose size differs from the
+#: training mean's by more than this factor either way, or whose centroid lies farther than the
+#: mean's size from the mean's. Aligned synthetic faces lie within 0.89-1.09 of their mean's size;
+#: the same faces in millimetres are about 100 times larger.
+FRAME_TOLERANCE = 2.0
 #: DR refinement steps the pipeline's decoder runs by default. Measured on the high band of the
 #: 4 test faces of a 40-face split (3,500 vertices, k = 140): the plain inverse is off by 20 % of
 #: the band's M-norm, 3 steps by 2.4 %, 5 steps by 1.5 %, 8 steps by 1.0 %; each step costs one
@@ -62,6 +74,11 @@ SCALE_FLOOR = 1e-6
 DEFAULT_REFINE = 5
 
 _FILE_VERSION = 1
+
+
+class FrameWarning(DsmLiteWarning):
+    """Meshes given to a fitted :class:`BandPipeline` do not lie in the aligned frame it was fitted
+    in (raw millimetre meshes, say): their features will lie far outside what training saw."""
 
 
 def _as_float(X, name):
@@ -232,7 +249,11 @@ class StandardisedEuclidean(Representation):
 
     with :math:`\\sigma_{ic}` the training standard deviation and :math:`\\varepsilon` =
     ``SCALE_FLOOR``; the inverse is :math:`P = s F + \\mu`. Training features have mean 0 and
-    standard deviation 1 in every coordinate whose :math:`\\sigma` is above the floor.
+    standard deviation 1 in every coordinate whose :math:`\\sigma` is above the floor. A vertex
+    that never moves in training (:math:`\\sigma_{ic} = 0`) is divided by the floor
+    :math:`\\varepsilon \\max \\sigma`, not by zero or round-off: a deviation :math:`d` there gives
+    the feature :math:`d / (\\varepsilon \\max \\sigma)`, about 2 for :math:`d = 10^{-4}` on aligned
+    synthetic faces (``SCALE_FLOOR``).
 
     Used in: notebooks/03_dr_features.ipynb
     """
@@ -543,7 +564,7 @@ class BandPipeline:
     """
 
     def __init__(self, mean, faces, basis, dr, low_rep, high_rep, refine=DEFAULT_REFINE):
-        self.mean, self.faces = validate_mesh(mean, faces)
+        self.mean, self.faces = validate_mesh(mean, faces, check_winding=True)
         n = self.n_vertices
         if basis.n_vertices != n or dr.n_vertices != n:
             raise ValueError(f"basis ({basis.n_vertices}) and dr ({dr.n_vertices}) must have the "
@@ -569,7 +590,7 @@ class BandPipeline:
         P_train : (B, n, 3) float array
             Aligned training meshes (``dsm_lite.mesh.align``), sharing ``faces``.
         faces : (m, 3) int array
-            Their connectivity.
+            Their connectivity, consistently wound (:func:`dsm_lite.mesh.check_consistent_winding`).
         k : int, optional
             Eigenvectors in the low band; ``default_k(n)`` (4 % of n) by default.
         refine : int
@@ -586,8 +607,9 @@ class BandPipeline:
         Raises
         ------
         ValueError
-            For a bad stack or mesh, ``k`` outside ``[1, n)``, an unknown representation, or a DR
-            representation for the low band.
+            For a bad stack or mesh (inconsistently wound faces included, naming a face to flip),
+            ``k`` outside ``[1, n)``, an unknown representation, or a DR representation for the
+            low band.
         """
         P = _check_stack(P_train, None, 3, "P_train")
         if P.ndim != 3 or P.shape[0] < 1:
@@ -597,7 +619,7 @@ class BandPipeline:
                              f"or 'euclidean': it holds the mesh's translation, which DR cannot "
                              f"encode), got low={low!r}")
         refine = _check_refine(refine)
-        mean, faces = validate_mesh(P.mean(axis=0), faces)
+        mean, faces = validate_mesh(P.mean(axis=0), faces, check_winding=True)
         n = mean.shape[0]
         k = default_k(n) if k is None else k
         basis = SpectralBasis.from_mesh(mean, faces, k)
@@ -684,9 +706,38 @@ class BandPipeline:
         ------
         ValueError
             If ``P`` is not (..., n, 3) with the fitted ``n``, or is not finite.
+
+        Warns
+        -----
+        FrameWarning
+            For meshes outside the aligned frame of the training data: a size (RMS distance of
+            the vertices from their centroid) more than ``FRAME_TOLERANCE`` times larger or
+            smaller than the mean's, or a centroid farther from the mean's than the mean's size.
+            Raw meshes must be aligned with the training alignment first
+            (``Alignment.align_new``). The features are still returned: an experiment may scale
+            a mesh on purpose.
         """
-        low, high = self.split(P)
+        P = self._meshes(P)
+        self._warn_outside_frame(P)
+        low, high = self._bands(self.basis, self.mean, P)
         return self.low_rep.forward(low), self.high_rep.forward(high)
+
+    def _warn_outside_frame(self, P):
+        centre, centre_mean = P.mean(axis=-2), self.mean.mean(axis=0)
+        size = np.sqrt(((P - centre[..., None, :]) ** 2).sum(axis=-1).mean(axis=-1))
+        size_mean = np.sqrt(((self.mean - centre_mean) ** 2).sum(axis=-1).mean())
+        ratio = size / size_mean
+        shift = np.linalg.norm(centre - centre_mean, axis=-1) / size_mean
+        outside = (ratio > FRAME_TOLERANCE) | (ratio < 1 / FRAME_TOLERANCE) | (shift > 1)
+        if outside.any():
+            where = tuple(int(i) for i in np.argwhere(outside)[0]) if outside.ndim else ()
+            name = f"P[{', '.join(map(str, where))}]" if where else "P"
+            warnings.warn(
+                f"{name} lies outside the aligned frame the pipeline was fitted in: its size is "
+                f"{ratio[where]:.3g} times the training mean's and its centroid is {shift[where]:.2f} mean "
+                f"sizes from the mean's ({int(outside.sum())} of {outside.size} meshes outside a factor "
+                f"of {FRAME_TOLERANCE:g} or one size); align raw meshes with the training alignment first "
+                "(Alignment.align_new)", FrameWarning, stacklevel=3)
 
     def decode_low(self, F_low):
         """Low-band meshes :math:`P'_\\text{low}` (..., n, 3) from features ``F_low`` (..., n, 3)."""

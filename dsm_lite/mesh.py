@@ -8,17 +8,21 @@ stages silently wrong.
 Conventions
 -----------
 - ``V`` : (n, 3) float64 vertex positions; a stack of meshes is ``P`` : (B, n, 3).
-- ``F`` : (m, 3) int64 vertex indices, counter-clockwise seen from the side the normals face.
+- ``F`` : (m, 3) int64 vertex indices, counter-clockwise seen from the side the normals face,
+  consistently: the two faces of an interior edge traverse it in opposite directions
+  (:func:`check_consistent_winding`).
 - An alignment maps raw meshes to the aligned frame by ``P_aligned = s (P - c) Rᵀ`` per mesh.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse
+import scipy.sparse.csgraph
 import trimesh
 
 from dsm_lite._io import atomic_write
@@ -28,6 +32,20 @@ MESH_SUFFIXES = (".obj", ".ply", ".off")
 #: A face whose area is below ``AREA_RTOL`` times the squared bounding-box diagonal counts as
 #: zero-area: its normal, cotangent weights and Voronoi area would be dominated by round-off.
 AREA_RTOL = 1e-14
+#: :func:`align` warns that a mesh is mirrored against its target when the best orthogonal map
+#: between them is a reflection and the smallest singular value of their cross-covariance is above
+#: this fraction of the largest: a (nearly) planar mesh's mirror image is also a rotation of it.
+MIRROR_RTOL = 1e-3
+
+
+class DsmLiteWarning(UserWarning):
+    """Base class of the warnings ``dsm_lite`` issues: a result was computed, but may not be what
+    the caller meant.  ``warnings.simplefilter("error", DsmLiteWarning)`` turns them all into errors."""
+
+
+class AlignmentWarning(DsmLiteWarning):
+    """:func:`align` (or :meth:`Alignment.align_new`) stopped without converging, or met a mesh that
+    is a mirror image of the one it is aligned to, which no rotation can undo."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,6 +166,81 @@ def edge_face_counts(F) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([keys // n, keys % n]), counts
 
 
+def check_consistent_winding(F) -> None:
+    """Refuse faces whose winding is inconsistent, naming a face wound against its neighbours.
+
+    Parameters
+    ----------
+    F : (m, 3) int array
+        Valid triangle indices (:func:`validate_faces`); open boundaries, several boundary loops
+        and several connected components are fine.
+
+    Raises
+    ------
+    ValueError
+        If two faces traverse a shared edge in the same direction.  The message names the first
+        face wound against the majority of its connected component, a neighbour it disagrees
+        with, and how many faces are affected; or, when no choice of winding can be consistent
+        (a Möbius strip), the first face of such a component.
+
+    Notes
+    -----
+    Consistent winding means that every interior edge is traversed in opposite directions by its
+    two faces, so that all face normals point to the same side of the surface.  Normals, DR's
+    normal term, dihedral angles and the sign of anything measured against a normal depend on it;
+    the Laplacian, the mass matrix and the eigenbasis do not.
+
+    A face whose winding disagrees with a neighbour's is found from the orientation double cover:
+    node :math:`f` is face :math:`f` as stored, node :math:`f + m` the face reversed; an edge
+    joins :math:`f` to :math:`g` (and :math:`f + m` to :math:`g + m`) where the two faces agree
+    and :math:`f` to :math:`g + m` (and :math:`f + m` to :math:`g`) where they traverse their
+    shared edge in the same direction.  On an orientable component the cover falls into two
+    components, one per consistent winding, and each face's stored winding lies in one of them;
+    the faces on the smaller side (ties: the side without the component's lowest-numbered face)
+    are the ones named, and the ones to flip.  If :math:`f` and :math:`f + m`
+    are connected, the component is not orientable.  ``trimesh.repair.fix_winding`` (or
+    ``load_mesh(path, fix_winding=True)``) flips them.
+
+    Used in: ``03_dr_features.ipynb``, through :class:`dsm_lite.dr.DeformationRepresentation`.
+    """
+    F = np.asarray(F, dtype=np.int64)
+    m = len(F)
+    tail, head = F.ravel(), F[:, [1, 2, 0]].ravel()          # half-edge 3f + c: F[f, c] -> F[f, c+1]
+    n = int(F.max()) + 1
+    key = np.minimum(tail, head) * n + np.maximum(tail, head)
+    order = np.argsort(key, kind="stable")
+    shared = key[order[1:]] == key[order[:-1]]
+    h0, h1 = order[:-1][shared], order[1:][shared]           # half-edges of one undirected edge
+    same = tail[h0] == tail[h1]
+    if not same.any():
+        return
+    f0, f1 = h0 // 3, h1 // 3
+    cover = scipy.sparse.coo_matrix(
+        (np.ones(2 * len(f0)), (np.concatenate([f0, f0 + m]),
+                                np.concatenate([f1 + m * same, f1 + m * ~same]))), shape=(2 * m, 2 * m))
+    _, label = scipy.sparse.csgraph.connected_components(cover, directed=False)
+    as_stored, flipped = label[:m], label[m:]
+    if (as_stored == flipped).any():
+        f = int(np.flatnonzero(as_stored == flipped)[0])
+        raise ValueError(f"faces are not consistently wound and cannot be: the component of face {f} = "
+                         f"{F[f].tolist()} is not orientable (a Möbius strip); {int((as_stored == flipped).sum())} "
+                         "faces affected")
+    pair = np.minimum(as_stored, flipped)                    # one id per face component
+    first = np.full(pair.max() + 1, m)
+    np.minimum.at(first, pair, np.arange(m))
+    size = np.bincount(pair)
+    first_side = as_stored == as_stored[first[pair]]
+    against = ~first_side == (2 * np.bincount(pair, weights=first_side)[pair] >= size[pair])
+    f = int(np.flatnonzero(against)[0])
+    k = int(np.flatnonzero(same & ((f0 == f) | (f1 == f)))[0])
+    g = int(f1[k] if f0[k] == f else f0[k])
+    edge = [int(tail[h0[k]]), int(head[h0[k]])]
+    raise ValueError(f"faces are not consistently wound: face {f} = {F[f].tolist()} traverses edge {edge} in "
+                     f"the same direction as its neighbour, face {g} = {F[g].tolist()}; {int(against.sum())} "
+                     f"of {m} faces are wound against the rest of their connected component; repair them with "
+                     "trimesh.repair.fix_winding, or load the mesh with load_mesh(path, fix_winding=True)")
+
+
 def check_same_faces(faces, stored, what: str) -> None:
     """Refuse ``faces`` unless they equal ``stored`` exactly (same triangles, same order).
 
@@ -176,7 +269,7 @@ def check_same_faces(faces, stored, what: str) -> None:
                          f"(first: face {f} is {faces[f].tolist()}, stored {stored[f].tolist()})")
 
 
-def validate_mesh(V, F, *, check_area: bool = True, check_manifold: bool = True):
+def validate_mesh(V, F, *, check_area: bool = True, check_manifold: bool = True, check_winding: bool = False):
     """Check a mesh (or a stack of meshes sharing faces) at a public entry point.
 
     Parameters
@@ -189,6 +282,9 @@ def validate_mesh(V, F, *, check_area: bool = True, check_manifold: bool = True)
         Refuse faces whose area is zero up to round-off, in any mesh of the stack.
     check_manifold : bool
         Refuse edges shared by more than two faces.
+    check_winding : bool
+        Refuse inconsistently wound faces (:func:`check_consistent_winding`); for the stages
+        whose results depend on which way the normals face.
 
     Returns
     -------
@@ -228,6 +324,8 @@ def validate_mesh(V, F, *, check_area: bool = True, check_manifold: bool = True)
                 f"face {f} = {F[f].tolist()}{mesh} has zero area ({areas[tuple(where)]:.3g}); "
                 f"{int(small.any(axis=0).sum()) if V.ndim == 3 else int(small.sum())} such faces"
             )
+    if check_winding:
+        check_consistent_winding(F)
     return V, F
 
 
@@ -335,18 +433,21 @@ def _declared_face_count(path: Path, file_type: str) -> int | None:
         return int(words[2]) if len(words) >= 3 and words[0].endswith(b"OFF") else None
 
 
-def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+def load_mesh(path, *, fix_winding: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Load a triangle mesh, keeping its vertex order and faces exactly as stored.
 
     Parameters
     ----------
     path : str or os.PathLike
         An ``.obj``, ``.ply`` or ``.off`` file.
+    fix_winding : bool
+        Repair inconsistently wound faces instead of refusing them (Notes).
 
     Returns
     -------
     V : (n, 3) float64 array
     F : (m, 3) int64 array
+        As stored, except for the faces ``fix_winding`` flipped.
 
     Raises
     ------
@@ -354,13 +455,22 @@ def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         If the file does not exist.
     ValueError
         If the format is unsupported, the file holds no single triangle mesh, holds quads or
-        other polygons, or the mesh fails :func:`validate_mesh`.
+        other polygons, the mesh fails :func:`validate_mesh`, or its faces are inconsistently
+        wound (:func:`check_consistent_winding`) and ``fix_winding`` is false or cannot help (a
+        non-orientable surface).
 
     Notes
     -----
     trimesh is called with ``process=False`` and ``maintain_order=True`` so that it neither merges
     duplicate vertices nor reorders them: the correspondence between meshes of a data set lives in
     the vertex order.
+
+    ``fix_winding=True`` lets ``trimesh.repair.fix_winding`` find the faces to flip, which depends
+    on the connectivity only, so every file of a shared-connectivity data set is repaired alike.
+    trimesh orients each connected component like one of its faces; where that turns most of a
+    component's faces over, the complement is flipped instead, so the winding most of the file
+    uses (and the side its normals face) is kept.  A face is flipped by swapping its last two
+    vertices, so it keeps its first one; unflipped faces and the vertices are untouched.
     """
     path = Path(path)
     if not path.is_file():
@@ -381,9 +491,25 @@ def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
             f"{len(mesh.faces)} triangles); only triangle meshes are supported: triangulate it first"
         )
     try:
-        return validate_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        V, F = validate_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        if fix_winding:
+            F = _fixed_winding(mesh, F)
+        check_consistent_winding(F)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
+    return V, F
+
+
+def _fixed_winding(mesh: trimesh.Trimesh, F: np.ndarray) -> np.ndarray:
+    """``F`` with the faces flipped that ``trimesh.repair.fix_winding`` picks (see :func:`load_mesh`)."""
+    trimesh.repair.fix_winding(mesh)
+    turned = np.any(np.asarray(mesh.faces) != F, axis=1)   # trimesh reverses the faces it flips
+    component = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(F))
+    most = np.bincount(component, weights=turned) > 0.5 * np.bincount(component)
+    flip = turned != most[component]
+    F = F.copy()
+    F[flip] = F[flip][:, [0, 2, 1]]
+    return F
 
 
 def _binary_ply(V: np.ndarray, F: np.ndarray) -> bytes:
@@ -467,6 +593,18 @@ def kabsch(A, B) -> np.ndarray:
     return np.swapaxes(Wt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
 
 
+def _mirrored(Q, target) -> np.ndarray:
+    """Indices ``b`` of the centred meshes ``Q`` (B, n, 3) that only a reflection maps onto ``target`` (n, 3)."""
+    H = np.swapaxes(Q, -1, -2) @ (target - target.mean(axis=0))
+    sigma = np.linalg.svd(H, compute_uv=False)
+    return np.flatnonzero((np.linalg.det(H) < 0) & (sigma[:, 2] > MIRROR_RTOL * sigma[:, 0]))
+
+
+def _warn_mirrored(what: str) -> None:
+    warnings.warn(f"{what}: no rotation aligns a mirror image, so its aligned copy stays mirrored; mirror "
+                  "it back (negate one coordinate) first", AlignmentWarning, stacklevel=3)
+
+
 @dataclass(frozen=True)
 class Alignment:
     """Per-mesh rigid transforms and the common scale of an aligned data set.
@@ -516,6 +654,11 @@ class Alignment:
         P_aligned : same shape as ``P``
         transforms : Alignment
             The new meshes' transforms (sharing this data set's ``scale`` and ``mean``).
+
+        Warns
+        -----
+        AlignmentWarning
+            For a mesh that is a mirror image of the mean (as in :func:`align`).
         """
         P = validate_vertices(P)
         single = P.ndim == 2
@@ -525,6 +668,10 @@ class Alignment:
                 f"meshes have {P.shape[1]} vertices but the data set's mean has {self.mean.shape[0]}"
             )
         centroids = P.mean(axis=1)
+        mirrored = _mirrored(P - centroids[:, None], self.mean)
+        if mirrored.size:
+            _warn_mirrored(f"mesh {int(mirrored[0])} ({mirrored.size} of {len(P)}) is a mirror image of the "
+                           "data set's mean")
         R = kabsch(P - centroids[:, None], self.mean[None] / self.scale)
         transforms = Alignment(R, centroids, self.scale, self.mean, 0)
         aligned = transforms.to_aligned(P)
@@ -563,6 +710,14 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
     transforms : Alignment
         Per-mesh rotations and centroids, the common scale and the mean; ``transforms.to_input``
         maps results back and ``transforms.align_new`` aligns further meshes.
+
+    Warns
+    -----
+    AlignmentWarning
+        If the iteration stops at ``max_iter`` without meeting ``tol`` (the result is then the last
+        iterate), or a mesh is a mirror image of the mean (or the mean of ``reference``): the best
+        orthogonal map between them has determinant -1, which no rotation reproduces
+        (``MIRROR_RTOL``).
 
     Notes
     -----
@@ -604,7 +759,17 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
         mean = new_mean
         if step <= tol * size:
             break
+    else:
+        warnings.warn(f"generalised Procrustes did not converge in max_iter={max_iter} iterations: the mean "
+                      f"still moved by {step / size:.3g} of its size in the last one (tol={tol:g}); the "
+                      "alignment is the last iterate. Raise max_iter or tol", AlignmentWarning, stacklevel=2)
 
+    mirrored = _mirrored(Q, mean)
+    if mirrored.size:
+        _warn_mirrored(f"mesh {int(mirrored[0])} ({mirrored.size} of {len(Q)}) is a mirror image of the "
+                       "data set's mean")
+    if reference is not None and _mirrored(mean[None], target).size:
+        _warn_mirrored("the data set's mean is a mirror image of reference")
     # Fix the remaining global rotation: rotate the converged mean onto the reference frame.
     G = kabsch(mean, target)
     R = kabsch(Q, (mean @ G.T)[None])

@@ -662,6 +662,40 @@ def test_folder_with_other_faces_names_the_file(folder):
         load_mesh_folder(path)
 
 
+def test_folder_names_tell_subfolders_apart(tmp_path):
+    ds = synthetic_faces(4, 300, seed=0)
+    for b, name in enumerate(["person_1/neutral.ply", "person_1/smile.obj", "person_2/neutral.ply", "top.off"]):
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        save_mesh(tmp_path / name, ds.vertices[b], ds.faces)
+    loaded = load_mesh_folder(tmp_path, pattern="**/*")
+    assert loaded.names == ["person_1/neutral", "person_1/smile", "person_2/neutral", "top"]
+    np.testing.assert_allclose(loaded.vertices, ds.vertices, rtol=0, atol=1e-12)
+    assert load_mesh_folder(tmp_path, pattern="*/neutral.ply").names == ["person_1/neutral", "person_2/neutral"]
+
+
+def test_folder_refuses_two_files_that_would_share_a_name(folder):
+    path, ds = folder
+    save_mesh(path / "a_face.obj", ds.vertices[0], ds.faces)
+    with pytest.raises(ValueError, match=r"a_face\.obj and a_face\.ply would both be named 'a_face'"):
+        load_mesh_folder(path)
+    assert load_mesh_folder(path, pattern="*.ply").names == ["a_face", "c_face"]
+
+
+def test_folder_with_flipped_faces_is_refused_or_repaired_alike(tmp_path):
+    ds = synthetic_faces(2, 300, seed=0)
+    flipped = np.random.default_rng(0).choice(len(ds.faces), len(ds.faces) // 20, replace=False)
+    F = ds.faces.copy()
+    F[flipped] = F[flipped][:, [0, 2, 1]]
+    for b in range(2):
+        save_mesh(tmp_path / f"face_{b}.ply", ds.vertices[b], F)
+    with pytest.raises(ValueError, match=rf"face_0\.ply: faces are not consistently wound: face {flipped.min()} "
+                                         r".*fix_winding=True"):
+        load_mesh_folder(tmp_path)
+    loaded = load_mesh_folder(tmp_path, fix_winding=True)
+    np.testing.assert_array_equal(loaded.faces, ds.faces)
+    np.testing.assert_array_equal(loaded.vertices, ds.vertices)
+
+
 def test_folder_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no folder"):
         load_mesh_folder(tmp_path / "missing")

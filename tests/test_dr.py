@@ -1,6 +1,7 @@
 """Deformation representation: exactness for similarities, rotations and scales, the polar rule for
 reflections and half turns, agreement with a per-vertex loop and a least-squares oracle, the
-low-pass behaviour and its refinement, and refusal of bad input."""
+low-pass behaviour and its refinement, the projection of improper stretches, and refusal of bad
+input (inconsistent winding included)."""
 
 import importlib.util
 from pathlib import Path
@@ -15,6 +16,7 @@ import dsm_lite.dr as dr_module
 from conftest import grid_patch
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.dr import (
+    STRETCH_FLOOR,
     DeformationRepresentation,
     WEIGHT_FLOOR,
     features_to_gradients,
@@ -269,11 +271,28 @@ def test_mirrored_flat_mesh_encodes_as_a_half_turn_and_round_trips():
 # independent references
 
 
+def loop_weights(V, F):
+    """Edges and DR weights computed from scratch, one face and one corner at a time: the cotangent
+    of each corner's angle, half of it on the opposite edge, then ``max(|w|, WEIGHT_FLOOR·mean|w|)``."""
+    w = {}
+    for face in F.tolist():
+        for c in range(3):
+            o, i, j = face[c], face[(c + 1) % 3], face[(c + 2) % 3]
+            u, v = V[i] - V[o], V[j] - V[o]
+            cot = np.dot(u, v) / np.linalg.norm(np.cross(u, v))
+            key = (min(i, j), max(i, j))
+            w[key] = w.get(key, 0.0) + 0.5 * cot
+    edges = np.array(sorted(w))
+    c = np.abs([w[tuple(e)] for e in edges.tolist()])
+    return edges, np.maximum(c, WEIGHT_FLOOR * c.mean())
+
+
 def test_encode_matches_a_per_vertex_loop(patch_dr):
     rng = np.random.default_rng(3)
     V, F, dr = patch_dr
     LoopDR = _load_loop_reference()
-    loop = LoopDR(V, F, dr.edges, dr.weights, dr.normal_weight)
+    edges, weights = loop_weights(V, F)
+    loop = LoopDR(V, F, edges, weights, dr.normal_weight)
     P = V + 0.03 * rng.standard_normal(V.shape) + 0.2 * np.sin(2 * V[:, [1, 2, 0]])
     assert np.abs(loop.encode(P) - dr.encode(P)).max() < 1e-12
     f = dr.encode(P)
@@ -283,8 +302,10 @@ def test_encode_matches_a_per_vertex_loop(patch_dr):
 def test_decode_solves_the_weighted_least_squares_problem(patch_dr):
     rng = np.random.default_rng(4)
     V, F, dr = patch_dr
-    f = 0.2 * rng.standard_normal((len(V), 9))
+    f = 0.1 * rng.standard_normal((len(V), 9))
     T = features_to_gradients(f)
+    _, S = polar_decomposition(T)
+    assert np.linalg.eigvalsh(S).min() > STRETCH_FLOOR     # decoded as given, not projected
     # Dense oracle: rows sqrt(c_ij) [(p'_i - p'_j) - (T_i + T_j)/2 (p_i - p_j)] for every edge.
     i, j = dr.edges.T
     w = np.sqrt(dr.weights)
@@ -414,6 +435,57 @@ def test_high_band_of_the_faces_round_trips_with_refinement(face):
 
 
 # --------------------------------------------------------------------------------------------
+# stretches that are not positive definite
+
+
+def hand_projected(f, vertices):
+    """``f`` (n, 9) with the stretch of each of ``vertices`` replaced by Q max(Λ, STRETCH_FLOOR) Qᵀ."""
+    g = f.copy()
+    for v in np.atleast_1d(vertices):
+        S = np.eye(3)
+        S[np.triu_indices(3)] += f[v, 3:]
+        S = np.triu(S) + np.triu(S, 1).T
+        lam, Q = np.linalg.eigh(S)
+        g[v, 3:] = (Q @ np.diag(np.maximum(lam, STRETCH_FLOOR)) @ Q.T - np.eye(3))[np.triu_indices(3)]
+    return g
+
+
+@pytest.mark.parametrize("eigenvalues", [(1.2, 0.9, -0.3), (1.0, 1.0, 0.0), (-0.5, -0.2, 0.8)],
+                         ids=["indefinite", "singular", "two-negative"])
+def test_improper_stretches_are_projected_before_integrating(patch_dr, eigenvalues):
+    rng = np.random.default_rng(10)
+    V, _, dr = patch_dr
+    f = 0.05 * rng.standard_normal((len(V), 9))
+    Q = Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix()
+    f[17, 3:] = (Q @ np.diag(eigenvalues) @ Q.T - np.eye(3))[np.triu_indices(3)]   # as a network might
+    expected = hand_projected(f, 17)
+    assert np.abs(expected - f).max() > 5e-3 and np.array_equal(np.delete(expected, 17, 0), np.delete(f, 17, 0))
+    T = features_to_gradients(expected)
+    assert np.abs(dr.decode(f) - dr.integrate(T)).max() < 1e-13
+    assert np.abs(dr.decode(f, refine=2) - dr.decode(expected, refine=2)).max() < 1e-13
+
+
+def test_proper_stretches_decode_unchanged(patch_dr):
+    rng = np.random.default_rng(11)
+    V, _, dr = patch_dr
+    f = 0.05 * rng.standard_normal((2, len(V), 9))
+    assert np.abs(dr.decode(f) - dr.integrate(features_to_gradients(f))).max() < 1e-13
+
+
+def test_the_mirrored_cone_tip_decodes_with_its_stretch_projected():
+    mesh = trimesh.creation.cone(radius=1.0, height=3.0, sections=8)
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    dr = DeformationRepresentation(V, F)
+    mirrored = V * [-1.0, 1.0, 1.0]
+    f = dr.encode(mirrored)
+    _, S = polar_decomposition(dr.deformation_gradients(mirrored))
+    improper = np.flatnonzero(np.linalg.eigvalsh(S)[:, 0] < 0)
+    assert len(improper) == 9                  # the tip and the rim; the flat base's centre is a half turn
+    expected = dr.integrate(features_to_gradients(hand_projected(f, improper)))
+    assert np.abs(dr.decode(f) - expected).max() < 1e-13
+
+
+# --------------------------------------------------------------------------------------------
 # bad input
 
 
@@ -443,6 +515,18 @@ def test_bad_inputs_are_refused_with_clear_messages(patch_dr):
         dr.decode(np.zeros((2, n, 9)), centroid=np.zeros((3, 3)))
     with pytest.raises(ValueError, match=r"T must have shape \(\.\.\., 3, 3\)"):
         polar_decomposition(np.zeros((4, 2, 2)))
+
+
+def test_an_inconsistently_wound_face_is_refused(face):
+    _, mean, F, _, _ = face
+    rng = np.random.default_rng(12)
+    flipped = np.sort(rng.choice(len(F), len(F) // 20, replace=False))     # 5 % of the faces
+    G = F.copy()
+    G[flipped] = G[flipped][:, [0, 2, 1]]
+    with pytest.raises(ValueError, match=rf"not consistently wound: face {flipped[0]} = "
+                                         rf"\[{', '.join(map(str, G[flipped[0]]))}\] .*"
+                                         rf"{len(flipped)} of {len(F)} faces .* fix_winding"):
+        DeformationRepresentation(mean, G)
 
 
 def test_bad_reference_meshes_are_refused():

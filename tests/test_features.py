@@ -1,6 +1,9 @@
 """Per-band representations and the two-band pipeline: the standardiser's and normaliser's
 statistics and exact inverses, the low band's exact round trip, the whole mesh's round trip equal
-to the high band's DR loss, the translation convention, persistence, and refusal of bad input."""
+to the high band's DR loss, the translation convention, persistence, the warning for meshes outside
+the aligned frame, and refusal of bad input (inconsistent winding included)."""
+
+import warnings
 
 import numpy as np
 import pytest
@@ -8,16 +11,18 @@ import pytest
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.dr import DeformationRepresentation
 from dsm_lite.features import (
+    FRAME_TOLERANCE,
     REPRESENTATIONS,
     SCALE_FLOOR,
     BandPipeline,
     DRFeatures,
     Euclidean,
+    FrameWarning,
     NormalisedDR,
     StandardisedEuclidean,
     make_representation,
 )
-from dsm_lite.mesh import align
+from dsm_lite.mesh import DsmLiteWarning, align
 from dsm_lite.spectral import default_k
 
 
@@ -72,6 +77,23 @@ def test_standardiser_hand_computed():
     Q[0, 1, 2] += 1e-6
     assert F.dtype == np.float64 and np.isclose(rep.forward(Q)[0, 1, 2], 1e-6 / SCALE_FLOOR)
     assert np.array_equal(rep.inverse(F), P)
+
+
+def test_a_vertex_that_never_moves_gives_small_features(data):
+    P_train, P_test, _ = data
+    P = P_train.copy()
+    P[:, 100] = P_train[0, 100]                   # vertex 100 is the same in every training mesh
+    rep = StandardisedEuclidean().fit(P)
+    assert np.all(rep.std[100] < 1e-15)                # zero up to the mean's round-off
+    largest = P_train.std(axis=0).max()
+    assert rep.std.max() == largest and 0.03 < largest < 0.08
+    Q = P_test[0].copy()
+    Q[100] = P_train[0, 100] + [1e-4, -1e-4, 0.0]
+    F = rep.forward(Q)[100]
+    # divided by the floor SCALE_FLOOR * (largest std), about 4e-5: features near 2, not thousands
+    np.testing.assert_allclose(F, np.array([1e-4, -1e-4, 0.0]) / (SCALE_FLOOR * largest), rtol=1e-9, atol=1e-9)
+    assert 1.0 < np.abs(F).max() < 4.0
+    np.testing.assert_allclose(rep.inverse(rep.forward(Q)), Q, rtol=0, atol=1e-15)
 
 
 def test_standardiser_all_constant_uses_unit_scale():
@@ -181,7 +203,14 @@ def test_pipeline_fits_the_training_mean(pipe, data):
     assert pipe.k == default_k(pipe.n_vertices) == 140
     low, high = pipe.split(P_test)
     np.testing.assert_allclose(low + high - pipe.mean, P_test, rtol=0, atol=1e-14)
-    assert np.array_equal(pipe.low_band(P_test), low) and np.array_equal(pipe.high_band(P_test), high)
+    # X = U Uᵀ M is the M-orthogonal projector onto span U: the low band's deviation lies in that
+    # span and the high band's is M-orthogonal to it; the two conditions fix both bands.
+    U, mass = pipe.basis.eigenvectors, pipe.basis.mass
+    low_dev, high_dev = pipe.low_band(P_test) - pipe.mean, pipe.high_band(P_test) - pipe.mean
+    coefficients = np.linalg.lstsq(U, low_dev.transpose(1, 0, 2).reshape(len(U), -1), rcond=None)[0]
+    np.testing.assert_allclose(U @ coefficients, low_dev.transpose(1, 0, 2).reshape(len(U), -1), rtol=0, atol=1e-12)
+    assert np.abs(np.einsum("nk,n,bnc->bkc", U, mass, high_dev)).max() < 1e-12
+    np.testing.assert_allclose(low_dev + high_dev, P_test - pipe.mean, rtol=0, atol=1e-14)
     F_low, F_high = pipe.encode(P_test)
     assert F_low.shape == (4, pipe.n_vertices, 3) and F_high.shape == (4, pipe.n_vertices, 9)
     # The standardiser and normaliser saw the training bands, not the raw meshes.
@@ -349,8 +378,41 @@ def test_data_of_other_connectivity(pipe, data):
     with pytest.raises(ValueError, match="has 1000 vertices"):
         StandardisedEuclidean().fit(P_train).forward(small)
     # Reference (faces) and data of different connectivity when fitting.
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"face \d+ = \[.*\] has an index outside \[0, 1000\)"):
         BandPipeline.fit(small, faces)
+
+
+def test_inconsistent_winding_is_refused_by_fit_and_constructor(pipe, data):
+    P_train, _, faces = data
+    rng = np.random.default_rng(5)
+    flipped = np.sort(rng.choice(len(faces), len(faces) // 20, replace=False))     # 5 % of the faces
+    G = faces.copy()
+    G[flipped] = G[flipped][:, [0, 2, 1]]
+    message = rf"not consistently wound: face {flipped[0]} = .* {len(flipped)} of {len(faces)} faces"
+    with pytest.raises(ValueError, match=message):
+        BandPipeline.fit(P_train, G)
+    with pytest.raises(ValueError, match=message):
+        BandPipeline(pipe.mean, G, pipe.basis, pipe.dr, pipe.low_rep, pipe.high_rep)
+
+
+def test_encode_warns_for_meshes_outside_the_aligned_frame(pipe, data):
+    _, P_test, _ = data
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DsmLiteWarning)
+        pipe.encode(P_test)                        # aligned test meshes: no warning
+        pipe.encode(1.5 * P_test[0])               # scaled within the tolerance
+    millimetres = P_test.copy()
+    millimetres[2] *= 90.0                         # one mesh in raw units
+    with pytest.warns(FrameWarning, match=r"P\[2\] lies outside the aligned frame .* its size is 9\d\.\d "
+                                          r"times the training mean's .* \(1 of 4 meshes outside a factor of 2"):
+        F_low, _ = pipe.encode(millimetres)
+    assert np.abs(F_low[2]).max() > 100 * np.abs(F_low[0]).max()     # what the warning is about
+    assert FRAME_TOLERANCE == 2.0
+    with pytest.warns(FrameWarning, match=r"^P lies outside .* size is 0\.4\d+ times"):
+        pipe.encode(0.45 * P_test[0])
+    size = np.sqrt(((pipe.mean - pipe.mean.mean(axis=0)) ** 2).sum(axis=1).mean())
+    with pytest.warns(FrameWarning, match=r"P\[0\] lies outside .* centroid is 1\.50 mean sizes from the mean's"):
+        pipe.encode(P_test[:1] + [1.5 * size, 0.0, 0.0])
 
 
 def test_bad_pipeline_arguments(data):

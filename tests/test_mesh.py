@@ -1,12 +1,22 @@
-"""Mesh validation, I/O round trips, normals and generalised Procrustes alignment."""
+"""Mesh validation (winding included), I/O round trips and winding repair, normals, and
+generalised Procrustes alignment with its warnings."""
+
+import warnings
 
 import numpy as np
 import pytest
+import scipy.sparse
+import scipy.sparse.csgraph
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from conftest import grid_patch, random_rotations
+from dsm_lite.datasets import synthetic_faces
 from dsm_lite.mesh import (
+    AlignmentWarning,
+    DsmLiteWarning,
     align,
+    check_consistent_winding,
     edge_face_counts,
     face_areas,
     face_normals,
@@ -61,6 +71,100 @@ def test_zero_area_face_in_one_mesh_of_a_stack_names_the_mesh():
     P[2, 3] = [2.0, -1.0, 0.0]  # vertex 3 onto the line through vertices 1 and 2
     with pytest.raises(ValueError, match=r"face 1 = \[1, 3, 2\] in mesh 2 has zero area"):
         validate_mesh(P, TWO_FACES)
+
+
+# ------------------------------------------------------------------ winding
+
+
+@pytest.fixture(scope="module")
+def face_mesh():
+    ds = synthetic_faces(n_meshes=1, seed=0)
+    return ds.vertices[0], ds.faces
+
+
+def flip_some(F, fraction, seed=0):
+    """``F`` with a random ``fraction`` of its faces flipped (last two corners swapped), and which."""
+    rng = np.random.default_rng(seed)
+    flipped = np.sort(rng.choice(len(F), int(fraction * len(F)), replace=False))
+    G = F.copy()
+    G[flipped] = G[flipped][:, [0, 2, 1]]
+    return G, flipped
+
+
+def mobius_strip(n=12):
+    """A strip of n quads (2n triangles) closed with a half twist: no consistent winding exists."""
+    top, bottom = np.arange(n), np.arange(n, 2 * n)
+    F = []
+    for i in range(n):
+        a, b = top[i], bottom[i]
+        c, d = (bottom[i + 1], top[i + 1]) if i + 1 < n else (top[0], bottom[0])   # the twist
+        F += [[a, b, c], [a, c, d]]
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    V = np.concatenate([np.column_stack([np.cos(t), np.sin(t), 0.2 + 0 * t]),
+                        np.column_stack([np.cos(t), np.sin(t), -0.2 + 0 * t])])
+    return V, np.array(F)
+
+
+def open_icosphere():
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    keep = sphere.triangles_center[:, 2] < 0.5     # a hole at the top
+    return sphere.vertices, sphere.faces[keep]
+
+
+@pytest.mark.parametrize("make", [
+    lambda: (trimesh.creation.icosphere().vertices, trimesh.creation.icosphere().faces),
+    lambda: (trimesh.creation.box().vertices, trimesh.creation.box().faces),
+    lambda: (trimesh.creation.torus(1.0, 0.3).vertices, trimesh.creation.torus(1.0, 0.3).faces),
+    lambda: (trimesh.creation.annulus(0.5, 1.0, 0.4).vertices, trimesh.creation.annulus(0.5, 1.0, 0.4).faces),
+    open_icosphere,
+    grid_patch,
+], ids=["icosphere", "box", "torus", "annulus", "open-icosphere", "grid-patch"])
+def test_consistently_wound_primitives_pass(make):
+    V, F = make()
+    assert trimesh.Trimesh(V, F, process=False).is_winding_consistent   # trimesh agrees
+    check_consistent_winding(F)
+    validate_mesh(V, F, check_winding=True)
+
+
+def test_the_face_with_its_mouth_slit_passes(face_mesh):
+    V, F = face_mesh
+    edges, counts = edge_face_counts(F)
+    rim = edges[counts == 1]
+    graph = scipy.sparse.coo_matrix((np.ones(len(rim)), (rim[:, 0], rim[:, 1])), shape=(len(V),) * 2)
+    n_loops = scipy.sparse.csgraph.connected_components(graph, directed=False)[0] - (len(V) - len(np.unique(rim)))
+    assert n_loops == 2          # the outline and the slit between the lips
+    check_consistent_winding(F)
+
+
+def test_two_triangles_one_flipped_by_hand():
+    # [1, 3, 2] runs 2 -> 1 across the shared edge, [1, 2, 3] runs 1 -> 2 as face 0 does.
+    # A tie (one face each way): face 0's winding is kept.
+    with pytest.raises(ValueError, match=r"face 1 = \[1, 2, 3\] traverses edge \[1, 2\] in the same direction "
+                                         r"as its neighbour, face 0 = \[0, 1, 2\]; 1 of 2 faces"):
+        check_consistent_winding(np.array([[0, 1, 2], [1, 2, 3]]))
+
+
+def test_flipped_faces_of_the_face_are_named(face_mesh):
+    V, F = face_mesh
+    G, flipped = flip_some(F, 0.05)
+    first = flipped[0]
+    message = (rf"face {first} = \[{', '.join(map(str, G[first]))}\] traverses edge .* neighbour, face \d+ .*; "
+               rf"{len(flipped)} of {len(F)} faces are wound against the rest .* trimesh\.repair\.fix_winding")
+    with pytest.raises(ValueError, match=message):
+        check_consistent_winding(G)
+    with pytest.raises(ValueError, match=message):
+        validate_mesh(V, G, check_winding=True)
+    validate_mesh(V, G)      # the check is opt-in: the Laplacian does not depend on the winding
+    # With 95 % flipped, the 5 % left as they were are the ones named.
+    with pytest.raises(ValueError, match=rf"face {first} = .* {len(flipped)} of {len(F)} faces"):
+        check_consistent_winding(G[:, [0, 2, 1]])
+
+
+def test_a_mobius_strip_cannot_be_wound_consistently():
+    V, F = mobius_strip()
+    assert not trimesh.Trimesh(V, F, process=False).is_winding_consistent
+    with pytest.raises(ValueError, match=r"cannot be: the component of face 0 = \[0, 12, 13\] is not orientable"):
+        check_consistent_winding(F)
 
 
 def test_edge_face_counts_on_two_triangles():
@@ -121,6 +225,30 @@ def test_save_is_atomic_and_leaves_no_temporary(tmp_path, patch):
     save_mesh(tmp_path / "a.ply", 2 * V, F)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ply"]
     np.testing.assert_array_equal(load_mesh(tmp_path / "a.ply")[0], 2 * V)
+
+
+def test_load_refuses_a_flipped_file_and_fix_winding_repairs_it(tmp_path, face_mesh):
+    V, F = face_mesh
+    G, flipped = flip_some(F, 0.05, seed=1)
+    path = save_mesh(tmp_path / "flipped.ply", V, G)
+    with pytest.raises(ValueError, match=rf"flipped\.ply: faces are not consistently wound: face {flipped[0]} "
+                                         r".*fix_winding=True"):
+        load_mesh(path)
+    V2, F2 = load_mesh(path, fix_winding=True)
+    np.testing.assert_array_equal(V2, V)            # vertices untouched, in order
+    np.testing.assert_array_equal(F2, F)            # every flipped face back as it was made
+    # Most faces turned over: the file's prevailing winding is kept, the few others follow it.
+    path = save_mesh(tmp_path / "mostly_flipped.obj", V, G[:, [0, 2, 1]])
+    np.testing.assert_array_equal(load_mesh(path, fix_winding=True)[1], F[:, [0, 2, 1]])
+    # A consistent file loads unchanged either way.
+    path = save_mesh(tmp_path / "good.off", V, F)
+    np.testing.assert_array_equal(load_mesh(path, fix_winding=True)[1], F)
+
+
+def test_fix_winding_cannot_orient_a_mobius_strip(tmp_path):
+    path = save_mesh(tmp_path / "mobius.ply", *mobius_strip())
+    with pytest.raises(ValueError, match=r"mobius\.ply: .* is not orientable"):
+        load_mesh(path, fix_winding=True)
 
 
 QUAD_FILES = {
@@ -188,9 +316,54 @@ def test_align_fits_the_unit_cube_without_per_mesh_scaling(shape_stack):
     # The transforms map results back to the input frame, and forth.
     np.testing.assert_allclose(tf.to_input(aligned), raw, atol=1e-10)
     np.testing.assert_allclose(tf.to_aligned(raw), aligned, atol=1e-12)
-    # Aligned copies differ from the mean by shape only: the original (unrotated) shapes align
-    # to the same data set up to one rotation.
-    np.testing.assert_allclose(tf.mean, aligned.mean(axis=0), atol=1e-15)
+    # The mean is the Procrustes fixed point: scipy's best rotation of each centred raw mesh onto
+    # it is the stored rotation, and the scaled average of the rotated meshes is the mean again.
+    centred = raw - raw.mean(axis=1, keepdims=True)
+    best = np.stack([Rotation.align_vectors(tf.mean, c)[0].as_matrix() for c in centred])
+    np.testing.assert_allclose(best, tf.rotations, atol=1e-9)
+    np.testing.assert_allclose(tf.scale * np.einsum("bij,bnj->ni", best, centred) / len(raw), tf.mean, atol=1e-9)
+
+
+def test_normal_alignment_warns_of_nothing(shape_stack):
+    P, _ = shape_stack
+    rng = np.random.default_rng(10)
+    raw = 50.0 * P @ np.swapaxes(random_rotations(len(P), rng), 1, 2) + rng.normal(scale=20, size=(len(P), 1, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DsmLiteWarning)
+        _, tf = align(raw, reference=P[0])
+        tf.align_new(raw[:2])
+
+
+def test_align_warns_when_it_stops_before_converging(shape_stack):
+    P, _ = shape_stack
+    moved = P @ np.swapaxes(random_rotations(len(P), 11), 1, 2)
+    with pytest.warns(AlignmentWarning, match=r"did not converge in max_iter=1 iterations: the mean still moved "
+                                              r"by [0-9.e-]+ of its size"):
+        _, tf = align(moved, max_iter=1)
+    assert tf.n_iterations == 1
+
+
+def test_align_warns_for_a_mirrored_mesh(shape_stack):
+    P, _ = shape_stack
+    mirrored = P.copy()
+    mirrored[3] *= [-1.0, 1.0, 1.0]
+    with pytest.warns(AlignmentWarning, match=r"mesh 3 \(1 of 8\) is a mirror image of the data set's mean: no "
+                                              r"rotation aligns"):
+        _, tf = align(mirrored)
+    with pytest.warns(AlignmentWarning, match=r"mesh 1 \(1 of 2\) is a mirror image of the data set's mean"):
+        tf.align_new(np.stack([P[0], P[5] * [1.0, -1.0, 1.0]]))
+    with pytest.warns(AlignmentWarning, match=r"the data set's mean is a mirror image of reference"):
+        align(P, reference=P[0] * [1.0, 1.0, -1.0])
+
+
+def test_a_mirrored_flat_mesh_is_a_rotation_and_does_not_warn():
+    V, F = grid_patch(n_side=8, bump=0.0)
+    V[:, 2] = 0.0
+    P = np.stack([V, V * [-1.0, 1.0, 1.0]])       # the mirror image of a plane is its half turn
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", AlignmentWarning)
+        aligned, _ = align(P)
+    np.testing.assert_allclose(aligned[1], aligned[0], atol=1e-12)
 
 
 def test_realigning_rigidly_moved_meshes_gives_the_same_data_set(shape_stack):
