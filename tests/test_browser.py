@@ -253,3 +253,43 @@ def test_notebook_02_k_slider_resplits_the_bands_in_jupyterlab(jupyter_lab, lab_
         assert move_slider(page, "k", view, key="End") == 500.0
         at_500 = wait_for_change(view, after, min_fraction=0.02)
         assert changed_fraction(before[:, face], at_500[:, face]) < 0.005
+
+
+def brightness(pixels, tol=12):
+    """Mean grey level (0-255) of the drawn (non-background) pixels."""
+    background = pixels[0, 0].astype(np.int16)
+    drawn = (np.abs(pixels.astype(np.int16) - background) > tol).any(axis=-1)
+    return float(pixels[drawn].mean())
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_03_refine_and_noise_sliders_redraw_the_damage_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        # The one live view: a test face's decoded high band (deviation ×10), coloured by its DAME
+        # against the clean band through magma_r, so light is little damage and dark is much.
+        (view,) = run_project_notebook(page, jupyter_lab, "03_dr_features.ipynb", 1, timeout=420)
+        before = element_pixels(view)
+
+        # Exact features (sigma = 0), eight refinement steps: the plain decode's damage along the
+        # wrinkles fades. (Measured on the static renders: mean grey level 153 -> 183.)
+        assert move_slider(page, "refine", view, key="End") == 8.0
+        wait_for_change(view, before, min_fraction=0.02)
+
+        def lighter():
+            pixels = element_pixels(view)
+            return (pixels,) if brightness(pixels) > brightness(before) + 10 else None  # a tuple: truthy
+
+        (refined,) = poll(lighter, 30, "the face to lighten as refinement removes the damage")
+
+        # Noise on top of eight steps: every step restores noise, and the damage darkens the whole
+        # face (static renders: 183 -> 84 at sigma = 0.021).
+        readout = move_slider(page, "sigma", view, fraction=0.7)  # track 0 .. 0.03
+        assert 0.015 <= readout <= 0.03, readout
+        wait_for_change(view, refined, min_fraction=0.05)
+        poll(
+            lambda: brightness(element_pixels(view)) < brightness(refined) - 40,
+            30,
+            "the face to darken under noise",
+        )
