@@ -27,7 +27,7 @@ import scipy.sparse.linalg as sla
 
 from dsm_lite._io import atomic_savez
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
-from dsm_lite.mesh import check_finite, check_same_faces, validate_mesh, vertex_normals
+from dsm_lite.mesh import check_consistent_winding, check_finite, check_same_faces, validate_mesh, vertex_normals
 
 from threadpoolctl import threadpool_limits
 
@@ -44,6 +44,8 @@ _SLICE_EIGENPAIRS = 100   # eigenpairs per slice: fewer means more factorisation
 _BLOCK = 8                # block size: the largest multiplicity a slice resolves at once
 _OVERLAP = 0.08           # each slice also converges this fraction of its neighbours' intervals
 _TOL = 1e-9               # relative residual of the shift-inverted Ritz pairs
+_CAP_PER_EIGENPAIR = 3    # a slice's Lanczos basis holds at most this many vectors per eigenvalue
+_CAP_BLOCKS = 16          # between its neighbouring shifts, plus this many blocks (see _Slicer)
 _CHUNK_COLUMNS = 256      # meshes × channels per product in project/split/bands: bounds the
                           # work space to two (n, 256) arrays while keeping the products BLAS-3
 _FILE_VERSION = 1
@@ -136,14 +138,15 @@ class _LanczosSlice:
     ``D = diag(M)``; ``S`` is symmetric, its eigenvalues ``θ = 1 / (λ - σ)`` are largest in
     magnitude for the ``λ`` nearest ``σ`` (on both sides), and its eigenvectors are
     ``y = D^{1/2} u``.  The basis grows block by block until every Ritz value in the slice's
-    window has converged.
+    window has converged, or until it holds ``max_dim`` vectors (a multiple of the block size):
+    then :meth:`converge` raises ``RuntimeError``.
     """
 
-    def __init__(self, lu, sqrt_mass, sigma, block, rng, lo, hi):
+    def __init__(self, lu, sqrt_mass, sigma, block, rng, lo, hi, max_dim):
         n = sqrt_mass.size
         self.lu, self.sqrt_mass, self.sigma, self.b = lu, sqrt_mass, sigma, block
         self.lo, self.hi = lo, hi
-        self.max_dim = max(block, (n - block) // block * block)
+        self.max_dim = max(block, min(max_dim, n - block) // block * block)
         self.Q = np.empty((n, block), order="F")
         self.Q[:] = np.linalg.qr(rng.standard_normal((n, block)))[0]
         self.T = np.zeros((0, 0))
@@ -229,7 +232,7 @@ class _LanczosSlice:
                 return
             if not more:
                 raise RuntimeError(f"the Lanczos basis of the slice at shift {self.sigma:.6g} reached "
-                                   f"{self.dim} vectors without converging")
+                                   f"its cap of {self.dim} vectors without converging")
             dim = self.dim + max(2 * b, self.dim // 10 // b * b)
 
 
@@ -326,12 +329,32 @@ class _Slicer:
         hi[-1] = lam_top + _OVERLAP * gaps[-1]
         return shifts, lo, hi
 
+    def _factor(self, j):
+        """(σ, factorisation, count below σ) at shift j, computed once; the count is kept."""
+        if j not in self._factors:
+            self._factors[j] = _factorize_near(self.L, self.M, self.shifts[j], self.scale)
+            self.counts[j] = self._factors[j][2]
+        return self._factors[j]
+
     def _start_slice(self, j):
-        """Factorise at shift j and count below it: (slice, count, initial basis size)."""
-        sigma, lu, count = _factorize_near(self.L, self.M, self.shifts[j], self.scale)
+        """Slice j, the count below its shift, and its initial basis size.
+
+        The basis is capped by inertia counts: window j lies between the shifts j - 1 and j + 1
+        (0 and λ_top at the ends), so it holds at most ``m = count(σ_{j+1}) - count(σ_{j-1})``
+        eigenvalues (about twice its share), and the basis may grow to ``3 m`` vectors plus
+        16 blocks (the last window's few eigenvalues past λ_top fit in those). Converged slices
+        use about half to 70 % of that; without the cap a slice that misses its tolerance would
+        grow towards ``n`` vectors (7 GB at 30,000 vertices) before falling back. The
+        factorisation at shift j + 1 is made now for the count and kept for slice j + 1.
+        """
+        sigma, lu, count = self._factor(j)
+        del self._factors[j]
+        above = self._factor(j + 1)[2] if j + 1 < self.shifts.size else self.c_top
+        below = self.counts[j - 1] if j else 0
+        cap = _CAP_PER_EIGENPAIR * (above - below) + _CAP_BLOCKS * self.block
         lo, hi = self.lo[j], self.hi[j]
         S = _LanczosSlice(lu, self.sqrt_mass, sigma, self.block,
-                          np.random.default_rng([self.seed, j]), lo, hi)
+                          np.random.default_rng([self.seed, j]), lo, hi, cap)
         expected = self.calib * (self._weyl(hi) - self._weyl(max(lo, 0.0)))
         # A window of m eigenvalues typically converges with a basis of 3-4 m vectors.
         return S, count, int(np.ceil(3.0 * max(expected, self.block) / self.block)) * self.block
@@ -343,7 +366,9 @@ class _Slicer:
 
     def run(self, k, threads):
         self.lam_top, c_top = self._bracket(k)
+        self.c_top = c_top
         self.shifts, self.lo, self.hi = self._plan(self.lam_top, c_top)
+        self._factors, self.counts = {}, {}
         n_slices = self.shifts.size
         threads = min(threads, n_slices)
         values, vectors = [], []
@@ -454,8 +479,10 @@ def eigenpairs(L, mass, k, *, solver="auto", area=None, perimeter=0.0, min_block
 
     Notes
     -----
-    Slicing falls back to ARPACK, with a ``RuntimeWarning``, in the unlikely case that its
-    inertia counts cannot be matched.
+    Slicing falls back to ARPACK, with a ``RuntimeWarning``, in the unlikely cases that its
+    inertia counts cannot be matched or that a slice's Lanczos basis reaches its cap without
+    converging (three vectors per eigenvalue between the neighbouring shifts, plus 16 blocks:
+    at most a few hundred vectors, where an uncapped basis would grow towards ``n``).
 
     Used in: notebooks/01_laplacian_eigenbases.ipynb
     """
@@ -921,6 +948,12 @@ class SpectralBasis:
             projected on the unit vertex normals of :math:`\\bar P`: how far each vertex moves
             out of (> 0) or into the mean surface, in the units of ``P_hat``.
 
+        Raises
+        ------
+        ValueError
+            For a bad ``P_hat`` or ``exaggeration``, or faces that are not consistently wound
+            (naming a face to flip): the normals would point both ways.
+
         Notes
         -----
         :math:`X_k = U_k U_k^\\top M` with :math:`U_k` the first :math:`k` eigenvectors, applied
@@ -935,6 +968,7 @@ class SpectralBasis:
             raise ValueError(f"P_hat must have shape ({self.n_vertices}, 3) (one mesh), got {P_hat.shape}")
         if not (np.isscalar(exaggeration) and np.isfinite(exaggeration) and exaggeration > 0):
             raise ValueError(f"exaggeration must be a positive number, got {exaggeration!r}")
+        check_consistent_winding(self.faces)  # the normal displacements need one outward side
         low, high = (self if k is None else self.truncate(k)).split(P_hat)
         mean = self.vertices
         meshes = np.stack([mean + P_hat, mean + low, mean + exaggeration * high])

@@ -14,7 +14,6 @@ import trimesh
 import dsm_lite.spectral as spectral
 from conftest import grid_patch
 from dsm_lite.laplacian import cotan_laplacian, mass_matrix
-from dsm_lite.mesh import vertex_normals
 from dsm_lite.spectral import SpectralBasis, count_eigenvalues_below, eigenpairs
 
 
@@ -111,6 +110,7 @@ def test_inertia_count_refuses_an_eigenvalue_as_shift():
 
 @pytest.mark.parametrize("solver", ["slicing", "dense", "arpack"])
 @pytest.mark.parametrize("mesh", ["patch", "sphere"])
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no silent fallback to ARPACK
 def test_solvers_agree_with_dense_lapack(solver, mesh, patch_mesh, sphere_mesh):
     V, F = patch_mesh if mesh == "patch" else sphere_mesh
     k = 60
@@ -127,6 +127,7 @@ def test_solvers_agree_with_dense_lapack(solver, mesh, patch_mesh, sphere_mesh):
     assert subspace_distance(U[:, :kk], U_ref[:, :kk], mass) <= 1e-7
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no silent fallback to ARPACK
 def test_sphere_multiplicities_are_all_found(sphere_mesh):
     V, F = sphere_mesh
     basis = SpectralBasis.from_mesh(V, F, 49, solver="slicing")
@@ -149,6 +150,7 @@ def test_first_eigenvector_is_constant_and_signs_are_deterministic(patch_mesh, p
     np.testing.assert_allclose(again.eigenvectors[:, :30], U[:, :30], atol=1e-7)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no silent fallback to ARPACK
 def test_slicing_on_several_slices_agrees_with_dense(monkeypatch):
     # Small slices force the joins between slices (and their inertia checks) on a small mesh.
     monkeypatch.setattr(spectral, "_SLICE_EIGENPAIRS", 12)
@@ -156,6 +158,50 @@ def test_slicing_on_several_slices_agrees_with_dense(monkeypatch):
     k = 70
     lam_ref, U_ref, lam_all, _ = dense_reference(V, F, k)
     basis = SpectralBasis.from_mesh(V, F, k, solver="slicing")
+    np.testing.assert_allclose(basis.eigenvalues[1:], lam_ref[1:], rtol=1e-8)
+    U, mass = basis.eigenvectors, basis.mass
+    np.testing.assert_allclose(U.T @ (mass[:, None] * U), np.eye(k), atol=1e-8)
+    kk = clean_cut(lam_all, k)
+    assert subspace_distance(U[:, :kk], U_ref[:, :kk], mass) <= 1e-7
+
+
+def test_a_slice_that_misses_its_tolerance_stops_at_its_cap_and_falls_back(monkeypatch):
+    # A tolerance below rounding: no slice can converge, so each grows its Lanczos basis to its
+    # cap, and then ARPACK takes over. The cap, three vectors per eigenvalue between the
+    # neighbouring shifts plus 16 blocks, is checked against counts of the dense eigenvalues.
+    monkeypatch.setattr(spectral, "_SLICE_EIGENPAIRS", 12)
+    monkeypatch.setattr(spectral, "_TOL", 1e-30)
+    slices, plans = [], []
+    start, plan = spectral._Slicer._start_slice, spectral._Slicer._plan
+
+    def record_slice(self, j):
+        out = start(self, j)
+        slices.append((j, out[0]))
+        return out
+
+    def record_plan(self, lam_top, c_top):
+        out = plan(self, lam_top, c_top)
+        plans.append((lam_top, out[0]))
+        return out
+
+    monkeypatch.setattr(spectral._Slicer, "_start_slice", record_slice)
+    monkeypatch.setattr(spectral._Slicer, "_plan", record_plan)
+    V, F = grid_patch(n_side=30, seed=7)
+    n, k = len(V), 70
+    with pytest.warns(RuntimeWarning, match=r"reached its cap of \d+ vectors without converging; "
+                                            r"falling back to ARPACK"):
+        basis = SpectralBasis.from_mesh(V, F, k, solver="slicing")
+
+    lam_ref, U_ref, lam_all, _ = dense_reference(V, F, k)
+    (lam_top, shifts), = plans
+    counts = [np.count_nonzero(lam_all < s) for s in [-np.inf, *shifts, lam_top]]
+    assert len(shifts) >= 3 and slices
+    for j, S in slices:
+        cap = 3 * (counts[j + 2] - counts[j]) + 16 * S.b
+        assert cap < n / 3
+        assert S.dim == S.max_dim <= cap  # it grew until the cap, and no further
+        assert S.Q.shape[1] <= S.max_dim + S.b  # nor was more allocated
+
     np.testing.assert_allclose(basis.eigenvalues[1:], lam_ref[1:], rtol=1e-8)
     U, mass = basis.eigenvectors, basis.mass
     np.testing.assert_allclose(U.T @ (mass[:, None] * U), np.eye(k), atol=1e-8)
@@ -182,6 +228,7 @@ def test_eigenpairs_function_on_matrices(patch_mesh):
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no silent fallback to ARPACK
 def test_slicing_agrees_with_plain_eigsh_at_moderate_size():
     V, F = grid_patch(n_side=60, seed=5)  # 3,600 vertices
     k = 250
@@ -515,14 +562,27 @@ def test_band_meshes_of_a_normal_displacement_inside_the_low_band(flat_patch_bas
     np.testing.assert_allclose(normal, np.stack([f, 0 * f, f]), atol=1e-10)
 
 
-def test_band_meshes_match_split_of_a_truncated_basis(patch_basis):
-    P_hat = np.random.default_rng(9).normal(size=(784, 3))
-    mean = patch_basis.vertices
-    meshes, normal = patch_basis.band_meshes(P_hat, k=12, exaggeration=10.0)
-    low, high = patch_basis.truncate(12).split(P_hat)
-    np.testing.assert_allclose(meshes, np.stack([mean + P_hat, mean + low, mean + 10.0 * high]), atol=1e-12)
-    N = vertex_normals(mean, patch_basis.faces)
-    np.testing.assert_allclose(normal, [(P_hat * N).sum(1), (low * N).sum(1), (high * N).sum(1)], atol=1e-12)
+def test_band_meshes_agree_with_a_dense_projector_from_lapack(patch_mesh, patch_basis):
+    # The expectation shares no code with band_meshes, split or truncate: X_k = U_k U_kᵀ M from
+    # scipy.linalg.eigh of the dense generalised problem, and normals summed face by face.
+    V, F = patch_mesh
+    k = 12
+    _, _, lam_all, U_all = dense_reference(V, F, k)
+    assert clean_cut(lam_all, k) == k  # λ_11 < λ_12: the span of the first 12 is well defined
+    X = U_all[:, :k] @ U_all[:, :k].T @ mass_matrix(V, F).toarray()
+    np.testing.assert_allclose(X @ X, X, atol=1e-10)
+    P_hat = np.random.default_rng(9).normal(size=(len(V), 3))
+    low = X @ P_hat
+    high = P_hat - low
+    face_normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N = np.zeros_like(V)
+    for corner in range(3):
+        np.add.at(N, F[:, corner], face_normals)
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+
+    meshes, normal = patch_basis.band_meshes(P_hat, k=k, exaggeration=10.0)
+    np.testing.assert_allclose(meshes, np.stack([V + P_hat, V + low, V + 10.0 * high]), atol=1e-11)
+    np.testing.assert_allclose(normal, [(P_hat * N).sum(1), (low * N).sum(1), (high * N).sum(1)], atol=1e-11)
     np.testing.assert_allclose(normal[1] + normal[2], normal[0], atol=1e-12)
 
 
@@ -534,3 +594,14 @@ def test_band_meshes_refuse_bad_arguments(patch_basis):
         patch_basis.band_meshes(P_hat, exaggeration=0)
     with pytest.raises(ValueError, match=r"k must be an integer in \[1, 40\], got 41"):
         patch_basis.band_meshes(P_hat, k=41)
+
+
+def test_band_meshes_refuse_an_inconsistently_wound_mesh(patch_mesh):
+    V, F = patch_mesh
+    flipped = np.random.default_rng(3).choice(len(F), size=len(F) // 20, replace=False)
+    G = F.copy()
+    G[flipped] = G[flipped][:, [0, 2, 1]]
+    basis = SpectralBasis.from_mesh(V, G, 20)  # the eigenbasis does not depend on winding
+    with pytest.raises(ValueError, match=r"not consistently wound: face \d+ .*fix_winding"):
+        basis.band_meshes(np.zeros_like(V))
+    SpectralBasis.from_mesh(V, F, 20).band_meshes(np.zeros_like(V))  # consistent: fine
