@@ -1,7 +1,9 @@
-"""Atomic file writes, shared by every module that saves something (meshes, bases, pipelines)."""
+"""Atomic file writes and checked reads, shared by every module that saves something (meshes, bases,
+pipelines)."""
 
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -40,3 +42,47 @@ def atomic_write(path, write) -> Path:
 def atomic_savez(path, **arrays) -> Path:
     """``numpy.savez`` through :func:`atomic_write`."""
     return atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+def read_saved(path, keys, what: str, version: int, missing_file: str) -> dict:
+    """Read a file written by :func:`atomic_savez` that must hold ``keys``, refusing anything else.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    keys : sequence of str
+        The arrays the file must hold (``"version"`` among them).
+    what : str
+        What the file should be, for messages ("a saved SpectralBasis").
+    version : int
+        The format version this code reads.
+    missing_file : str
+        The message for a path that is not a file ("no saved basis at").
+
+    Returns
+    -------
+    arrays : dict of str -> numpy array
+        Every array in the file.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` is not a file.
+    ValueError
+        If it is not a readable ``.npz``, lacks one of ``keys`` (naming them), or has another
+        format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{missing_file} {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
+        raise ValueError(f"could not read {path} as {what}: {err}") from None
+    missing = [key for key in keys if key not in arrays]
+    if missing:
+        raise ValueError(f"{path} is not {what} (missing {missing})")
+    if int(arrays["version"]) != version:
+        raise ValueError(f"{path} has format version {int(arrays['version'])}, this dsm_lite reads version {version}")
+    return arrays

@@ -17,7 +17,8 @@ import numpy as np
 import scipy.spatial
 from scipy.spatial.transform import Rotation
 
-from dsm_lite.mesh import MESH_SUFFIXES, load_mesh
+from dsm_lite._checks import check_int
+from dsm_lite.mesh import MESH_SUFFIXES, check_same_faces, load_mesh
 from dsm_lite.synthetic import (
     AGE,
     AGE_DETAIL_GAIN,
@@ -165,12 +166,6 @@ def _streams(seed):
     return {name: np.random.default_rng(child) for name, child in zip(_STREAMS, children)}
 
 
-def _check_count(value, name, minimum=1):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def sample_identities(n_identities: int, seed: int = 0) -> dict:
     """Draw the parameters of ``n_identities`` people: shape, detail, skin and age.
 
@@ -188,7 +183,7 @@ def sample_identities(n_identities: int, seed: int = 0) -> dict:
     parameters : dict of str -> (n_identities,) float64 array
         Identity factors, detail depths and shapes, ``wrinkle_seed``, ``skin_seed`` and ``age``.
     """
-    n = _check_count(n_identities, "n_identities")
+    n = check_int(n_identities, "n_identities", 1)
     rng = _streams(seed)
     out = dict(zip(IDENTITY_FACTORS, rng["identity"].standard_normal((n, len(IDENTITY_FACTORS))).T.copy()))
     out.update(zip(DETAIL_FACTORS, rng["depth"].uniform(0.5, 1.0, (n, len(DETAIL_FACTORS))).T.copy()))
@@ -221,8 +216,8 @@ def sample_expressions(n_meshes: int, n_expressions: int = 5, seed: int = 0) -> 
     -------
     intensities : dict of str -> (n_meshes,) float64 array in [0, 1], one per ``EXPRESSION_FACTORS``
     """
-    n = _check_count(n_meshes, "n_meshes")
-    per_person = _check_count(n_expressions, "n_expressions")
+    n = check_int(n_meshes, "n_meshes", 1)
+    per_person = check_int(n_expressions, "n_expressions", 1)
     E = len(EXPRESSION_FACTORS)
     u = _streams(seed)["expression"].uniform(0.0, 1.0, (n, 2 * E + len(EXCLUSIVE_EXPRESSIONS) + 1))
     active = u[:, :E] < EXPRESSION_RATE
@@ -252,8 +247,8 @@ def sample_factors(n_meshes: int, n_expressions: int = 5, seed: int = 0) -> dict
     -------
     factors : dict of str -> (n_meshes,) float64 array, in ``SyntheticFaceModel.parameter_names`` order
     """
-    n = _check_count(n_meshes, "n_meshes")
-    per_person = _check_count(n_expressions, "n_expressions")
+    n = check_int(n_meshes, "n_meshes", 1)
+    per_person = check_int(n_expressions, "n_expressions", 1)
     person = np.arange(n) // per_person
     people = sample_identities(int(person[-1]) + 1, seed)
     expressions = sample_expressions(n, per_person, seed)
@@ -289,7 +284,7 @@ def sample_poses(n_meshes: int, seed: int = 0, max_angle: float = 30.0, max_shif
         Proper rotations.
     translations : (n_meshes, 3) float64 array
     """
-    n_meshes = _check_count(n_meshes, "n_meshes")
+    n_meshes = check_int(n_meshes, "n_meshes", 1)
     _check_pose_limits(max_angle, max_shift)
     rng = _streams(seed)
     axis = rng["pose_axis"].standard_normal((n_meshes, 3))
@@ -352,8 +347,8 @@ def synthetic_faces(
 
     Used in: ``00_synthetic_faces.ipynb`` and the default data of every later notebook.
     """
-    n_meshes = _check_count(n_meshes, "n_meshes")
-    n_expressions = _check_count(n_expressions, "n_expressions")
+    n_meshes = check_int(n_meshes, "n_meshes", 1)
+    n_expressions = check_int(n_expressions, "n_expressions", 1)
     _check_pose_limits(max_angle, max_shift)
     model = SyntheticFaceModel(n_vertices, seed=model_seed, age_coupling=age_coupling,
                                expression_coupling=expression_coupling)
@@ -438,16 +433,10 @@ def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> 
                 f"{r} has {V.shape[0]} vertices but {relative[0]} has {V0.shape[0]}; "
                 "all meshes must share one connectivity"
             )
-        if F.shape != F0.shape or not np.array_equal(F, F0):
-            if F.shape != F0.shape:
-                what = f"{F.shape[0]} faces against {F0.shape[0]}"
-            else:
-                f = int(np.flatnonzero((F != F0).any(axis=1))[0])
-                what = f"face {f} is {F[f].tolist()} there and {F0[f].tolist()} in {relative[0]}"
-            raise ValueError(
-                f"{r} has different faces from {relative[0]} ({what}); "
-                "all meshes must share one connectivity"
-            )
+        try:
+            check_same_faces(F, F0, relative[0])
+        except ValueError as error:
+            raise ValueError(f"{r}: {error}; all meshes must share one connectivity") from None
         stack.append(V)
     return FaceDataset(vertices=np.stack(stack), faces=F0, names=names)
 
@@ -587,10 +576,7 @@ def graded_rectangle(n_vertices: int = 1500, grading: float = 6.0, size=(2.0, 1.
 
     Used in: ``01_laplacian_eigenbases.ipynb`` (why the mass matrix matters).
     """
-    if isinstance(n_vertices, bool) or not isinstance(n_vertices, (int, np.integer)):
-        raise ValueError(f"n_vertices must be an integer, got {n_vertices!r}")
-    if not 30 <= n_vertices <= 200_000:
-        raise ValueError(f"n_vertices must be in [30, 200000], got {n_vertices}")
+    n_vertices = check_int(n_vertices, "n_vertices", 30, 200_000)
     if not (np.isscalar(grading) and np.isfinite(grading) and grading >= 1.0):
         raise ValueError(f"grading must be a finite number >= 1, got {grading!r}")
     try:

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dsm_lite._checks import check_int
 from dsm_lite.datasets import (
     AGE,
     DETAIL_FACTORS,
@@ -67,9 +68,7 @@ def pca_fit(X, n_components: int):
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 2 or X.shape[0] < 2:
         raise ValueError(f"X must have shape (B, d) with B >= 2, got {X.shape}")
-    if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or not (
-            0 <= n_components <= X.shape[0] - 1):
-        raise ValueError(f"n_components must be an integer in [0, {X.shape[0] - 1}], got {n_components!r}")
+    n_components = check_int(n_components, "n_components", 0, X.shape[0] - 1)
     mean = X.mean(axis=0)
     _, _, Vt = np.linalg.svd(X - mean, full_matrices=False)
     return mean, Vt[:n_components]
@@ -252,8 +251,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
                          "not a loaded folder")
     if not 0.0 < test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in (0, 1), got {test_fraction}")
-    if isinstance(n_detail_people, bool) or not isinstance(n_detail_people, (int, np.integer)) or n_detail_people < 2:
-        raise ValueError(f"n_detail_people must be an integer >= 2, got {n_detail_people!r}")
+    n_detail_people = check_int(n_detail_people, "n_detail_people", 2)
     model = ds.model
     shares = (1.0 - test_fraction, 0.0, test_fraction)
     train, _, test = train_val_test_split(ds, shares, seed=seed)

@@ -33,8 +33,9 @@ from scipy.linalg import cho_solve_banded, cholesky_banded
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.spatial.transform import Rotation
 
+from dsm_lite._checks import check_int
 from dsm_lite.laplacian import corner_cotangents
-from dsm_lite.mesh import check_finite, edge_face_counts, validate_mesh
+from dsm_lite.mesh import check_finite, edge_face_counts, edge_keys, validate_mesh
 
 __all__ = [
     "DeformationRepresentation",
@@ -255,8 +256,7 @@ def fit_weights(V, F):
     # Corner c of a face is opposite the edge (F[c+1], F[c+2]).
     i = F[:, [1, 2, 0]].ravel()
     j = F[:, [2, 0, 1]].ravel()
-    keys = np.minimum(i, j) * n + np.maximum(i, j)
-    index = np.searchsorted(edges[:, 0] * n + edges[:, 1], keys)
+    index = np.searchsorted(edge_keys(edges[:, 0], edges[:, 1], n), edge_keys(i, j, n))
     w = 0.5 * np.bincount(index, weights=cot.ravel(), minlength=len(edges))
     c = np.abs(w)
     return edges, np.maximum(c, WEIGHT_FLOOR * c.mean())
@@ -645,8 +645,7 @@ class DeformationRepresentation:
 
         Used in: notebooks/03_dr_features.ipynb
         """
-        if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
-            raise ValueError(f"refine must be a non-negative integer, got {refine!r}")
+        refine = check_int(refine, "refine", 0)
         features = self._checked(features, N_FEATURES, "features")
         centre = self._centre(centroid, features.shape[:-2])
 

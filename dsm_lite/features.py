@@ -28,12 +28,12 @@ Conventions
 """
 
 import warnings
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from dsm_lite._io import atomic_savez
+from dsm_lite._checks import check_int
+from dsm_lite._io import atomic_savez, read_saved
 from dsm_lite.dr import N_FEATURES, DeformationRepresentation
 from dsm_lite.mesh import DsmLiteWarning, check_finite, check_same_faces, validate_mesh
 from dsm_lite.spectral import SpectralBasis, default_k
@@ -468,9 +468,7 @@ REPRESENTATIONS = {cls.name: cls for cls in (Euclidean, StandardisedEuclidean, D
 
 
 def _check_refine(refine):
-    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
-        raise ValueError(f"refine must be a non-negative integer, got {refine!r}")
-    return int(refine)
+    return check_int(refine, "refine", 0)
 
 
 def make_representation(name, dr=None, refine=0, weights=None):
@@ -873,21 +871,9 @@ class BandPipeline:
             from the stored ones (naming the first differing face).
         """
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no saved pipeline at {path}")
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {key: data[key] for key in data.files}
-        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-            raise ValueError(f"could not read {path} as a saved BandPipeline: {err}") from None
         keys = ("version", "mean", "faces", "eigenvalues", "eigenvectors", "mass", "n_components",
                 "refine", "normal_weight", "low", "high")
-        missing = [key for key in keys if key not in arrays]
-        if missing:
-            raise ValueError(f"{path} is not a saved BandPipeline (missing {missing})")
-        if int(arrays["version"]) != _FILE_VERSION:
-            raise ValueError(f"{path} has format version {int(arrays['version'])}, "
-                             f"this dsm_lite reads version {_FILE_VERSION}")
+        arrays = read_saved(path, keys, "a saved BandPipeline", _FILE_VERSION, "no saved pipeline at")
         mean, stored_faces = arrays["mean"], arrays["faces"]
         if faces is not None:
             check_same_faces(faces, stored_faces, f"the connectivity saved in {path}")

@@ -25,6 +25,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import trimesh
 
+from dsm_lite._checks import check_int
 from dsm_lite._io import atomic_write
 
 MESH_SUFFIXES = (".obj", ".ply", ".off")
@@ -70,6 +71,16 @@ def check_finite(X: np.ndarray, name: str) -> np.ndarray:
     return X
 
 
+def as_real_array(X, name: str) -> np.ndarray:
+    """``X`` as a float64 array, or a ValueError naming ``name`` if it is complex or not numeric."""
+    if np.iscomplexobj(X):
+        raise ValueError(f"{name} must be real, got a complex array of shape {np.shape(X)}")
+    try:
+        return np.asarray(X, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a numeric array, got {type(X).__name__}: {err}") from None
+
+
 def validate_vertices(V, name: str = "vertices") -> np.ndarray:
     """Check vertex positions and return them as float64.
 
@@ -89,12 +100,7 @@ def validate_vertices(V, name: str = "vertices") -> np.ndarray:
     ValueError
         If the shape is not (n, 3) or (B, n, 3), or a coordinate is NaN or infinite.
     """
-    if np.iscomplexobj(V):
-        raise ValueError(f"{name} must be real, got a complex array of shape {np.shape(V)}")
-    try:
-        V = np.asarray(V, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be a numeric array, got {type(V).__name__}: {err}") from None
+    V = as_real_array(V, name)
     if V.ndim not in (2, 3) or V.shape[-1] != 3 or V.shape[-2] == 0:
         raise ValueError(f"{name} must have shape (n, 3) or (B, n, 3) with n >= 1, got {V.shape}")
     return check_finite(V, name)
@@ -144,6 +150,26 @@ def validate_faces(F, n_vertices: int) -> np.ndarray:
     return F
 
 
+def edge_keys(i, j, n: int) -> np.ndarray:
+    """One integer key per undirected edge ``{i, j}``: ``min(i, j) * n + max(i, j)``.
+
+    Parameters
+    ----------
+    i, j : (...,) int arrays
+        Vertex indices of each edge's ends, in either order.
+    n : int
+        A bound on the vertex indices (the vertex count).
+
+    Returns
+    -------
+    keys : (...,) int64 array
+        Equal for the two directions of an edge; ``keys // n`` and ``keys % n`` give the ends
+        back, smaller first.  Sorting and matching 1-D keys is much faster than rows.
+    """
+    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
+    return np.minimum(i, j) * n + np.maximum(i, j)
+
+
 def edge_face_counts(F) -> tuple[np.ndarray, np.ndarray]:
     """Unique undirected edges of a face array and how many faces share each.
 
@@ -159,10 +185,9 @@ def edge_face_counts(F) -> tuple[np.ndarray, np.ndarray]:
         Number of faces that contain each edge: 1 on the boundary, 2 inside a manifold.
     """
     F = np.asarray(F, dtype=np.int64)
-    half = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     # One integer key per edge: np.unique on 1-D keys is ~40x faster than on rows.
     n = int(F.max()) + 1
-    keys, counts = np.unique(half[:, 0] * n + half[:, 1], return_counts=True)
+    keys, counts = np.unique(edge_keys(F.ravel(), F[:, [1, 2, 0]].ravel(), n), return_counts=True)
     return np.column_stack([keys // n, keys % n]), counts
 
 
@@ -206,8 +231,7 @@ def check_consistent_winding(F) -> None:
     F = np.asarray(F, dtype=np.int64)
     m = len(F)
     tail, head = F.ravel(), F[:, [1, 2, 0]].ravel()          # half-edge 3f + c: F[f, c] -> F[f, c+1]
-    n = int(F.max()) + 1
-    key = np.minimum(tail, head) * n + np.maximum(tail, head)
+    key = edge_keys(tail, head, int(F.max()) + 1)
     order = np.argsort(key, kind="stable")
     shared = key[order[1:]] == key[order[:-1]]
     h0, h1 = order[:-1][shared], order[1:][shared]           # half-edges of one undirected edge
@@ -731,8 +755,7 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
     if np.ndim(P) != 3 or np.shape(P)[0] == 0:
         raise ValueError(f"align takes a stack of B >= 1 meshes of shape (B, n, 3), got {np.shape(P)}")
     P = validate_vertices(P)
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    max_iter = check_int(max_iter, "max_iter", 1)
     if not (np.isscalar(tol) and tol >= 0):
         raise ValueError(f"tol must be a number >= 0, got {tol!r}")
     centroids = P.mean(axis=1)

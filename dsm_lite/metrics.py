@@ -16,7 +16,7 @@ original paper.
 import numpy as np
 import scipy.sparse as sp
 
-from dsm_lite.mesh import validate_faces, validate_vertices
+from dsm_lite.mesh import edge_keys, validate_faces, validate_vertices
 
 __all__ = [
     "l1_error",
@@ -159,7 +159,7 @@ class DameMetric:
         n = self.n_vertices
         tail = self.faces.ravel()                               # half-edge h = 3f + c runs
         head = self.faces[:, [1, 2, 0]].ravel()                 # F[f, c] -> F[f, c+1]
-        key = np.minimum(tail, head) * n + np.maximum(tail, head)
+        key = edge_keys(tail, head, n)
         order = np.argsort(key, kind="stable")
         key_sorted = key[order]
         starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])

@@ -20,6 +20,7 @@ import numpy as np
 from matplotlib.collections import Collection, PolyCollection
 from matplotlib.figure import Figure
 
+from dsm_lite._checks import check_int
 from dsm_lite.mesh import face_normals, validate_faces, validate_vertices, vertex_normals
 
 __all__ = ["VIEWS", "view_rotation", "shade", "render_mesh", "render_grid", "snapshot"]
@@ -359,8 +360,7 @@ def render_grid(
     if Vs.ndim != 3:
         raise ValueError(f"render_grid takes a stack of meshes (B, n, 3), got {Vs.shape}")
     B = Vs.shape[0]
-    if isinstance(ncols, bool) or not isinstance(ncols, (int, np.integer)) or ncols < 1:
-        raise ValueError(f"ncols must be an integer >= 1, got {ncols!r}")
+    ncols = check_int(ncols, "ncols", 1)
     if titles is not None and len(titles) != B:
         raise ValueError(f"titles must have one entry per mesh ({B}), got {len(titles)}")
     if scalars is not None:

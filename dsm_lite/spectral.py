@@ -15,7 +15,6 @@ eigenvalue is lost or found twice where slices meet.
 
 import os
 import warnings
-import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -25,9 +24,11 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sla
 
-from dsm_lite._io import atomic_savez
+from dsm_lite._checks import check_int
+from dsm_lite._io import atomic_savez, read_saved
 from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
-from dsm_lite.mesh import check_consistent_winding, check_finite, check_same_faces, validate_mesh, vertex_normals
+from dsm_lite.mesh import (as_real_array, check_consistent_winding, check_finite, check_same_faces, edge_face_counts,
+                           validate_mesh, vertex_normals)
 
 from threadpoolctl import threadpool_limits
 
@@ -59,7 +60,7 @@ class _SingularShift(ArithmeticError):
     """L - σM is singular to working precision: σ sits on an eigenvalue."""
 
 
-def _factorize(L, M, sigma):
+def _factorise(L, M, sigma):
     """Sparse ``LDLᵀ``-like factorisation of ``L - σM`` and its number of negative pivots.
 
     SuperLU with a symmetric fill-reducing ordering (minimum degree on ``A + Aᵀ``), a diagonal
@@ -82,11 +83,11 @@ def _factorize(L, M, sigma):
     return lu, int(np.count_nonzero(pivots < 0))
 
 
-def _factorize_near(L, M, sigma, scale):
-    """:func:`_factorize`, nudging ``sigma`` off an eigenvalue it happens to hit."""
+def _factorise_near(L, M, sigma, scale):
+    """:func:`_factorise`, nudging ``sigma`` off an eigenvalue it happens to hit."""
     for attempt in range(5):
         try:
-            return sigma, *_factorize(L, M, sigma)
+            return sigma, *_factorise(L, M, sigma)
         except _SingularShift:
             sigma = sigma + scale * 1e-7 * (attempt + 1)
     raise RuntimeError(f"could not factorise L - σM near σ = {sigma}")
@@ -123,7 +124,7 @@ def count_eigenvalues_below(L, M, sigma):
     if L.shape != M.shape or L.shape[0] != L.shape[1]:
         raise ValueError(f"L and M must be square of one shape, got {L.shape} and {M.shape}")
     try:
-        return _factorize(L, M, float(sigma))[1]
+        return _factorise(L, M, float(sigma))[1]
     except _SingularShift:
         raise ValueError(f"sigma = {sigma} is an eigenvalue (L - sigma M is singular)") from None
 
@@ -264,11 +265,9 @@ def _weyl_inverse(count, area, perimeter):
 
 
 def _boundary_length(V, F):
-    n = V.shape[0]
-    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
-    once = keys[counts == 1]
-    return float(np.linalg.norm(V[once // n] - V[once % n], axis=1).sum())
+    edges, counts = edge_face_counts(F)
+    once = edges[counts == 1]
+    return float(np.linalg.norm(V[once[:, 0]] - V[once[:, 1]], axis=1).sum())
 
 
 def _slicing(L, mass, k, *, area, perimeter, min_block, seed):
@@ -302,7 +301,7 @@ class _Slicer:
         want = k + max(2, int(0.02 * k))
         lam_top = self.scale = _weyl_inverse(want, self.area, self.perimeter)
         for attempt in range(6):
-            lam_top, _, count = _factorize_near(self.L, self.M, lam_top, self.scale)
+            lam_top, _, count = _factorise_near(self.L, self.M, lam_top, self.scale)
             if count < k:
                 lam_top *= max(1.1, 1.05 * want / max(count, 1))
             elif count > 1.3 * want + 10 and attempt < 5:
@@ -332,7 +331,7 @@ class _Slicer:
     def _factor(self, j):
         """(σ, factorisation, count below σ) at shift j, computed once; the count is kept."""
         if j not in self._factors:
-            self._factors[j] = _factorize_near(self.L, self.M, self.shifts[j], self.scale)
+            self._factors[j] = _factorise_near(self.L, self.M, self.shifts[j], self.scale)
             self.counts[j] = self._factors[j][2]
         return self._factors[j]
 
@@ -493,8 +492,7 @@ def eigenpairs(L, mass, k, *, solver="auto", area=None, perimeter=0.0, min_block
     if not sp.issparse(L) or L.shape != (n, n):
         raise ValueError(f"L must be a sparse ({n}, {n}) matrix, got {type(L).__name__} "
                          f"of shape {getattr(L, 'shape', None)}")
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k < n:
-        raise ValueError(f"k must be an integer with 1 <= k < n = {n}, got {k!r}")
+    k = check_int(k, "k (below the vertex count n = {n})".format(n=n), 1, n - 1)
     if solver not in _SOLVERS:
         raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
     if solver == "auto":
@@ -554,8 +552,7 @@ def default_k(n_vertices):
 
     Used in: notebooks/02_band_splitting.ipynb and every later notebook.
     """
-    if isinstance(n_vertices, bool) or not isinstance(n_vertices, (int, np.integer)) or n_vertices < 2:
-        raise ValueError(f"n_vertices must be an integer >= 2, got {n_vertices!r}")
+    n_vertices = check_int(n_vertices, "n_vertices", 2)
     return int(min(max(round(DEFAULT_SPLIT_FRACTION * int(n_vertices)), 1), n_vertices - 1))
 
 
@@ -667,10 +664,7 @@ class SpectralBasis:
         if V.ndim != 2:
             raise ValueError(f"vertices must have shape (n, 3) (one mesh), got {V.shape}")
         n = V.shape[0]
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
-            raise ValueError(f"k must be an integer, got {k!r}")
-        if not 1 <= k < n:
-            raise ValueError(f"k must satisfy 1 <= k < n_vertices = {n}, got k = {k}")
+        k = check_int(k, f"k (below the vertex count n = {n})", 1, n - 1)
         if mass not in ("voronoi", "barycentric"):
             raise ValueError(f"mass must be 'voronoi' or 'barycentric', got {mass!r}")
         if solver not in _SOLVERS:
@@ -727,8 +721,7 @@ class SpectralBasis:
         -------
         basis : SpectralBasis
         """
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.k:
-            raise ValueError(f"k must be an integer in [1, {self.k}], got {k!r}")
+        k = check_int(k, "k", 1, self.k)
         return SpectralBasis(self.eigenvalues[:k].copy(), self.eigenvectors[:, :k].copy(),
                              self.mass.copy(), self.vertices.copy(), self.faces.copy(),
                              self.n_components)
@@ -737,12 +730,7 @@ class SpectralBasis:
 
     def _checked(self, P, name="P"):
         """``P`` as float64 of shape (..., n, c) with c >= 1, with a message naming what is wrong."""
-        if np.iscomplexobj(P):
-            raise ValueError(f"{name} must be real, got a complex array of shape {np.shape(P)}")
-        try:
-            P = np.asarray(P, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"{name} must be a numeric array: {err}") from None
+        P = as_real_array(P, name)
         if P.ndim < 2 or P.shape[-2] != self.n_vertices or P.shape[-1] == 0:
             raise ValueError(f"{name} must have shape (..., {self.n_vertices}, c) with c >= 1 "
                              f"(n = {self.n_vertices} vertices), got {P.shape}")
@@ -1021,20 +1009,8 @@ class SpectralBasis:
             message names the first differing face).
         """
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no saved basis at {path}")
         keys = ("version", "eigenvalues", "eigenvectors", "mass", "vertices", "faces", "n_components")
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {key: data[key] for key in keys if key in data.files}
-        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-            raise ValueError(f"could not read {path} as a saved SpectralBasis: {err}") from None
-        missing = [key for key in keys if key not in arrays]
-        if missing:
-            raise ValueError(f"{path} is not a saved SpectralBasis (missing {missing})")
-        if int(arrays["version"]) != _FILE_VERSION:
-            raise ValueError(f"{path} has format version {int(arrays['version'])}, "
-                             f"this dsm_lite reads version {_FILE_VERSION}")
+        arrays = read_saved(path, keys, "a saved SpectralBasis", _FILE_VERSION, "no saved basis at")
         if faces is not None:
             check_same_faces(faces, arrays["faces"], f"the basis saved in {path}")
         return cls(arrays["eigenvalues"], arrays["eigenvectors"], arrays["mass"],

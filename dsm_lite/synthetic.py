@@ -47,7 +47,9 @@ import scipy.sparse
 import scipy.sparse.linalg
 import scipy.spatial
 
+from dsm_lite._checks import check_int
 from dsm_lite.laplacian import cotan_laplacian, mass_matrix
+from dsm_lite.mesh import edge_face_counts
 
 __all__ = [
     "SyntheticFaceModel",
@@ -660,7 +662,7 @@ def _triangulate(uv, n_lattice, segments):
     F[cross < 0] = F[cross < 0][:, [0, 2, 1]]
 
     slit = np.arange(n_lattice, n_lattice + n_slit)
-    edges = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges, _ = edge_face_counts(F)
     have = {(int(i), int(j)) for i, j in edges}
     missing = [k for k in range(segments) if (int(slit[k]), int(slit[k + 1])) not in have]
     if missing:  # the clearance rule guarantees these edges; this guards that reasoning
@@ -802,10 +804,7 @@ class SyntheticFaceModel:
 
     def __init__(self, n_vertices: int = 3500, seed: int = 0, age_coupling: float = 0.8,
                  expression_coupling: float = 0.8):
-        if isinstance(n_vertices, bool) or not isinstance(n_vertices, (int, np.integer)):
-            raise ValueError(f"n_vertices must be an integer, got {n_vertices!r}")
-        if not MIN_VERTICES <= n_vertices <= MAX_VERTICES:
-            raise ValueError(f"n_vertices must be in [{MIN_VERTICES}, {MAX_VERTICES}], got {n_vertices}")
+        n_vertices = check_int(n_vertices, "n_vertices", MIN_VERTICES, MAX_VERTICES)
         for name, value in (("age_coupling", age_coupling), ("expression_coupling", expression_coupling)):
             if not (np.isscalar(value) and 0.0 <= float(value) <= 1.0):
                 raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")

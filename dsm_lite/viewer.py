@@ -26,6 +26,7 @@ import pythreejs as three
 from IPython.display import Image, display
 from matplotlib.figure import Figure
 
+from dsm_lite._checks import check_int
 from dsm_lite.mesh import validate_faces, validate_vertices, vertex_normals
 from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, render_mesh, view_rotation
 
@@ -134,10 +135,8 @@ class MeshViewer:
             raise ValueError(f"titles must have one entry per mesh ({B}), got {len(titles)}")
         if width is None:
             width = 480 if B == 1 else min(320 * B, 960)
-        for name, value in (("width", width), ("height", height)):
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 16:
-                raise ValueError(f"{name} must be an integer number of pixels >= 16, got {value!r}")
-        width, height = int(width), int(height)
+        width, height = (check_int(value, f"{name} (in pixels)", 16) for name, value in
+                         (("width", width), ("height", height)))
 
         lo, hi = self._vertices.min(axis=(0, 1)), self._vertices.max(axis=(0, 1))
         widest = float((self._vertices[..., 0].max(axis=1) - self._vertices[..., 0].min(axis=1)).max())

@@ -597,7 +597,7 @@ def test_subset_keeps_everything_in_step(faces):
     ({"n_meshes": 0}, "n_meshes must be an integer >= 1, got 0"),
     ({"n_meshes": 2.5}, "n_meshes must be an integer"),
     ({"n_expressions": 0}, "n_expressions must be an integer >= 1"),
-    ({"n_vertices": 10}, r"n_vertices must be in \[200, 50000\]"),
+    ({"n_vertices": 10}, r"n_vertices must be an integer in \[200, 50000\], got 10"),
     ({"age_coupling": -0.1}, "age_coupling"),
     ({"expression_coupling": 2.0}, "expression_coupling"),
     ({"max_angle": 200.0}, r"max_angle must be in \[0, 180\]"),
@@ -658,7 +658,7 @@ def test_folder_with_other_faces_names_the_file(folder):
     F = ds.faces.copy()
     F[[4, 9]] = F[[9, 4]]
     save_mesh(path / "b2_face.ply", ds.vertices[0], F)
-    with pytest.raises(ValueError, match=r"b2_face\.ply has different faces from a_face\.ply \(face 4"):
+    with pytest.raises(ValueError, match=r"b2_face\.ply: faces differ from a_face\.ply at 2 faces \(first: face 4"):
         load_mesh_folder(path)
 
 
@@ -825,8 +825,8 @@ def test_graded_rectangle_mass_matters_for_its_eigenvalues():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"n_vertices": 10}, r"n_vertices must be in \[30, 200000\], got 10"),
-    ({"n_vertices": 100.0}, "n_vertices must be an integer"),
+    ({"n_vertices": 10}, r"n_vertices must be an integer in \[30, 200000\], got 10"),
+    ({"n_vertices": 100.0}, "n_vertices must be an integer in"),
     ({"grading": 0.5}, "grading must be a finite number >= 1, got 0.5"),
     ({"grading": np.inf}, "grading must be a finite number"),
     ({"size": (1.0, -1.0)}, "two positive side lengths"),

@@ -509,7 +509,7 @@ def test_bad_inputs_are_refused_with_clear_messages(patch_dr):
     with pytest.raises(ValueError, match="P must be finite"):
         dr.encode(P)
     for refine in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="refine must be a non-negative integer"):
+        with pytest.raises(ValueError, match="refine must be an integer >= 0"):
             dr.decode(np.zeros((n, 9)), refine=refine)
     with pytest.raises(ValueError, match="centroid must have shape"):
         dr.decode(np.zeros((2, n, 9)), centroid=np.zeros((3, 3)))

@@ -421,7 +421,7 @@ def test_bad_pipeline_arguments(data):
         BandPipeline.fit(P_train, faces, low="normalised_dr")
     with pytest.raises(ValueError, match="must be one of"):
         BandPipeline.fit(P_train, faces, high="pca")
-    with pytest.raises(ValueError, match="refine must be a non-negative integer"):
+    with pytest.raises(ValueError, match="refine must be an integer >= 0"):
         BandPipeline.fit(P_train, faces, refine=-1)
     with pytest.raises(ValueError, match=r"P_train must have shape \(B, n, 3\)"):
         BandPipeline.fit(P_train[0], faces)
@@ -439,5 +439,5 @@ def test_bad_mesh_input(pipe, data):
         pipe.encode(bad)
     with pytest.raises(ValueError, match=r"P must have shape \(\.\.\., 3500, 3\)"):
         pipe.encode(P_test[..., :2])
-    with pytest.raises(ValueError, match="refine must be a non-negative integer"):
+    with pytest.raises(ValueError, match="refine must be an integer >= 0"):
         pipe.decode(*pipe.encode(P_test), refine=1.5)

@@ -245,9 +245,9 @@ def test_slicing_agrees_with_plain_eigsh_at_moderate_size():
 # ------------------------------------------------------------------ errors and disconnected meshes
 
 
-@pytest.mark.parametrize("k, message", [(0, r"1 <= k < n_vertices = 784, got k = 0"),
-                                        (784, r"1 <= k < n_vertices = 784, got k = 784"),
-                                        (2.5, r"k must be an integer, got 2.5")])
+@pytest.mark.parametrize("k, message", [(0, r"k \(below the vertex count n = 784\) must be an integer in \[1, 783\], got 0"),
+                                        (784, r"k \(below the vertex count n = 784\) must be an integer in \[1, 783\], got 784"),
+                                        (2.5, r"k \(below the vertex count n = 784\) must be an integer in \[1, 783\], got 2.5")])
 def test_bad_k_is_refused(k, message, patch_mesh):
     V, F = patch_mesh
     with pytest.raises(ValueError, match=message):
@@ -460,7 +460,7 @@ def test_eigenpairs_refuses_bad_matrices(patch_mesh):
         eigenpairs(L, -mass, 5)
     with pytest.raises(ValueError, match=r"L must be a sparse \(784, 784\) matrix, got ndarray"):
         eigenpairs(L.toarray(), mass, 5)
-    with pytest.raises(ValueError, match=r"1 <= k < n = 784, got 784"):
+    with pytest.raises(ValueError, match=r"must be an integer in \[1, 783\], got 784"):
         eigenpairs(L, mass, 784)
 
 

@@ -280,7 +280,7 @@ def test_a_compute_without_scalars_keeps_the_colours(sphere):
         (lambda V, F: MeshViewer(V, F, titles=["a", "b"]), r"titles must have one entry per mesh \(1\)"),
         (lambda V, F: MeshViewer(V, F, clim=(1.0, 0.0)), r"clim"),
         (lambda V, F: MeshViewer(V, F, cmap="no-such-map"), r"cmap"),
-        (lambda V, F: MeshViewer(V, F, width=3), r"width must be"),
+        (lambda V, F: MeshViewer(V, F, width=3), r"width \(in pixels\) must be an integer >= 16, got 3"),
         (lambda V, F: MeshViewer(V, F, spacing=-1.0), r"spacing must be a positive number"),
     ],
 )

@@ -1,0 +1,25 @@
+"""Tests of dsm_lite._checks, the shared argument checks."""
+
+import numpy as np
+import pytest
+
+from dsm_lite._checks import check_int
+
+
+def test_integers_pass_and_come_back_as_int():
+    assert check_int(3, "k") == 3 and type(check_int(np.int64(3), "k", 1, 5)) is int
+    assert check_int(0, "refine", 0) == 0 and check_int(-2, "x", high=-1) == -2
+
+
+@pytest.mark.parametrize("value, low, high, match", [
+    (True, None, None, "k must be an integer, got True"),
+    (np.bool_(False), 0, None, "k must be an integer >= 0, got "),
+    (2.0, 1, None, "k must be an integer >= 1, got 2.0"),
+    ("3", 1, 9, r"k must be an integer in \[1, 9\], got '3'"),
+    (0, 1, 9, r"k must be an integer in \[1, 9\], got 0"),
+    (10, 1, 9, r"k must be an integer in \[1, 9\], got 10"),
+    (5, None, 4, "k must be an integer <= 4, got 5"),
+])
+def test_everything_else_is_refused_with_the_value(value, low, high, match):
+    with pytest.raises(ValueError, match=match):
+        check_int(value, "k", low, high)
