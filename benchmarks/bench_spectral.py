@@ -109,7 +109,7 @@ def eigsh_slices(L, mass, k, area, perimeter, per_slice=50):
     threads, blas_limit = spectral._slice_threads()
     with blas_limit, ThreadPoolExecutor(max_workers=threads) as pool:
         # Factorisations made in this thread only (SuperLU's memory is tracked per thread).
-        factors = [spectral._factorize_near(L, M, s, slicer.scale) for s in shifts]
+        factors = [spectral._factorise_near(L, M, s, slicer.scale) for s in shifts]
         runs = [pool.submit(solve, sigma, lu, j) for j, (sigma, lu, _) in enumerate(factors)]
         found = []
         for j, (sigma, _, count) in enumerate(factors):
