@@ -11,8 +11,8 @@ Decoding inverts both and assembles ``P' = (I - X) P'_high + X P'_low``.
 
 Two layers live here:
 
-* Representations with one small interface, ``fit(P_train) -> self``, ``forward(P) -> F``,
-  ``inverse(F) -> P``, ``state_dict()`` / ``load_state_dict(state)``: :class:`Euclidean`
+* Representations with one small interface, ``fit(P_train) -> self``, ``forward(P) -> features``,
+  ``inverse(features) -> P``, ``state_dict()`` / ``load_state_dict(state)``: :class:`Euclidean`
   (identity), :class:`StandardisedEuclidean`, :class:`DRFeatures` (raw DR) and
   :class:`NormalisedDR`. They also serve the whole-mesh baselines of the paper's Table 3.
 * :class:`BandPipeline`, fitted on a training split: the mean, the eigenbasis on the mean, the DR
@@ -116,8 +116,8 @@ class Representation:
     """Common interface of the per-band representations (not used on its own).
 
     Every representation has ``fit(P_train) -> self`` (statistics of the training meshes),
-    ``forward(P) -> F`` mapping meshes (..., n, 3) to features (..., n, n_channels),
-    ``inverse(F) -> P`` back, and ``state_dict()`` / ``load_state_dict(state)`` for persistence.
+    ``forward(P) -> features`` mapping meshes (..., n, 3) to features (..., n, n_channels),
+    ``inverse(features) -> P`` back, and ``state_dict()`` / ``load_state_dict(state)`` for persistence.
     Until fitted (or loaded) ``forward`` and ``inverse`` raise ``RuntimeError``; they raise
     ``ValueError`` for arrays of the wrong shape or vertex count, or with NaN or infinities.
 
@@ -161,9 +161,9 @@ class Representation:
         self._require_fitted()
         return _check_stack(P, self.n_vertices, 3, "P")
 
-    def _features(self, F):
+    def _features(self, features):
         self._require_fitted()
-        return _check_stack(F, self.n_vertices, self.n_channels, "features")
+        return _check_stack(features, self.n_vertices, self.n_channels, "features")
 
     def fit(self, P_train):
         """Learn the representation's statistics from training meshes.
@@ -208,11 +208,11 @@ class Representation:
 
 
 class Euclidean(Representation):
-    """Vertex positions as they are: ``F = P`` (..., n, 3).
+    """Vertex positions as they are: the features are ``P`` (..., n, 3).
 
     Notes
     -----
-    The identity, :math:`F = P`; the "Euclidean" baseline of the paper's Table 3.
+    The identity, :math:`f = P`; the "Euclidean" baseline of the paper's Table 3.
 
     Used in: notebooks/03_dr_features.ipynb
     """
@@ -223,9 +223,9 @@ class Euclidean(Representation):
         """Features of meshes ``P`` (..., n, 3): a float64 copy of ``P``."""
         return self._meshes(P).copy()
 
-    def inverse(self, F):
-        """Meshes from features ``F`` (..., n, 3): a float64 copy of ``F``."""
-        return self._features(F).copy()
+    def inverse(self, features):
+        """Meshes from ``features`` (..., n, 3): a float64 copy of them."""
+        return self._features(features).copy()
 
 
 class StandardisedEuclidean(Representation):
@@ -248,7 +248,7 @@ class StandardisedEuclidean(Representation):
         s_{ic} = \\max\\bigl(\\sigma_{ic},\\ \\varepsilon \\max_{jd} \\sigma_{jd}\\bigr),
 
     with :math:`\\sigma_{ic}` the training standard deviation and :math:`\\varepsilon` =
-    ``SCALE_FLOOR``; the inverse is :math:`P = s F + \\mu`. Training features have mean 0 and
+    ``SCALE_FLOOR``; the inverse is :math:`P = s f + \\mu`. Training features have mean 0 and
     standard deviation 1 in every coordinate whose :math:`\\sigma` is above the floor. A vertex
     that never moves in training (:math:`\\sigma_{ic} = 0`) is divided by the floor
     :math:`\\varepsilon \\max \\sigma`, not by zero or round-off: a deviation :math:`d` there gives
@@ -276,9 +276,9 @@ class StandardisedEuclidean(Representation):
         """Standardised features (..., n, 3) of meshes ``P`` (..., n, 3)."""
         return (self._meshes(P) - self.mean) / self.scale
 
-    def inverse(self, F):
-        """Meshes (..., n, 3) from standardised features ``F`` (..., n, 3)."""
-        return self._features(F) * self.scale + self.mean
+    def inverse(self, features):
+        """Meshes (..., n, 3) from standardised ``features`` (..., n, 3)."""
+        return self._features(features) * self.scale + self.mean
 
     def state_dict(self):
         return {**super().state_dict(), "mean": self.mean, "std": self.std}
@@ -315,7 +315,7 @@ class DRFeatures(Representation):
 
     Notes
     -----
-    :math:`F = \\mathrm{DR}(P; \\bar P)`, per vertex the rotation vector of :math:`R_i` (3) and
+    :math:`f = \\mathrm{DR}(P; \\bar P)`, per vertex the rotation vector of :math:`R_i` (3) and
     the upper triangle of :math:`S_i - I` (6) of :math:`T_i = R_i S_i`. The inverse
     :math:`\\mathrm{DR}^{-1}` integrates the gradients back (a Laplacian solve) and is lossy near
     the grid scale; ``refine`` steps remove most of that loss.
@@ -352,12 +352,12 @@ class DRFeatures(Representation):
         """DR features (..., n, 9) of meshes ``P`` (..., n, 3)."""
         return self.dr.encode(self._meshes(P))
 
-    def inverse(self, F, refine=None):
-        """Meshes (..., n, 3) from DR features ``F`` (..., n, 9).
+    def inverse(self, features, refine=None):
+        """Meshes (..., n, 3) from DR ``features`` (..., n, 9).
 
         Parameters
         ----------
-        F : (..., n, 9) float array
+        features : (..., n, 9) float array
         refine : int, optional
             Refinement steps for this call; ``self.refine`` by default.
 
@@ -366,7 +366,7 @@ class DRFeatures(Representation):
         P : (..., n, 3) float64 array
             Placed so that its ``weights``-centroid is the reference's.
         """
-        return self._decode(self._features(F), refine)
+        return self._decode(self._features(features), refine)
 
     def _decode(self, raw, refine):
         steps = self.refine if refine is None else _check_refine(refine)
@@ -407,7 +407,7 @@ class NormalisedDR(DRFeatures):
 
     extremes over training meshes and vertices, :math:`\\varepsilon` = ``SCALE_FLOOR``. Training
     features fill :math:`[-1, 1]` in every channel, both ends attained. The inverse is
-    :math:`\\mathrm{DR}^{-1}(h F + c)`; test meshes may fall slightly outside the interval.
+    :math:`\\mathrm{DR}^{-1}(h f + c)`; test meshes may fall slightly outside the interval.
 
     Used in: notebooks/03_dr_features.ipynb
     """
@@ -435,17 +435,17 @@ class NormalisedDR(DRFeatures):
         self._require_fitted()
         return (_check_stack(raw, self.n_vertices, N_FEATURES, "raw") - self.centre) / self.half_range
 
-    def denormalise(self, F):
-        """Raw DR features (..., n, 9) from normalised features ``F`` (..., n, 9)."""
-        return self._features(F) * self.half_range + self.centre
+    def denormalise(self, features):
+        """Raw DR features (..., n, 9) from normalised ``features`` (..., n, 9)."""
+        return self._features(features) * self.half_range + self.centre
 
     def forward(self, P):
         """Normalised DR features (..., n, 9) of meshes ``P`` (..., n, 3)."""
         return (super().forward(P) - self.centre) / self.half_range
 
-    def inverse(self, F, refine=None):
-        """Meshes (..., n, 3) from normalised DR features ``F`` (..., n, 9), as :meth:`DRFeatures.inverse`."""
-        return self._decode(self.denormalise(F), refine)
+    def inverse(self, features, refine=None):
+        """Meshes (..., n, 3) from normalised DR ``features`` (..., n, 9), as :meth:`DRFeatures.inverse`."""
+        return self._decode(self.denormalise(features), refine)
 
     def state_dict(self):
         return {**super().state_dict(), "minimum": self.minimum, "maximum": self.maximum}

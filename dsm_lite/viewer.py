@@ -37,6 +37,13 @@ __all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "inte
 FOV = 30.0
 
 
+def _show(widget, snapshot, static):
+    """Display a live widget and, if ``static``, the picture ``snapshot()`` returns below it."""
+    display(widget)
+    if static:
+        display(snapshot())
+
+
 class MeshViewer:
     """A live 3D view of one mesh or of several meshes that share faces.
 
@@ -383,9 +390,7 @@ class MeshViewer:
         static : bool
             Also output the static picture (what a reader without a kernel sees).
         """
-        display(self.widget)
-        if static:
-            display(self.snapshot())
+        _show(self.widget, self.snapshot, static)
 
     def _ipython_display_(self):
         self.show()
@@ -517,16 +522,9 @@ class InteractiveMesh:
             self.viewer.update(vertices=vertices, scalars=scalars)
 
     def show(self, static=True):
-        """Display viewer and sliders and, below them, a static PNG of the meshes.
-
-        Parameters
-        ----------
-        static : bool
-            Also output the static picture (what a reader without a kernel sees).
-        """
-        display(self.widget)
-        if static:
-            display(self.viewer.snapshot())
+        """Display viewer and sliders and, below them (unless ``static=False``), a static PNG of the
+        meshes, as :meth:`MeshViewer.show` does."""
+        _show(self.widget, self.viewer.snapshot, static)
 
     def _ipython_display_(self):
         self.show()
