@@ -53,11 +53,10 @@ __all__ = [
 N_FEATURES = 9
 #: Weight of the normal pair in the one-ring fit, as a multiple of the mean edge weight of the
 #: ring. Any positive value makes the 3×3 fit well posed at a flat vertex and keeps similarity
-#: transforms exact; it trades clean features against a faithful round trip. Measured on the
-#: high bands of six synthetic faces (3,500 vertices, k = 4 % of n): weight 1 gives a round-trip
-#: error of 21.0 % plain and 2.4 % after 5 refinement steps, 0.1 gives 19.7 % and 1.4 % with
-#: features as small and smooth as at 1, while 0.01 (15.6 %, 0.8 %) lets the normal-normal
-#: stretch soak up curvature changes and makes those features four times larger and noisy.
+#: transforms exact; it trades clean features against a faithful round trip: a smaller weight
+#: round-trips slightly better but lets the normal-normal stretch soak up curvature changes, so
+#: those features grow several times larger and noisy. Notebook 03 ("Paper and package")
+#: measures the trade on the synthetic faces' high bands for weights 0.01, 0.1 and 1.
 NORMAL_WEIGHT = 0.1
 #: Edge weights are at least this fraction of the mean absolute cotangent weight (see
 #: :func:`fit_weights`), so that every edge of a ring takes part in the fit and the integration.
@@ -624,10 +623,10 @@ class DeformationRepresentation:
         the error shrinks by :math:`1 - g` per step. On a regular grid its modes are sinusoids
         and a wavelength of 4 edges (:math:`g \\approx 0.6`) is recovered to 0.3 % in 5 steps;
         on an irregular triangulation some modes near the grid scale have :math:`g \\ll 1` and
-        converge slowly. High band of the 200 default synthetic faces (k = 4 % of n, the mean
-        of all 200 as reference), error relative to its deviation from the mean, for
-        ``refine`` = 0, 1, 2, 3, 4, 5: 19.6, 6.3, 3.3, 2.2, 1.7, 1.5 % (notebook 03 measures its
-        20 test faces against the training mean). Each step costs one encode and one decode.
+        converge slowly. Notebook 03 measures the error step by step on the synthetic faces'
+        high band (about a quarter of it plain, about 2 % after five steps), and
+        ``tests/test_dr.py`` holds it under 2 % after five. Each step costs one encode and one
+        decode.
 
         **Stretches that are not positive definite.** :math:`T_i = \\exp(r_i) S_i` keeps the
         orientation of the ring only when :math:`S_i` is positive definite, as :meth:`encode`

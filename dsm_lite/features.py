@@ -67,10 +67,9 @@ SCALE_FLOOR = 1e-3
 #: mean's size from the mean's. Aligned synthetic faces lie within 0.89-1.09 of their mean's size;
 #: the same faces in millimetres are about 100 times larger.
 FRAME_TOLERANCE = 2.0
-#: DR refinement steps the pipeline's decoder runs by default. Measured on the high band of the
-#: 4 test faces of a 40-face split (3,500 vertices, k = 140): the plain inverse is off by 20 % of
-#: the band's M-norm, 3 steps by 2.4 %, 5 steps by 1.5 %, 8 steps by 1.0 %; each step costs one
-#: DR encode and decode (5 steps: about 30 ms per mesh instead of 3).
+#: DR refinement steps the pipeline's decoder runs by default: on the synthetic faces' high band
+#: they take the round-trip error from about a quarter of the band to about 2 % (notebook 03
+#: measures it step by step, and its cost: each step is one DR encode and decode).
 DEFAULT_REFINE = 5
 
 _FILE_VERSION = 1

@@ -16,7 +16,7 @@ original paper.
 import numpy as np
 import scipy.sparse as sp
 
-from dsm_lite.mesh import edge_keys, validate_faces, validate_vertices
+from dsm_lite.mesh import check_consistent_winding, edge_keys, validate_faces, validate_vertices
 
 __all__ = [
     "l1_error",
@@ -173,10 +173,7 @@ class DameMetric:
         h0, h1 = order[pairs], order[pairs + 1]
         same = tail[h0] == tail[h1]
         if same.any():
-            k = int(np.flatnonzero(same)[0])
-            raise ValueError(f"faces {h0[k] // 3} and {h1[k] // 3} traverse edge "
-                             f"{[int(tail[h0[k]]), int(head[h0[k]])]} in the same direction: the faces "
-                             "are not consistently oriented")
+            check_consistent_winding(self.faces)  # raises, naming a face to flip
         self.edges = np.column_stack([tail[h0], head[h0]])
         self.faces_of_edge = np.column_stack([h0 // 3, h1 // 3])
         # Half-edge 3f + c runs F[f, c] -> F[f, c+1]; the face's third vertex is F[f, c+2].

@@ -198,12 +198,16 @@ def test_notebook_00_factor_sliders_reshape_the_face_in_jupyterlab(jupyter_lab, 
         )
 
 
-def red_fraction(pixels, tol=12):
-    """Fraction of the drawn (non-background) pixels that are clearly red rather than blue or white."""
-    background = pixels[0, 0].astype(np.int16)
+def drawn(pixels, tol=12):
+    """The pixels (k, 3) as int16 that differ from the background (the top-left pixel's colour)."""
     rgb = pixels.astype(np.int16)
-    drawn = (np.abs(rgb - background) > tol).any(axis=-1)
-    return float((rgb[..., 0] > rgb[..., 2] + 30)[drawn].mean())
+    return rgb[(np.abs(rgb - rgb[0, 0]) > tol).any(axis=-1)]
+
+
+def red_fraction(pixels):
+    """Fraction of the drawn (non-background) pixels that are clearly red rather than blue or white."""
+    rgb = drawn(pixels)
+    return float((rgb[:, 0] > rgb[:, 2] + 30).mean())
 
 
 @pytest.mark.browser
@@ -255,11 +259,9 @@ def test_notebook_02_k_slider_resplits_the_bands_in_jupyterlab(jupyter_lab, lab_
         assert changed_fraction(before[:, face], at_500[:, face]) < 0.005
 
 
-def brightness(pixels, tol=12):
+def brightness(pixels):
     """Mean grey level (0-255) of the drawn (non-background) pixels."""
-    background = pixels[0, 0].astype(np.int16)
-    drawn = (np.abs(pixels.astype(np.int16) - background) > tol).any(axis=-1)
-    return float(pixels[drawn].mean())
+    return float(drawn(pixels).mean())
 
 
 @pytest.mark.browser

@@ -241,11 +241,16 @@ def test_rotation_features_are_exact_up_to_and_near_a_half_turn():
     assert np.all(ours[-1] == 0.0)
 
 
-def test_mirrored_cone_tip_has_negative_determinant():
+@pytest.fixture(scope="module")
+def mirrored_cone():
+    """A trimesh cone, its DR, and the cone mirrored in x."""
     mesh = trimesh.creation.cone(radius=1.0, height=3.0, sections=8)
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    dr = DeformationRepresentation(V, F)
-    mirrored = V * [-1.0, 1.0, 1.0]
+    return V, DeformationRepresentation(V, F), V * [-1.0, 1.0, 1.0]
+
+
+def test_mirrored_cone_tip_has_negative_determinant(mirrored_cone):
+    V, dr, mirrored = mirrored_cone
     T = dr.deformation_gradients(mirrored)
     tip = int(np.argmax(V[:, 2]))
     assert np.linalg.det(T[tip]) < 0           # the edges outweigh the flipped normal at the tip
@@ -472,11 +477,8 @@ def test_proper_stretches_decode_unchanged(patch_dr):
     assert np.abs(dr.decode(f) - dr.integrate(features_to_gradients(f))).max() < 1e-13
 
 
-def test_the_mirrored_cone_tip_decodes_with_its_stretch_projected():
-    mesh = trimesh.creation.cone(radius=1.0, height=3.0, sections=8)
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    dr = DeformationRepresentation(V, F)
-    mirrored = V * [-1.0, 1.0, 1.0]
+def test_the_mirrored_cone_tip_decodes_with_its_stretch_projected(mirrored_cone):
+    _, dr, mirrored = mirrored_cone
     f = dr.encode(mirrored)
     _, S = polar_decomposition(dr.deformation_gradients(mirrored))
     improper = np.flatnonzero(np.linalg.eigvalsh(S)[:, 0] < 0)

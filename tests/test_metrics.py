@@ -227,7 +227,7 @@ def test_bad_inputs_are_refused():
         dame(V, bad, F)
     with pytest.raises(ValueError, match="same number of meshes"):
         dame(np.stack([V] * 2), np.stack([P] * 3), F)
-    with pytest.raises(ValueError, match="not consistently oriented"):
+    with pytest.raises(ValueError, match=r"not consistently wound: face \d+"):
         dame(V, P, _flip_neighbour(F))
     with pytest.raises(ValueError, match="not edge-manifold"):
         dame(np.eye(4)[:, :3], np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 0, 3], [0, 1, 3]]))
