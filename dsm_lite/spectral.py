@@ -492,7 +492,7 @@ def eigenpairs(L, mass, k, *, solver="auto", area=None, perimeter=0.0, min_block
     if not sp.issparse(L) or L.shape != (n, n):
         raise ValueError(f"L must be a sparse ({n}, {n}) matrix, got {type(L).__name__} "
                          f"of shape {getattr(L, 'shape', None)}")
-    k = check_int(k, "k (below the vertex count n = {n})".format(n=n), 1, n - 1)
+    k = check_int(k, f"k (below the vertex count n = {n})", 1, n - 1)
     if solver not in _SOLVERS:
         raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
     if solver == "auto":
@@ -613,6 +613,7 @@ class SpectralBasis:
         self.eigenvalues, self.eigenvectors, self.mass = lam, U, mass
         self.vertices, self.faces = V, F
         self.n_components = int(n_components)
+        self._winding_checked = False  # band_meshes checks it once, not on every slider move
 
     # ---- construction --------------------------------------------------------------------
 
@@ -956,7 +957,9 @@ class SpectralBasis:
             raise ValueError(f"P_hat must have shape ({self.n_vertices}, 3) (one mesh), got {P_hat.shape}")
         if not (np.isscalar(exaggeration) and np.isfinite(exaggeration) and exaggeration > 0):
             raise ValueError(f"exaggeration must be a positive number, got {exaggeration!r}")
-        check_consistent_winding(self.faces)  # the normal displacements need one outward side
+        if not self._winding_checked:  # the normal displacements need one outward side
+            check_consistent_winding(self.faces)
+            self._winding_checked = True
         low, high = (self if k is None else self.truncate(k)).split(P_hat)
         mean = self.vertices
         meshes = np.stack([mean + P_hat, mean + low, mean + exaggeration * high])
