@@ -1,0 +1,119 @@
+"""The ``dsm-lite`` command: train a model, continue a run, evaluate one.
+
+Examples::
+
+    dsm-lite train --model dsm --gamma 0.4 --out runs/dsm-gamma0.4 --epochs 200
+    dsm-lite train --out runs/dsm-gamma0.4 --resume --epochs 300     # continue, train longer
+    dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from .train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, train
+
+_HELP = {
+    "model": "'dsm' (two conditioned VGAEs, low and high band) or 'baseline' (one whole-mesh VGAE)",
+    "gamma": "DSM conditioning factor in [0, 1]: 1 = full mutual conditioning, 0 = none",
+    "representation": "baseline features: euclidean, standardised_euclidean or normalised_dr",
+    "n_meshes": "meshes in the synthetic data set (people x expressions)",
+    "n_expressions": "expressions per person (the first is neutral)",
+    "n_vertices": "template resolution",
+    "data_seed": "seed of the synthetic data set",
+    "split_seed": "seed of the by-person train/validation/test split",
+    "split": "shares of the people in train, validation, test",
+    "k": "eigenvectors in the low band (default: 4%% of the vertices)",
+    "refine": "DR refinement steps when decoding meshes",
+    "epochs": "total epochs (with --resume: train on until this many)",
+    "batch_size": "meshes per step",
+    "lr": "Adam learning rate",
+    "lr_decay": "learning-rate decay per epoch (0.01 = 1%%)",
+    "betas": "Adam betas",
+    "channels": "encoder channels, the last the latent channels per band",
+    "n_basis": "matrices in each layer's weight basis",
+    "stride": "hierarchy stride (hops between centres)",
+    "radius": "pool neighbourhood radius (hops)",
+    "n_levels": "pooling levels",
+    "n_latent": "latent vertices (the last level's centres)",
+    "seed": "seed of weights, shuffling and sampling",
+    "device": "auto, cpu or cuda",
+    "threads": "torch CPU threads (0 = torch's default)",
+}
+
+
+def _add_config_options(parser):
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        kwargs = {"help": f"{_HELP.get(f.name, '')} (default: {default})", "default": None}
+        if isinstance(default, tuple):
+            kwargs.update(nargs="+" if f.name == "channels" else len(default), type=type(default[0]))
+        elif default is None:
+            kwargs.update(type=int)
+        else:
+            kwargs.update(type=type(default))
+        parser.add_argument(flag, **kwargs)
+
+
+def _config_from(args, base=None):
+    values = dict(base or {})
+    for f in dataclasses.fields(TrainConfig):
+        given = getattr(args, f.name)
+        if given is not None:
+            values[f.name] = tuple(given) if isinstance(given, list) else given
+    return TrainConfig.from_dict(values)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="dsm-lite", description="Deep Spectral Meshes, taught and "
+                                     "reproduced: train and evaluate models on the synthetic faces.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_train = sub.add_parser("train", help="train a model (or continue a run with --resume)",
+                             description="Train DSM or the baseline on the synthetic faces, writing "
+                             "checkpoints (last.pt, best.pt), history.csv and losses.png to --out.")
+    p_train.add_argument("--out", required=True, help="run directory")
+    p_train.add_argument("--resume", action="store_true",
+                         help="continue the run in --out from its last checkpoint (settings are "
+                         "read from it; only --epochs may change)")
+    p_train.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_options(p_train)
+    p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",
+                            description="Reconstruct the run's train/validation/test meshes and print "
+                            "L1 and DAME beside the mean face and PCA of the same latent size.")
+    p_eval.add_argument("run", help="a run directory (its best.pt) or a checkpoint file")
+    p_eval.add_argument("--json", help="also write the metrics to this file")
+    args = parser.parse_args(argv)
+
+    if args.command == "train":
+        out = Path(args.out)
+        base = None
+        if args.resume and (out / "last.pt").is_file():
+            base = read_checkpoint(out / "last.pt")["config"]
+        cfg = _config_from(args, base)
+        train(cfg, out, resume=args.resume, progress=not args.quiet)
+        return 0
+    path = Path(args.run)
+    path = path / "best.pt" if path.is_dir() else path
+    model = load_model(path)
+    cfg = TrainConfig.from_dict(model.config)
+    data = prepare_data(cfg, model.pipeline, model.representation)
+    metrics = evaluate(model, data.meshes, data.faces)
+    print(f"{path}: L1 x 1e-3 / DAME x 1e-2 (PCA with {metrics['pca_components']} components)")
+    print(f"{'split':8s} {'model':>16s} {'mean face':>16s} {'PCA':>16s}")
+    for split in ("train", "val", "test"):
+        if split in metrics:
+            row = metrics[split]
+            cells = [f"{row[m]['l1'] * 1e3:7.3f} / {row[m]['dame'] * 1e2:6.3f}" for m in ("model", "mean", "pca")]
+            print(f"{split:8s} " + " ".join(f"{c:>16s}" for c in cells))
+    if args.json:
+        Path(args.json).write_text(json.dumps(metrics, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

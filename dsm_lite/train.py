@@ -1,0 +1,563 @@
+"""Training: one configuration dataclass, a resumable loop, atomic checkpoints, evaluation.
+
+A run directory holds ``last.pt`` (everything needed to continue: parameters, optimiser and
+schedule state, the random stream, the loss history), ``best.pt`` (the model with the lowest
+validation loss), ``history.csv``, ``losses.png`` and ``config.json``. Checkpoints are read with
+``torch.load(..., weights_only=True)``: they hold tensors, numbers and strings only, so loading one
+can never run code.
+
+Used in: notebooks/04_vgae_training.ipynb
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ._io import atomic_write
+from .datasets import synthetic_faces, train_val_test_split
+from .features import DEFAULT_REFINE, BandPipeline, make_representation
+from .mesh import Alignment, align
+from .metrics import dame, l1_error
+from .model import DSMNet, MeshModel, WholeMeshNet, network_inputs
+from .nn import PAPER_BASIS, PAPER_CHANNELS, build_hierarchy, connectivity_hash
+
+__all__ = ["TrainConfig", "train", "load_model", "evaluate", "prepare_data", "CheckpointError"]
+
+CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
+CHECKPOINT_VERSION = 1
+MODELS = ("dsm", "baseline")
+BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "normalised_dr")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, corrupt, truncated, or for other data."""
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run; saved in each checkpoint.
+
+    Attributes
+    ----------
+    model : {"dsm", "baseline"}
+        The two-band DSM network or the whole-mesh baseline VGAE.
+    gamma : float
+        DSM's conditioning factor in [0, 1] (ignored by the baseline).
+    representation : {"euclidean", "standardised_euclidean", "normalised_dr"}
+        The baseline's whole-mesh features (ignored by DSM, which uses standardised coordinates for
+        the low band and normalised DR for the high band).
+    n_meshes, n_expressions, n_vertices, data_seed : int
+        The data set: ``synthetic_faces(n_meshes, n_vertices, data_seed, n_expressions)``.
+    split_seed : int
+    split : (float, float, float)
+        Shares of the people in training, validation and test (``train_val_test_split``).
+    k : int or None
+        Eigenvectors in the low band (``default_k``: 4 % of n, if None).
+    refine : int
+        DR refinement steps when decoding meshes for evaluation.
+    epochs, batch_size : int
+    lr, lr_decay : float
+        Adam's learning rate, multiplied by ``1 - lr_decay`` after every epoch (paper: 1e-4, 1 %).
+    betas : (float, float)
+    channels : tuple of int
+        Encoder output channels, the last the latent channels per band.
+    n_basis, stride, radius, n_levels, n_latent : int
+        The network and its hierarchy (:func:`dsm_lite.nn.build_hierarchy`).
+    seed : int
+        Seeds the weights, the shuffling and the sampling.
+    device : {"auto", "cpu", "cuda"}
+    threads : int
+        torch intra-op threads on the CPU (0: torch's default).
+    """
+
+    model: str = "dsm"
+    gamma: float = 1.0
+    representation: str = "standardised_euclidean"
+    n_meshes: int = 200
+    n_expressions: int = 5
+    n_vertices: int = 3500
+    data_seed: int = 0
+    split_seed: int = 0
+    split: tuple = (0.85, 0.05, 0.10)
+    k: int | None = None
+    refine: int = DEFAULT_REFINE
+    epochs: int = 100
+    batch_size: int = 16
+    lr: float = 1e-4
+    lr_decay: float = 0.01
+    betas: tuple = (0.9, 0.999)
+    channels: tuple = PAPER_CHANNELS
+    n_basis: int = PAPER_BASIS
+    stride: int = 2
+    radius: int = 2
+    n_levels: int = 4
+    n_latent: int = 8
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0
+
+    def __post_init__(self):
+        self.betas = tuple(float(b) for b in self.betas)
+        self.split = tuple(float(f) for f in self.split)
+        self.channels = tuple(int(c) for c in self.channels)
+        checks = [
+            (self.model in MODELS, f"model must be one of {MODELS}, got {self.model!r}"),
+            (0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma!r}"),
+            (self.representation in BASELINE_REPRESENTATIONS,
+             f"representation must be one of {BASELINE_REPRESENTATIONS}, got {self.representation!r}"),
+            (self.epochs >= 1, f"epochs must be >= 1, got {self.epochs!r}"),
+            (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size!r}"),
+            (self.lr > 0 and math.isfinite(self.lr), f"lr must be positive, got {self.lr!r}"),
+            (0.0 <= self.lr_decay < 1.0, f"lr_decay must be in [0, 1), got {self.lr_decay!r}"),
+            (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
+             f"betas must be two numbers in [0, 1), got {self.betas!r}"),
+            (len(self.channels) == self.n_levels + 1 and min(self.channels) >= 1,
+             f"channels must be {self.n_levels + 1} positive integers (n_levels + 1), got {self.channels!r}"),
+            (self.n_basis >= 1, f"n_basis must be >= 1, got {self.n_basis!r}"),
+            (self.refine >= 0, f"refine must be >= 0, got {self.refine!r}"),
+            (self.n_meshes >= 1, f"n_meshes must be >= 1, got {self.n_meshes!r}"),
+            (self.device in ("auto", "cpu", "cuda"), f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}"),
+            (self.threads >= 0, f"threads must be >= 0, got {self.threads!r}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    def to_dict(self):
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d):
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig settings {unknown}")
+        return cls(**d)
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+
+@dataclass
+class Data:
+    """A prepared data set: aligned meshes per split, the fitted pipeline and representation."""
+
+    faces: np.ndarray
+    meshes: dict                 # split name -> (B, n, 3) aligned
+    alignment: Alignment
+    pipeline: BandPipeline
+    representation: object = None
+    features: dict = field(default_factory=dict)    # split name -> tuple of float32 tensors
+
+
+def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, representation=None) -> Data:
+    """The data set of a config, split by person, aligned on the training people, with features.
+
+    ``pipeline`` and ``representation`` (from a checkpoint) are used instead of fitting new ones.
+    """
+    ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
+                         n_expressions=cfg.n_expressions)
+    parts = dict(zip(("train", "val", "test"), train_val_test_split(ds, cfg.split, seed=cfg.split_seed)))
+    P_train, alignment = align(ds.vertices[parts["train"]])
+    meshes = {"train": P_train}
+    for name in ("val", "test"):
+        meshes[name] = alignment.align_new(ds.vertices[parts[name]])[0] if parts[name].size else P_train[:0]
+    if pipeline is None:
+        pipeline = BandPipeline.fit(P_train, ds.faces, cfg.k, refine=cfg.refine)
+    if cfg.model == "baseline" and representation is None:
+        representation = make_representation(cfg.representation, dr=pipeline.dr, refine=cfg.refine,
+                                              weights=pipeline.basis.mass).fit(P_train)
+    data = Data(ds.faces, meshes, alignment, pipeline, representation)
+    data.features = {name: network_inputs(cfg.model, pipeline, representation, P) for name, P in meshes.items()}
+    return data
+
+
+def _scales(cfg, pipeline, rep):
+    """De-normalisation scales of the network's inputs, for its losses."""
+    if cfg.model == "dsm":
+        return pipeline.low_rep.scale, pipeline.high_rep.half_range
+    for attr in ("scale", "half_range"):
+        if getattr(rep, attr, None) is not None:
+            return (getattr(rep, attr),)
+    return (np.ones(3),)
+
+
+def build_net(cfg: TrainConfig, pipeline: BandPipeline, representation=None):
+    """The untrained network of a config, on the hierarchy of the pipeline's template."""
+    scales = _scales(cfg, pipeline, representation)
+    faces = pipeline.faces
+    torch.manual_seed(cfg.seed)
+    hierarchy = build_hierarchy(faces, pipeline.n_vertices, cfg.n_levels, stride=cfg.stride,
+                                radius=cfg.radius, n_latent=cfg.n_latent)
+    if cfg.model == "dsm":
+        return DSMNet(hierarchy, *scales, gamma=cfg.gamma, channels=cfg.channels, n_basis=cfg.n_basis)
+    in_channels = 9 if cfg.representation == "normalised_dr" else 3
+    return WholeMeshNet(hierarchy, scales[0], in_channels, cfg.channels, cfg.n_basis)
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def _pipeline_bytes(pipeline):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "pipeline.npz"
+        pipeline.save(path)
+        return torch.frombuffer(bytearray(path.read_bytes()), dtype=torch.uint8)
+
+
+def _pipeline_from_bytes(blob):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "pipeline.npz"
+        path.write_bytes(blob.numpy().tobytes())
+        return BandPipeline.load(path)
+
+
+def _representation_state(rep):
+    if rep is None:
+        return None
+    return {"name": rep.name, "state": {k: (torch.from_numpy(np.asarray(v)) if not isinstance(v, str) else v)
+                                        for k, v in rep.state_dict().items()}}
+
+
+def _representation_from_state(state, pipeline, refine):
+    if state is None:
+        return None
+    rep = make_representation(state["name"], dr=pipeline.dr, refine=refine, weights=pipeline.basis.mass)
+    return rep.load_state_dict({k: (v.numpy() if torch.is_tensor(v) else v) for k, v in state["state"].items()})
+
+
+def save_checkpoint(path, state: dict) -> Path:
+    """Write a checkpoint dict atomically (temporary file, then rename)."""
+    def write(f):
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        f.write(buffer.getvalue())
+    return atomic_write(path, write)
+
+
+def read_checkpoint(path) -> dict:
+    """A checkpoint's dict, read without unpickling code; :class:`CheckpointError` if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:   # torch raises several types for truncated or foreign files
+        raise CheckpointError(f"could not read {path} as a dsm_lite checkpoint (corrupt or truncated?): "
+                              f"{type(err).__name__}: {err}") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a dsm_lite checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {state.get('version')}, this dsm_lite reads "
+                              f"version {CHECKPOINT_VERSION}")
+    return state
+
+
+def load_model(path, faces=None, which: str = "best") -> MeshModel:
+    """A :class:`~dsm_lite.model.MeshModel` from a checkpoint file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A ``best.pt``/``last.pt`` of a run, or a shipped model file.
+    faces : (m, 3) int array, optional
+        The connectivity of the data it will see; must equal the checkpoint's.
+    which : {"best", "last"}
+        For a run's checkpoint: the best-validation parameters or the latest.
+
+    Raises
+    ------
+    FileNotFoundError, CheckpointError
+        For a missing, corrupt or truncated file, or a connectivity other than ``faces``.
+    """
+    state = read_checkpoint(path)
+    cfg = TrainConfig.from_dict(state["config"])
+    pipeline = _pipeline_from_bytes(state["pipeline"])
+    if connectivity_hash(pipeline.faces) != state["faces_hash"]:
+        raise CheckpointError(f"{path}: its pipeline's faces do not match its connectivity hash")
+    if faces is not None and connectivity_hash(faces) != state["faces_hash"]:
+        raise CheckpointError(f"{path} was trained on another connectivity ({pipeline.faces.shape[0]} "
+                              f"faces, hash {state['faces_hash'][:12]}...) than the faces given "
+                              f"({np.shape(faces)[0]} faces, hash {connectivity_hash(faces)[:12]}...)")
+    rep = _representation_from_state(state["representation"], pipeline, cfg.refine)
+    alignment = Alignment(np.zeros((0, 3, 3)), np.zeros((0, 3)), float(state["alignment"]["scale"]),
+                          state["alignment"]["mean"].numpy().astype(np.float64), 0)
+    net = build_net(cfg, pipeline, rep)
+    params = state["best"]["net"] if which == "best" and "best" in state else state["net"]
+    net.load_state_dict({k: v.float() for k, v in params.items()})
+    model = MeshModel(net, pipeline, alignment, rep, cfg.to_dict())
+    model.info = {k: state.get(k) for k in ("epoch", "history", "metrics")}
+    return model
+
+
+# --------------------------------------------------------------------------------------------
+# the loop
+
+
+def _device(name):
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' but torch sees no CUDA device; use --device cpu or auto")
+    return torch.device(name)
+
+
+def _optimisers(cfg, net):
+    opts = {name: torch.optim.Adam(part.parameters(), lr=cfg.lr, betas=cfg.betas)
+            for name, part in net.bands().items()}
+    scheds = {name: torch.optim.lr_scheduler.ExponentialLR(opt, gamma=1.0 - cfg.lr_decay)
+              for name, opt in opts.items()}
+    return opts, scheds
+
+
+def _batches(n, batch_size, seed, epoch):
+    g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    order = torch.randperm(n, generator=g)
+    return [order[i:i + batch_size] for i in range(0, n, batch_size)]
+
+
+def _loss_keys(net):
+    return list(net.bands())
+
+
+@torch.no_grad()
+def validation_loss(net, features, device, batch_size=64):
+    """Mean per-band L1 (de-normalised feature units) of a split through the codes' means."""
+    net.eval()
+    n = features[0].shape[0]
+    totals = {}
+    for i in range(0, n, batch_size):
+        batch = tuple(f[i:i + batch_size].to(device) for f in features)
+        parts = net.losses(batch, net(*batch))
+        for key, value in parts.items():
+            if key.startswith("l1"):
+                totals[key] = totals.get(key, 0.0) + float(value) * batch[0].shape[0]
+    return {key: value / n for key, value in totals.items()}
+
+
+def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True, log=print):
+    """Train a model, checkpointing after every epoch; returns the run's :class:`MeshModel` (best).
+
+    Parameters
+    ----------
+    cfg : TrainConfig
+    out : str or os.PathLike
+        Run directory. It must not hold a run unless ``resume`` is set.
+    resume : bool
+        Continue the run in ``out`` from its ``last.pt``: same parameters, optimiser states,
+        learning-rate schedule and random stream, so the result equals an uninterrupted run. Only
+        ``epochs`` may differ from the stored config (to train longer).
+    progress : bool
+        Show a tqdm progress bar with the losses.
+
+    Raises
+    ------
+    FloatingPointError
+        If a loss becomes NaN or infinite; the last good checkpoint is kept.
+    ValueError
+        For an existing run without ``resume``, or a config that differs from the run's.
+    """
+    out = Path(out)
+    last = out / "last.pt"
+    state = None
+    if resume and last.is_file():
+        state = read_checkpoint(last)
+        stored = TrainConfig.from_dict(state["config"])
+        mine, theirs = cfg.to_dict(), stored.to_dict()
+        diff = {k: (theirs[k], mine[k]) for k in mine if k != "epochs" and mine[k] != theirs[k]}
+        if diff:
+            raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
+    elif last.is_file():
+        raise ValueError(f"{out} already holds a run; pass resume=True (--resume) to continue it")
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = _device(cfg.device)
+    if state is not None:
+        pipeline = _pipeline_from_bytes(state["pipeline"])
+        rep = _representation_from_state(state["representation"], pipeline, cfg.refine)
+        data = prepare_data(cfg, pipeline, rep)
+    else:
+        data = prepare_data(cfg)
+    net = build_net(cfg, data.pipeline, data.representation).to(device)
+    opts, scheds = _optimisers(cfg, net)
+    history, best = [], {"epoch": -1, "val": math.inf, "net": None}
+    start = 0
+    if state is not None:
+        net.load_state_dict(state["net"])
+        for name in opts:
+            opts[name].load_state_dict(state["optimisers"][name])
+            scheds[name].load_state_dict(state["schedulers"][name])
+        history, best, start = state["history"], state["best"], state["epoch"] + 1
+        torch.set_rng_state(state["rng"])
+        log(f"resuming {out} at epoch {start}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+    static = {
+        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+        "faces_hash": connectivity_hash(data.faces),
+        "pipeline": _pipeline_bytes(data.pipeline),
+        "representation": _representation_state(data.representation),
+        "alignment": {"scale": float(data.alignment.scale), "mean": torch.from_numpy(data.alignment.mean)},
+    }
+    train_features = data.features["train"]
+    n_train = train_features[0].shape[0]
+    epochs = range(start, cfg.epochs)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(epochs, desc=out.name, unit="epoch", initial=start, total=cfg.epochs)
+        epochs = bar
+    for epoch in epochs:
+        t0 = time.perf_counter()
+        net.train()
+        sums, count = {}, 0
+        for idx in _batches(n_train, cfg.batch_size, cfg.seed, epoch):
+            batch = tuple(f[idx].to(device) for f in train_features)
+            parts = net.losses(batch, net(*batch))
+            total = sum(parts[name] for name in opts)
+            if not torch.isfinite(total):
+                raise FloatingPointError(
+                    f"loss became {float(total.detach())} at epoch {epoch} "
+                    f"({ {k: round(float(v.detach()), 6) for k, v in parts.items()} }); "
+                    f"stopped, keeping the last good checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
+            for opt in opts.values():
+                opt.zero_grad(set_to_none=True)
+            total.backward()        # each band's loss reaches only its own parameters
+            for opt in opts.values():
+                opt.step()
+            for key, value in parts.items():
+                sums[key] = sums.get(key, 0.0) + float(value.detach()) * len(idx)
+            count += len(idx)
+        for sched in scheds.values():
+            sched.step()
+        row = {"epoch": epoch, "seconds": round(time.perf_counter() - t0, 3),
+               "lr": opts[next(iter(opts))].param_groups[0]["lr"]}
+        row.update({f"train_{k}": v / count for k, v in sums.items()})
+        val = validation_loss(net, data.features["val"], device) if data.meshes["val"].shape[0] else {}
+        row.update({f"val_{k}": v for k, v in val.items()})
+        val_total = sum(val.values()) if val else row["train_" + ("l1" if cfg.model == "baseline" else "l1_low")]
+        history.append(row)
+        if val_total < best["val"]:
+            best = {"epoch": epoch, "val": val_total,
+                    "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}}
+        ckpt = dict(static, config=cfg.to_dict(), epoch=epoch, history=history, best=best,
+                    net={k: v.detach().cpu() for k, v in net.state_dict().items()},
+                    optimisers={k: o.state_dict() for k, o in opts.items()},
+                    schedulers={k: s.state_dict() for k, s in scheds.items()},
+                    rng=torch.get_rng_state())
+        save_checkpoint(last, ckpt)
+        save_checkpoint(out / "best.pt", dict(static, config=cfg.to_dict(), epoch=best["epoch"],
+                                              history=history, best=best, net=best["net"]))
+        _write_history(out, history)
+        if bar is not None:
+            bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.startswith(("train_l1", "val_l1"))})
+    if bar is not None:
+        bar.close()
+    plot_history(out)
+    return load_model(out / "best.pt")
+
+
+def _write_history(out, history):
+    keys = list(history[0])
+    def write(f):
+        text = io.StringIO()
+        w = csv.DictWriter(text, fieldnames=keys)
+        w.writeheader()
+        w.writerows(history)
+        f.write(text.getvalue().encode())
+    atomic_write(out / "history.csv", write)
+
+
+def read_history(out) -> dict:
+    """A run's ``history.csv`` as {column: float array}."""
+    with open(Path(out) / "history.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def plot_history(out, ax=None):
+    """Plot a run's training and validation L1 per epoch (log scale); saves ``losses.png`` if no ax."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+    h = read_history(out)
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in h:
+        if "_l1" in key:
+            style = "-" if key.startswith("train") else "--"
+            ax.plot(h["epoch"], h[key], style, label=key.replace("_", " "))
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("L1 (de-normalised units)")
+    ax.legend(fontsize=8)
+    ax.set_title(Path(out).name)
+    if own:
+        fig.tight_layout()
+        fig.savefig(Path(out) / "losses.png", dpi=110)
+        plt.close(fig)
+    return ax
+
+
+# --------------------------------------------------------------------------------------------
+# evaluation
+
+
+def evaluate(model: MeshModel, meshes: dict, faces, *, pca_components: int | None = None,
+             refine=None) -> dict:
+    """L1 and DAME of a model on aligned meshes, beside the mean face and PCA of the same latent size.
+
+    Parameters
+    ----------
+    model : MeshModel
+    meshes : dict of name -> (B, n, 3) aligned meshes
+        Must contain "train" (PCA and the mean are fitted on it).
+    faces : (m, 3) int array
+    pca_components : int, optional
+        PCA size; the model's total latent size (64 for the paper's 8 x 8) by default.
+    refine : int, optional
+        DR refinement steps of the decoder (the model's default if None).
+
+    Returns
+    -------
+    metrics : dict
+        ``{split: {method: {"l1": float, "dame": float}}}`` with methods "model", "mean" and
+        "pca"; L1 and DAME are means over the split's meshes.
+    """
+    from .difficulty import pca_fit, pca_reconstruct
+    train = meshes["train"]
+    if pca_components is None:
+        pca_components = _latent_size(model)
+    pca_components = min(pca_components, train.shape[0] - 1)
+    mean_x, comps = pca_fit(train.reshape(len(train), -1), pca_components)
+    results = {}
+    for name, P in meshes.items():
+        if P.shape[0] == 0:
+            continue
+        recs = {"model": model.reconstruct(P, refine=refine),
+                "mean": np.broadcast_to(train.mean(axis=0), P.shape),
+                "pca": pca_reconstruct(P.reshape(len(P), -1), mean_x, comps).reshape(P.shape)}
+        results[name] = {m: {"l1": float(np.mean(l1_error(P, R))), "dame": float(np.mean(dame(P, R, faces)))}
+                         for m, R in recs.items()}
+    results["pca_components"] = pca_components
+    return results
+
+
+def _latent_size(model):
+    z = model.encode(model.mean[None])
+    return int(sum(np.prod(c.shape[1:]) for c in z))

@@ -1,0 +1,185 @@
+"""The trainer: learning, exact resumption, NaN stops, checkpoints that refuse bad files; the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import dsm_lite.train as train_mod
+from dsm_lite.cli import main
+from dsm_lite.datasets import synthetic_faces
+from dsm_lite.train import CheckpointError, TrainConfig, evaluate, load_model, prepare_data, read_history, train
+
+# a tiny model on a small mesh: 12 people x 2 expressions, 600 vertices, three levels
+TINY = dict(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
+            channels=(8, 8, 8, 4), n_basis=4, batch_size=4, lr=1e-2, refine=0, threads=1)
+
+
+def tiny(**kw):
+    return TrainConfig(**{**TINY, **kw})
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    model = train(tiny(epochs=8), out, progress=False)
+    return out, model
+
+
+@pytest.mark.slow
+def test_a_few_epochs_improve_the_validation_loss(run):
+    out, _ = run
+    h = read_history(out)
+    assert h["val_l1_low"][-1] < 0.9 * h["val_l1_low"][0]      # measured: 15 % lower after 8 epochs
+    assert h["val_l1_high"][-1] < 0.5 * h["val_l1_high"][0]    # measured: 3x lower
+    assert h["train_l1_low"][-1] < 0.6 * h["train_l1_low"][0]
+    assert (out / "losses.png").is_file() and json.loads((out / "config.json").read_text())["epochs"] == 8
+
+
+@pytest.mark.slow
+def test_best_checkpoint_is_the_lowest_validation_loss(run):
+    out, model = run
+    h = read_history(out)
+    total = h["val_l1_low"] + h["val_l1_high"]
+    assert model.info["epoch"] == int(np.argmin(total))
+
+
+def _params(path, which="last"):
+    state = torch.load(path / "last.pt", weights_only=True)
+    return state["net"] if which == "last" else state["best"]["net"]
+
+
+@pytest.mark.slow
+def test_killed_and_resumed_equals_uninterrupted(tmp_path, monkeypatch):
+    cfg = tiny(epochs=4, gamma=0.5)
+    train(cfg, tmp_path / "straight", progress=False)
+
+    real = train_mod._batches
+    def dying(n, batch_size, seed, epoch):         # the run is killed in the middle of epoch 2
+        batches = real(n, batch_size, seed, epoch)
+        if epoch == 2:
+            def boom():
+                yield batches[0]
+                raise KeyboardInterrupt
+            return boom()
+        return batches
+    monkeypatch.setattr(train_mod, "_batches", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "killed", progress=False)
+    monkeypatch.setattr(train_mod, "_batches", real)
+    assert torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["epoch"] == 1
+    train(cfg, tmp_path / "killed", resume=True, progress=False)
+    a, b = _params(tmp_path / "straight"), _params(tmp_path / "killed")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ha, hb = read_history(tmp_path / "straight"), read_history(tmp_path / "killed")
+    np.testing.assert_array_equal(ha["train_l1_low"], hb["train_l1_low"])
+
+
+@pytest.mark.slow
+def test_resume_refuses_other_settings_and_a_fresh_run_refuses_an_old_one(run):
+    out, _ = run
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(tiny(epochs=8), out, progress=False)
+    with pytest.raises(ValueError, match="settings differ.*'lr'"):
+        train(tiny(epochs=9, lr=1e-3), out, resume=True, progress=False)
+
+
+@pytest.mark.slow
+def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    from dsm_lite.model import DSMNet
+    real = DSMNet.losses
+    calls = {"n": 0}
+    def poisoned(self, batch, out):
+        parts = real(self, batch, out)
+        calls["n"] += 1
+        if calls["n"] > 6:                          # a few steps into the second epoch
+            parts["low"] = parts["low"] * float("nan")
+        return parts
+    monkeypatch.setattr(DSMNet, "losses", poisoned)
+    with pytest.raises(FloatingPointError, match=r"loss became nan at epoch 1.*last good checkpoint"):
+        train(tiny(epochs=3), tmp_path, progress=False)
+    state = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert state["epoch"] == 0 and all(torch.isfinite(v).all() for v in state["net"].values())
+
+
+@pytest.mark.slow
+def test_checkpoints_refuse_corrupt_truncated_and_foreign_files(run, tmp_path):
+    out, _ = run
+    data = (out / "best.pt").read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_model(tmp_path / "truncated.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_model(tmp_path / "junk.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a dsm_lite checkpoint"):
+        load_model(tmp_path / "other.pt")
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        load_model(tmp_path / "missing.pt")
+    other = synthetic_faces(n_meshes=1, n_expressions=1, n_vertices=800)
+    with pytest.raises(CheckpointError, match="another connectivity"):
+        load_model(out / "best.pt", faces=other.faces)
+
+
+@pytest.mark.slow
+def test_a_loaded_model_reconstructs_as_the_trained_one_and_refuses_bad_meshes(run):
+    out, model = run
+    data = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation)
+    again = load_model(out / "best.pt", faces=data.faces)
+    P = data.meshes["test"]
+    np.testing.assert_allclose(again.reconstruct(P), model.reconstruct(P), atol=1e-12)
+    z_low, z_high = model.encode(P)
+    assert z_low.shape == z_high.shape == (len(P), 8, 4)
+    bad = P.copy()
+    bad[0, 3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN|finite"):
+        model.encode(bad)
+    with pytest.raises(ValueError, match="shape"):
+        model.encode(P[:, :100])
+    raw = synthetic_faces(n_meshes=2, n_expressions=1, n_vertices=600, seed=9).vertices
+    assert model.align(raw).shape == raw.shape
+
+
+@pytest.mark.slow
+def test_evaluate_reports_model_mean_and_pca_per_split(run):
+    out, model = run
+    data = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation)
+    metrics = evaluate(model, data.meshes, data.faces)
+    assert metrics["pca_components"] == len(data.meshes["train"]) - 1 == 15   # not 64: 16 meshes
+    for split in ("train", "val", "test"):
+        assert set(metrics[split]) == {"model", "mean", "pca"}
+        assert metrics[split]["mean"]["l1"] > 0
+    assert metrics["train"]["pca"]["l1"] < metrics["train"]["mean"]["l1"]
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(model="vae"), "model must be one of"), (dict(gamma=-0.1), "gamma must be in"),
+    (dict(epochs=0), "epochs must be >= 1"), (dict(lr=0.0), "lr must be positive"),
+    (dict(channels=(8, 8, 4)), "channels must be 5"), (dict(device="tpu"), "device must be"),
+    (dict(representation="pca"), "representation must be one of"),
+])
+def test_config_values_out_of_range_are_named(bad, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**bad)
+
+
+def test_cli_help_names_every_setting(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    for flag in ("--gamma", "--model", "--resume", "--out", "--epochs", "--device", "--n-meshes"):
+        assert flag in text
+
+
+@pytest.mark.slow
+def test_cli_trains_resumes_and_evaluates(tmp_path, capsys):
+    args = ["train", "--out", str(tmp_path / "r"), "--quiet", "--model", "baseline", "--n-meshes", "24",
+            "--n-expressions", "2", "--n-vertices", "600", "--split", "0.6", "0.2", "0.2", "--n-levels", "3",
+            "--channels", "8", "8", "8", "4", "--n-basis", "4", "--refine", "0", "--epochs", "1", "--threads", "1"]
+    assert main(args) == 0
+    assert main(["train", "--out", str(tmp_path / "r"), "--resume", "--epochs", "2", "--quiet"]) == 0
+    assert len(read_history(tmp_path / "r")["epoch"]) == 2
+    assert main(["evaluate", str(tmp_path / "r"), "--json", str(tmp_path / "m.json")]) == 0
+    assert "PCA" in capsys.readouterr().out and json.loads((tmp_path / "m.json").read_text())["test"]
