@@ -264,3 +264,85 @@ def check_polar(fn, n_cases: int = 6, seed: int = 0) -> bool:
         errors.append(f"case {case}: differs from the reference by "
                       f"{max(np.abs(R - R_ref).max(), np.abs(S - S_ref).max()):.2g}{hint}")
     return _report("check_polar", errors)
+
+
+def check_kl(fn, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(mu, log_sigma) -> float``: KL(N(mu, sigma^2) || N(0, 1)), averaged.
+
+    ``mu`` and ``log_sigma`` are (B, n_latent, c) numpy arrays, ``log_sigma`` the log of the
+    standard deviation; the answer is the mean over all entries of
+    :math:`-\\tfrac12 - \\log\\sigma + \\tfrac12\\mu^2 + \\tfrac12\\sigma^2`
+    (:func:`dsm_lite.nn.kl_divergence`). Hints for a sum instead of a mean and for reading
+    ``log_sigma`` as a log variance.
+
+    Used in: ``04_vgae_training.ipynb``.
+    """
+    import torch
+
+    from .nn import kl_divergence
+    rng = np.random.default_rng(seed)
+    errors = []
+    for case, (scale_mu, scale_ls) in enumerate([(0.0, 0.0), (1.0, 0.0), (0.5, 0.4), (2.0, 1.0)]):
+        mu, ls = scale_mu * rng.normal(size=(2, 8, 4)), scale_ls * rng.normal(size=(2, 8, 4))
+        ref = float(kl_divergence(torch.from_numpy(mu), torch.from_numpy(ls)))
+        try:
+            got = float(fn(mu.copy(), ls.copy()))
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if abs(got - ref) <= 1e-9 * max(1.0, abs(ref)):
+            continue
+        as_logvar = float(np.mean(-0.5 - 0.5 * ls + 0.5 * mu ** 2 + 0.5 * np.exp(ls)))
+        if abs(got - ref * mu.size) <= 1e-9 * abs(ref * mu.size):
+            hint = " (that is the sum over entries; take the mean)"
+        elif abs(got - as_logvar) <= 1e-9 * max(1.0, abs(as_logvar)):
+            hint = " (log_sigma read as log variance: sigma^2 = exp(2 log_sigma))"
+        elif got == 0 and ref != 0:
+            hint = " (0: still the placeholder?)"
+        else:
+            hint = ""
+        errors.append(f"case {case}: got {got:.6g}, expected {ref:.6g}{hint}")
+    return _report("check_kl", errors)
+
+
+def check_vcconv(fn, seed: int = 0) -> bool:
+    """Grade a reader's spatially varying convolution against :class:`dsm_lite.nn.VcConv`.
+
+    ``fn(x, neighbourhood, coefficients, weight, bias) -> y`` with ``x`` (n_in, c_in),
+    ``neighbourhood`` (n_out, K) int padded with ``n_in``, ``coefficients`` (n_out, K, n_basis),
+    ``weight`` (n_basis, c_in, c_out), ``bias`` (n_out, c_out), all numpy; the answer is
+    :math:`y_p = \\sum_s \\sum_b c_{psb} W_b^\\top x_{q(p,s)} + \\beta_p` over the real (unpadded)
+    slots, shape (n_out, c_out).
+
+    Used in: ``04_vgae_training.ipynb``.
+    """
+    import torch
+
+    from .nn import VcConv
+    rng = np.random.default_rng(seed)
+    n_in, n_out, K, nb, c_in, c_out = 9, 4, 5, 3, 2, 3
+    errors = []
+    for case in range(3):
+        nbr = np.stack([np.concatenate([rng.choice(n_in, size=K - 1 - (p % 2), replace=False),
+                                        [n_in] * (1 + p % 2)]) for p in range(n_out)])
+        layer = VcConv(nbr, n_in, c_in, c_out, n_basis=nb).double()
+        with torch.no_grad():
+            layer.coefficients.copy_(torch.from_numpy(rng.normal(size=(n_out, K, nb))))
+            layer.bias.copy_(torch.from_numpy(rng.normal(size=(n_out, c_out))))
+        x = rng.normal(size=(n_in, c_in))
+        with torch.no_grad():
+            ref = layer(torch.from_numpy(x)[:, None, :])[:, 0].numpy()
+        coeffs = layer.coefficients.detach().numpy().copy()      # padded slots hold numbers too
+        try:
+            got = np.asarray(fn(x.copy(), nbr.copy(), coeffs, layer.weight.detach().numpy().copy(),
+                                layer.bias.detach().numpy().copy()), dtype=float)
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if got.shape != ref.shape:
+            errors.append(f"case {case}: expected shape {ref.shape}, got {got.shape}")
+        elif not np.allclose(got, ref, atol=1e-9):
+            hint = " (all zeros: still the placeholder?)" if not got.any() else (
+                " (padded slots, index n_in, must contribute nothing)")
+            errors.append(f"case {case}: differs from the reference by {np.abs(got - ref).max():.2g}{hint}")
+    return _report("check_vcconv", errors)

@@ -30,9 +30,9 @@ from .features import DEFAULT_REFINE, BandPipeline, make_representation
 from .mesh import Alignment, align
 from .metrics import dame, l1_error
 from .model import DSMNet, MeshModel, WholeMeshNet, network_inputs
-from .nn import PAPER_BASIS, PAPER_CHANNELS, build_hierarchy, connectivity_hash
+from .nn import PAPER_BASIS, PAPER_CHANNELS, VcConv, build_hierarchy, connectivity_hash
 
-__all__ = ["TrainConfig", "train", "load_model", "evaluate", "prepare_data", "CheckpointError"]
+__all__ = ["TrainConfig", "train", "load_model", "export_model", "ship", "unseen_meshes", "evaluate", "prepare_data", "CheckpointError"]
 
 CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -225,6 +225,52 @@ def _pipeline_from_bytes(blob):
         return BandPipeline.load(path)
 
 
+def _compact_pipeline(pipeline):
+    """A pipeline without its eigenvectors (rebuilt on load from the mean): for shipped files."""
+    arrays = {"mean": pipeline.mean, "faces": pipeline.faces, "eigenvalues": pipeline.basis.eigenvalues,
+              "refine": pipeline.refine, "normal_weight": pipeline.dr.normal_weight}
+    state = {k: (torch.from_numpy(np.asarray(v)) if isinstance(v, np.ndarray) else v) for k, v in arrays.items()}
+    state["low"] = _representation_state(pipeline.low_rep)
+    state["high"] = _representation_state(pipeline.high_rep)
+    return state
+
+
+def _pipeline_from_compact(state, path):
+    from .dr import DeformationRepresentation
+    from .spectral import SpectralBasis
+    mean, faces = state["mean"].numpy(), state["faces"].numpy()
+    lam = state["eigenvalues"].numpy()
+    basis = SpectralBasis.from_mesh(mean, faces, lam.size)
+    if not np.allclose(basis.eigenvalues, lam, rtol=1e-7, atol=1e-9):
+        worst = int(np.argmax(np.abs(basis.eigenvalues - lam)))
+        raise CheckpointError(f"{path}: the eigenbasis rebuilt from the stored mean differs from the stored "
+                              f"one (eigenvalue {worst}: {basis.eigenvalues[worst]:.9g} vs {lam[worst]:.9g})")
+    dr = DeformationRepresentation(mean, faces, normal_weight=float(state["normal_weight"]))
+    refine = int(state["refine"])
+    low = _representation_from_state(state["low"], None, refine, dr=dr, weights=basis.mass)
+    high = _representation_from_state(state["high"], None, refine, dr=dr, weights=basis.mass)
+    return BandPipeline(mean, faces, basis, dr, low, high, refine)
+
+
+def _compact_parameters(net, params):
+    """float16 parameters with the padded (always zero) coefficient slots left out."""
+    masks = {f"{name}.coefficients": m.mask.bool().expand_as(m.coefficients)
+             for name, m in net.named_modules() if isinstance(m, VcConv)}
+    return {k: (v[masks[k]] if k in masks else v).half() if v.is_floating_point() else v
+            for k, v in params.items()}
+
+
+def _expand_parameters(net, params):
+    out = {}
+    for name, m in net.named_modules():
+        if isinstance(m, VcConv):
+            key = f"{name}.coefficients"
+            full = torch.zeros_like(m.coefficients)
+            full[m.mask.bool().expand_as(full)] = params[key].float()
+            out[key] = full
+    return {k: out.get(k, v.float() if v.is_floating_point() else v) for k, v in params.items()}
+
+
 def _representation_state(rep):
     if rep is None:
         return None
@@ -232,10 +278,12 @@ def _representation_state(rep):
                                         for k, v in rep.state_dict().items()}}
 
 
-def _representation_from_state(state, pipeline, refine):
+def _representation_from_state(state, pipeline, refine, dr=None, weights=None):
     if state is None:
         return None
-    rep = make_representation(state["name"], dr=pipeline.dr, refine=refine, weights=pipeline.basis.mass)
+    dr = pipeline.dr if dr is None else dr
+    weights = pipeline.basis.mass if weights is None else weights
+    rep = make_representation(state["name"], dr=dr, refine=refine, weights=weights)
     return rep.load_state_dict({k: (v.numpy() if torch.is_tensor(v) else v) for k, v in state["state"].items()})
 
 
@@ -285,7 +333,9 @@ def load_model(path, faces=None, which: str = "best") -> MeshModel:
     """
     state = read_checkpoint(path)
     cfg = TrainConfig.from_dict(state["config"])
-    pipeline = _pipeline_from_bytes(state["pipeline"])
+    shipped = "pipeline_compact" in state
+    pipeline = (_pipeline_from_compact(state["pipeline_compact"], path) if shipped
+                else _pipeline_from_bytes(state["pipeline"]))
     if connectivity_hash(pipeline.faces) != state["faces_hash"]:
         raise CheckpointError(f"{path}: its pipeline's faces do not match its connectivity hash")
     if faces is not None and connectivity_hash(faces) != state["faces_hash"]:
@@ -297,10 +347,49 @@ def load_model(path, faces=None, which: str = "best") -> MeshModel:
                           state["alignment"]["mean"].numpy().astype(np.float64), 0)
     net = build_net(cfg, pipeline, rep)
     params = state["best"]["net"] if which == "best" and "best" in state else state["net"]
-    net.load_state_dict({k: v.float() for k, v in params.items()})
+    params = _expand_parameters(net, params) if shipped else params
+    try:
+        net.load_state_dict(params)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: its parameters do not fit the network its config describes: {err}") from None
     model = MeshModel(net, pipeline, alignment, rep, cfg.to_dict())
-    model.info = {k: state.get(k) for k in ("epoch", "history", "metrics")}
+    model.info = {k: state.get(k) for k in ("epoch", "history", "metrics", "meta")}
     return model
+
+
+def export_model(run, dest, *, meta=None, metrics=None) -> Path:
+    """Write a run's best model as a shipped file: float16, no eigenvectors, with a JSON beside it.
+
+    Parameters
+    ----------
+    run : str or os.PathLike
+        A run directory (its ``best.pt``) or a checkpoint.
+    dest : str or os.PathLike
+        The ``.pt`` file to write; ``dest`` with suffix ``.json`` gets ``meta`` and ``metrics``.
+    meta, metrics : dict, optional
+        What the JSON records (command, data set, wall time; the evaluation), also stored in the file.
+
+    Notes
+    -----
+    The parameters are stored in float16 with the padded coefficient slots left out (a quarter of
+    them), and the pipeline without its eigenvectors: loading rebuilds the eigenbasis from the
+    stored mean and checks it against the stored eigenvalues. Record ``metrics`` from the
+    *exported* model (:func:`load_model` on ``dest``), since float16 rounding changes them slightly.
+    """
+    run = Path(run)
+    path = run / "best.pt" if run.is_dir() else run
+    state = read_checkpoint(path)
+    model = load_model(path)
+    shipped = {k: state[k] for k in ("format", "version", "faces_hash", "representation", "alignment", "config")}
+    shipped.update(epoch=state["epoch"], history=state["history"],
+                   pipeline_compact=_compact_pipeline(model.pipeline),
+                   net=_compact_parameters(model.net, state["best"]["net"] if "best" in state else state["net"]),
+                   meta=dict(meta or {}), metrics=dict(metrics or {}))
+    dest = save_checkpoint(dest, shipped)
+    Path(dest).with_suffix(".json").write_text(json.dumps(
+        {"config": state["config"], "epoch": state["epoch"], "meta": shipped["meta"],
+         "metrics": shipped["metrics"]}, indent=2) + "\n")
+    return Path(dest)
 
 
 # --------------------------------------------------------------------------------------------
@@ -556,6 +645,44 @@ def evaluate(model: MeshModel, meshes: dict, faces, *, pca_components: int | Non
                          for m, R in recs.items()}
     results["pca_components"] = pca_components
     return results
+
+
+#: Generator seed of the faces no shipped model saw (neither in training nor in model selection).
+UNSEEN_SEED = 12345
+
+
+def unseen_meshes(model: MeshModel, n_meshes: int = 100):
+    """Aligned meshes of people from a generator seed no model saw (:data:`UNSEEN_SEED`)."""
+    cfg = TrainConfig.from_dict(model.config)
+    ds = synthetic_faces(n_meshes=n_meshes, n_vertices=cfg.n_vertices, seed=UNSEEN_SEED,
+                         n_expressions=cfg.n_expressions)
+    model.pipeline.check_faces(ds.faces)
+    return model.align(ds.vertices)
+
+
+def ship(run, dest, *, command: str, wall_seconds: float | None = None) -> dict:
+    """Export a run's best model to ``dest`` and record its metrics, measured on the exported file.
+
+    Evaluates the float16 file itself on the run's train / validation / test splits and on
+    :func:`unseen_meshes`, beside the mean face and PCA of the same latent size, then writes the
+    file again with those metrics and the JSON beside it. Returns the metrics.
+    """
+    state = read_checkpoint(Path(run) / "best.pt" if Path(run).is_dir() else run)
+    cfg = TrainConfig.from_dict(state["config"])
+    meta = {"command": command, "seed": cfg.seed,
+            "dataset": f"synthetic_faces(n_meshes={cfg.n_meshes}, n_vertices={cfg.n_vertices}, "
+                       f"seed={cfg.data_seed}, n_expressions={cfg.n_expressions})",
+            "split": f"train_val_test_split(ds, {list(cfg.split)}, seed={cfg.split_seed}) by person",
+            "unseen": f"synthetic_faces(n_meshes=100, seed={UNSEEN_SEED}) aligned by the model",
+            "epochs_trained": len(state["history"]), "best_epoch": state["epoch"],
+            "wall_seconds": wall_seconds if wall_seconds is not None
+            else round(sum(r["seconds"] for r in state["history"]), 1)}
+    export_model(run, dest, meta=meta)
+    model = load_model(dest)
+    data = prepare_data(cfg, model.pipeline, model.representation)
+    metrics = evaluate(model, {**data.meshes, "unseen": unseen_meshes(model)}, data.faces)
+    export_model(run, dest, meta=meta, metrics=metrics)
+    return metrics
 
 
 def _latent_size(model):

@@ -152,3 +152,31 @@ def test_check_polar_reports_exceptions_and_shapes_without_raising(capsys):
     assert "ZeroDivisionError" in capsys.readouterr().out
     assert not check_polar(lambda T: (np.eye(2), np.eye(3)))
     assert "expected two (3, 3) matrices" in capsys.readouterr().out
+
+
+def test_check_kl_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.exercises import check_kl
+    right = lambda mu, ls: np.mean(-0.5 - ls + 0.5 * mu ** 2 + 0.5 * np.exp(2 * ls))
+    assert check_kl(right)
+    assert not check_kl(lambda mu, ls: np.sum(-0.5 - ls + 0.5 * mu ** 2 + 0.5 * np.exp(2 * ls)))
+    assert "take the mean" in capsys.readouterr().out
+    assert not check_kl(lambda mu, ls: np.mean(-0.5 - 0.5 * ls + 0.5 * mu ** 2 + 0.5 * np.exp(ls)))
+    assert "log variance" in capsys.readouterr().out
+
+
+def test_check_vcconv_grades_a_loop_and_catches_padding(capsys):
+    from dsm_lite.exercises import check_vcconv
+
+    def loop(x, nbr, c, W, bias, skip_padding=True):
+        y = bias.copy()
+        for p in range(nbr.shape[0]):
+            for s, q in enumerate(nbr[p]):
+                if q == x.shape[0] and skip_padding:
+                    continue
+                xq = x[q] if q < x.shape[0] else x[-1]
+                y[p] += np.einsum("b,bio->o", c[p, s], W * xq[None, :, None])
+        return y
+    assert check_vcconv(loop)
+    assert not check_vcconv(lambda *a: loop(*a, skip_padding=False))
+    assert "padded slots" in capsys.readouterr().out
+    assert not check_vcconv(lambda x, nbr, c, W, b: np.zeros((nbr.shape[0], W.shape[2])))

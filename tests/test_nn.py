@@ -186,3 +186,19 @@ def test_vgae_refuses_bad_batches(face):
         net.encode(bad)
     with pytest.raises(ValueError, match=r"z must have shape \(B, 8, 4\)"):
         net.decode(torch.zeros(2, 8, 5))
+
+
+def test_patches_and_receptive_fields_compose_the_levels(face):
+    V, F = face
+    h = build_hierarchy(F, len(V))
+    for level in range(len(h.sizes)):
+        owner = h.patches(level)
+        assert np.array_equal(np.unique(owner), np.arange(h.sizes[level]))     # every patch non-empty
+    # one pooling step: the receptive field of a level-1 vertex is its centre's pool neighbourhood
+    lev = h.levels[0]
+    field = h.receptive_field(1, 5)
+    assert set(np.flatnonzero(field)) == set(lev.pool[5][lev.pool[5] < lev.n_fine])
+    # the latent vertices see the whole face between them, each much more than its patch
+    fields = np.array([h.receptive_field(4, j) for j in range(h.sizes[4])])
+    assert fields.any(axis=0).all()
+    assert all(fields[j].sum() > (h.patches(4) == j).sum() for j in range(h.sizes[4]))

@@ -183,3 +183,21 @@ def test_cli_trains_resumes_and_evaluates(tmp_path, capsys):
     assert len(read_history(tmp_path / "r")["epoch"]) == 2
     assert main(["evaluate", str(tmp_path / "r"), "--json", str(tmp_path / "m.json")]) == 0
     assert "PCA" in capsys.readouterr().out and json.loads((tmp_path / "m.json").read_text())["test"]
+
+
+@pytest.mark.slow
+def test_a_shipped_file_is_small_and_reproduces_its_recorded_metrics(run, tmp_path):
+    from dsm_lite.editing import decode, encode, load_pretrained
+    from dsm_lite.train import ship, unseen_meshes
+    out, model = run
+    metrics = ship(out, tmp_path / "m.pt", command="test")
+    assert (tmp_path / "m.pt").stat().st_size < 0.6 * (out / "best.pt").stat().st_size
+    shipped = load_pretrained(str(tmp_path / "m.pt"))
+    assert json.loads((tmp_path / "m.json").read_text())["metrics"]["test"] == shipped.info["metrics"]["test"]
+    data = prepare_data(TrainConfig.from_dict(shipped.config), shipped.pipeline, shipped.representation)
+    again = evaluate(shipped, {**data.meshes, "unseen": unseen_meshes(shipped)}, data.faces)
+    assert again == metrics
+    P = data.meshes["test"]
+    np.testing.assert_allclose(shipped.reconstruct(P), model.reconstruct(P), atol=2e-3)   # float16
+    z = encode(shipped, P)
+    np.testing.assert_allclose(decode(shipped, *z), shipped.reconstruct(P))

@@ -199,6 +199,31 @@ class Hierarchy:
             idx = idx[lev.centres]
         return idx
 
+    def patches(self, level: int) -> np.ndarray:
+        """For every template vertex, the vertex of ``level`` nearest to it: (n_template,) int64.
+
+        Composes, level by level, each fine vertex's nearest covering centre (the first entry of
+        its unpool row): the patches a level's vertices summarise, for drawing.
+        """
+        owner = np.arange(self.sizes[0])
+        for lev in self.levels[:level]:
+            owner = lev.unpool[owner, 0]
+        return owner
+
+    def receptive_field(self, level: int, vertex: int) -> np.ndarray:
+        """Template vertices that can reach ``vertex`` of ``level`` through the pool neighbourhoods.
+
+        Returns a (n_template,) bool mask: the union of pool neighbourhoods, composed down to the
+        template, i.e. every input vertex the encoder's pooling layers let influence that vertex.
+        """
+        current = np.array([vertex])
+        for lev in reversed(self.levels[:level]):
+            rows = lev.pool[current].ravel()
+            current = np.unique(rows[rows < lev.n_fine])
+        mask = np.zeros(self.sizes[0], dtype=bool)
+        mask[current] = True
+        return mask
+
     def __repr__(self):
         sizes = " -> ".join(f"{s:,}" for s in self.sizes)
         return f"Hierarchy({sizes} vertices; stride={self.stride}, radius={self.radius})"
