@@ -117,17 +117,35 @@ def _bfs_centres(A, stride: int, seed: int) -> np.ndarray:
     return np.asarray(centres, dtype=np.int64)
 
 
-def _farthest_centres(A, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` centres by farthest-point sampling in hop distance, and all hop distances (n, n)."""
-    D = shortest_path(A, unweighted=True, directed=False)
-    D[np.isinf(D)] = D[np.isfinite(D)].max() + 1
-    chosen = [int(np.argmin(D.max(axis=1)))]      # start at a graph centre: the least eccentric
+def _medoid_centres(D, count: int, iterations: int = 50) -> np.ndarray:
+    """``count`` centres that split a set of points into compact patches, given their distances D.
+
+    Farthest-point sampling seeds them (it alone would put them all on the rim); then k-medoids
+    alternates giving every point to its nearest centre and moving each centre to the member
+    with the least summed distance to its patch. Ties go to the lowest index.
+    """
+    chosen = [int(np.argmin(D.max(axis=1)))]      # start at the least eccentric point
     nearest = D[chosen[0]].copy()
     for _ in range(count - 1):
-        nxt = int(np.argmax(nearest))             # ties: the lowest index
+        nxt = int(np.argmax(nearest))
         chosen.append(nxt)
         nearest = np.minimum(nearest, D[nxt])
-    return np.asarray(chosen, dtype=np.int64), D
+    centres = np.asarray(chosen, dtype=np.int64)
+    for _ in range(iterations):
+        owner = np.argmin(D[centres], axis=0)
+        moved = np.array([np.flatnonzero(owner == j)[np.argmin(D[np.ix_(owner == j, owner == j)].sum(axis=1))]
+                          for j in range(count)])
+        if np.array_equal(moved, centres):
+            break
+        centres = moved
+    return centres
+
+
+def _template_hops(A0, sources) -> np.ndarray:
+    """Hop distances on the template graph from each of ``sources``: (len(sources), n_template)."""
+    D = shortest_path(A0, unweighted=True, directed=False, indices=sources)
+    D[np.isinf(D)] = np.nanmax(D[np.isfinite(D)]) + 1
+    return D
 
 
 @dataclass(frozen=True)
@@ -200,15 +218,11 @@ class Hierarchy:
         return idx
 
     def patches(self, level: int) -> np.ndarray:
-        """For every template vertex, the vertex of ``level`` nearest to it: (n_template,) int64.
+        """For every template vertex, the vertex of ``level`` nearest to it in template hops: (n_template,) int64.
 
-        Composes, level by level, each fine vertex's nearest covering centre (the first entry of
-        its unpool row): the patches a level's vertices summarise, for drawing.
+        The patches a level's vertices summarise, for drawing (ties: the lower index).
         """
-        owner = np.arange(self.sizes[0])
-        for lev in self.levels[:level]:
-            owner = lev.unpool[owner, 0]
-        return owner
+        return np.argmin(_template_hops(self.graphs[0], self.template_vertices(level)), axis=0)
 
     def receptive_field(self, level: int, vertex: int) -> np.ndarray:
         """Template vertices that can reach ``vertex`` of ``level`` through the pool neighbourhoods.
@@ -247,10 +261,10 @@ def build_hierarchy(faces, n_vertices: int, n_levels: int = 4, *, stride: int = 
         Pool neighbourhood radius in hops.
     n_latent : int or None
         Vertex count of the last level. ``None`` applies the breadth-first rule there too (6
-        vertices at 3,500 template vertices, 17 at 11,500). An integer instead picks that many
-        centres by farthest-point sampling in hop distance on the last-but-one level, pools the
-        vertices within ``radius`` hops of each, and gives any vertex left uncovered to its
-        nearest centre. The default, 8, is the paper's latent vertex count, reached for any
+        vertices at 3,500 template vertices, 20 at 11,500). An integer instead picks that many
+        centres by graph k-medoids in hop distance on the last-but-one level (seeded by
+        farthest-point sampling, which alone would put them all on the rim), pools the vertices
+        within ``radius`` hops of each, and gives any vertex left uncovered to its nearest centre. The default, 8, is the paper's latent vertex count, reached for any
         template size.
     seed_vertex : int
         Where the breadth-first walk starts.
@@ -282,7 +296,13 @@ def build_hierarchy(faces, n_vertices: int, n_levels: int = 4, *, stride: int = 
             if n_latent >= n_fine:
                 raise ValueError(f"n_latent={n_latent} must be below the {n_fine} vertices of level "
                                  f"{step}; use fewer levels or a smaller n_latent")
-            centres, D = _farthest_centres(A, n_latent)
+            # hop distances measured on the template, between the vertices this level stands for:
+            # the coarse graphs are nearly complete, so their own hop counts say little
+            stand_for = np.arange(n)
+            for lev in levels:
+                stand_for = stand_for[lev.centres]
+            D = _template_hops(graphs[0], stand_for)[:, stand_for]
+            centres = _medoid_centres(D, n_latent)
             owner = centres[np.argmin(D[centres], axis=0)]    # each vertex's nearest centre
             pools = []
             for c, row in zip(centres, _sorted_rows(dist, centres)):
