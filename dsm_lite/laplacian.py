@@ -75,12 +75,8 @@ def _corner_cotangents(V, F):
 def cotan_laplacian(V, F):
     """Cotangent Laplacian, positive semi-definite, rows summing to zero.
 
-    Parameters
-    ----------
-    V : (n, 3) float64 array
-        Vertex positions.
-    F : (m, 3) int array
-        Triangles, as indices into ``V``; an edge-manifold mesh, with or without boundary.
+    Parameters as in :func:`corner_cotangents`: ``V`` (n, 3) float64, ``F`` (m, 3) int, one
+    edge-manifold mesh, with or without boundary.
 
     Returns
     -------
@@ -127,10 +123,8 @@ def mass_matrix(V, F, kind="voronoi"):
 
     Parameters
     ----------
-    V : (n, 3) float64 array
-        Vertex positions.
-    F : (m, 3) int array
-        Triangles, as indices into ``V``.
+    V, F : (n, 3) float64 array, (m, 3) int array
+        One mesh, as in :func:`corner_cotangents`.
     kind : {"voronoi", "barycentric"}
         ``"voronoi"``: mixed Voronoi areas (Meyer et al. 2003), equal to
         ``igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)``. ``"barycentric"``: a third of

@@ -363,7 +363,9 @@ def face_normals(V, F, *, unit: bool = True) -> np.ndarray:
     Parameters
     ----------
     V : (..., n, 3) float array
+        Vertex positions of one mesh or of a batch of meshes.
     F : (m, 3) int array
+        Triangles, shared by the batch, as indices into the vertex axis.
     unit : bool
         Return unit normals; otherwise the cross product, whose length is twice the face area.
 
@@ -384,14 +386,12 @@ def face_normals(V, F, *, unit: bool = True) -> np.ndarray:
 def face_areas(V, F) -> np.ndarray:
     """Triangle areas, batched over meshes.
 
-    Parameters
-    ----------
-    V : (..., n, 3) float array
-    F : (m, 3) int array
+    Parameters as in :func:`face_normals`: ``V`` (..., n, 3) float, ``F`` (m, 3) int.
 
     Returns
     -------
     A : (..., m) float64 array
+        Half the length of each cross product of :func:`face_normals`.
     """
     return 0.5 * np.linalg.norm(face_normals(V, F, unit=False), axis=-1)
 
@@ -399,10 +399,7 @@ def face_areas(V, F) -> np.ndarray:
 def vertex_normals(V, F) -> np.ndarray:
     """Area-weighted unit vertex normals, batched over meshes.
 
-    Parameters
-    ----------
-    V : (..., n, 3) float array
-    F : (m, 3) int array
+    Parameters as in :func:`face_normals`: ``V`` (..., n, 3) float, ``F`` (m, 3) int.
 
     Returns
     -------

@@ -369,12 +369,9 @@ def dame(P_ref, P, F):
 
 
 def dame_edge_map(P_ref, P, F):
-    """Per-edge DAME terms for pictures.
+    """Per-edge DAME terms, for pictures.
 
-    Parameters
-    ----------
-    P_ref, P : (n, 3) or (B, n, 3) float arrays
-    F : (m, 3) int array
+    Parameters as in :func:`dame`: ``P_ref``, ``P`` (n, 3) or (B, n, 3) float, ``F`` (m, 3) int.
 
     Returns
     -------
@@ -390,16 +387,15 @@ def dame_edge_map(P_ref, P, F):
 
 
 def dame_vertex_map(P_ref, P, F):
-    """Per-vertex DAME density for colouring a mesh: see :meth:`DameMetric.vertex_map`.
+    """Per-vertex DAME density, for colouring a mesh.
 
-    Parameters
-    ----------
-    P_ref, P : (n, 3) or (B, n, 3) float arrays
-    F : (m, 3) int array
+    Parameters as in :func:`dame`: ``P_ref``, ``P`` (n, 3) or (B, n, 3) float, ``F`` (m, 3) int.
 
     Returns
     -------
     errors : (n,) or (B, n) float64 array
+        Per vertex, the area-weighted mean of the masked angle errors of its interior edges
+        (:meth:`DameMetric.vertex_map`).
 
     Used in: notebooks/03_dr_features.ipynb
     """
