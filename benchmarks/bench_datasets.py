@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from dsm_lite.datasets import SyntheticFaceModel, sample_factors, synthetic_faces
+from dsm_lite.datasets import sample_factors, synthetic_faces
+from dsm_lite.synthetic import SyntheticFaceModel
 
 
 def best_of(fn, repeat=3):

@@ -1,11 +1,12 @@
 """Benchmark DR encode/decode and DAME at the paper's scale, against a per-vertex loop, in one run.
 
 1. DR: ``DeformationRepresentation.encode`` + ``decode`` of the high bands of 200 aligned synthetic
-   faces of about 11,500 vertices (FaceWarehouse's size; high band at k = 4 % of n) against a
-   straightforward implementation that loops over vertices in Python (``loop_encode``,
+   faces of about 11,500 vertices (FaceWarehouse's size; high band at k = 4 % of n), decoded plainly
+   (``refine=0``), against a straightforward implementation that loops over vertices in Python (``loop_encode``,
    ``loop_decode`` below: one one-ring fit, SVD and rotation conversion per vertex, one sparse
    solve per mesh). The loop runs on a few meshes and its time per mesh is compared; both give
-   the same features and meshes (checked here, and in tests/test_dr.py on a small mesh).
+   the same features and meshes (checked here, and in tests/test_dr.py on a small mesh). The
+   default decode, with ``DEFAULT_REFINE`` steps, is timed on a tenth of the meshes.
 2. DAME of 200 mesh pairs (each face against its DR round trip), in one batched call and one
    pair at a time.
 
@@ -27,7 +28,7 @@ import scipy.sparse.linalg as sla
 from scipy.spatial.transform import Rotation
 
 from dsm_lite.datasets import synthetic_faces
-from dsm_lite.dr import DeformationRepresentation
+from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame
 from dsm_lite.spectral import SpectralBasis, default_k
@@ -147,11 +148,11 @@ def main():
     for _ in range(args.repeat):
         features, t = timed(dr.encode, high)
         enc_runs.append(t)
-        rec, t = timed(dr.decode, features)
+        rec, t = timed(dr.decode, features, refine=0)
         dec_runs.append(t)
     t_enc, t_dec = float(np.median(enc_runs)) / B, float(np.median(dec_runs)) / B
     few = max(1, B // 10)
-    rec_refined, t_refine = timed(dr.decode, features[:few], refine=3)
+    rec_refined, t_refine = timed(dr.decode, features[:few], refine=DEFAULT_REFINE)
     t_refine /= few
 
     loop, t_loop_setup = timed(LoopDR, mean, F, dr.edges, dr.weights, dr.normal_weight)
@@ -192,13 +193,13 @@ def main():
         ("set-up, once per reference (s)", f"{t_loop_setup:.2f}", f"{t_setup:.2f}", ""),
         ("DR encode, per mesh (ms)", f"{ms * t_loop_enc:.0f}", f"{ms * t_enc:.1f}",
          f"{t_loop_enc / t_enc:.0f}× faster"),
-        ("DR decode, per mesh (ms)", f"{ms * t_loop_dec:.0f}", f"{ms * t_dec:.1f}",
+        ("DR decode, plain (refine=0), per mesh (ms)", f"{ms * t_loop_dec:.0f}", f"{ms * t_dec:.1f}",
          f"{t_loop_dec / t_dec:.0f}× faster"),
         ("DR encode + decode, per mesh (ms)", f"{ms * loop_total:.0f}", f"{ms * ours_total:.1f}",
          f"{loop_total / ours_total:.0f}× faster"),
         (f"DR encode + decode, {B} meshes (s)", f"{B * loop_total:.0f} (extrapolated)",
          f"{B * ours_total:.2f}", ""),
-        ("decode with refine=3, per mesh (ms)", "", f"{ms * t_refine:.1f}", ""),
+        (f"decode with refine={DEFAULT_REFINE} (the default), per mesh (ms)", "", f"{ms * t_refine:.1f}", ""),
         ("loop vs vectorised: max feature / position difference", "", f"{feat_diff:.1e} / {rec_diff:.1e}", ""),
         (f"DAME, {B} pairs in one call, per pair (ms)", "", f"{ms * t_dame_batch:.2f}", ""),
         ("DAME, one pair per call (ms)", "", f"{ms * t_dame_single:.2f}", ""),
@@ -210,8 +211,8 @@ def main():
     print(f"\nThe loop ran on {args.loop_meshes} meshes (encode {', '.join(f'{t:.1f}' for t in loop_enc)} s, "
           f"decode {', '.join(f'{t:.1f}' for t in loop_dec)} s); dsm_lite on all {B}, {args.repeat} times "
           f"(median used). High-band round trip: {100 * high_err:.1f} % of the high band's deviation "
-          f"from the mean without refinement, {100 * refined_err:.1f} % with refine=3 on the first "
-          f"{few} meshes. DAME × 10² of the faces rebuilt with that round trip: "
+          f"from the mean without refinement, {100 * refined_err:.1f} % with refine={DEFAULT_REFINE} on "
+          f"the first {few} meshes. DAME × 10² of the faces rebuilt with that round trip: "
           f"mean {100 * values.mean():.3f}, max {100 * values.max():.3f}.")
 
 

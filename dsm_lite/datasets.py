@@ -2,8 +2,9 @@
 
 The bundled data set is a grid of synthetic identities, each seen in several expressions, every
 mesh in a random rigid pose and with every parameter that made it (the generator itself lives in
-:mod:`dsm_lite.synthetic`).  As in FaceWarehouse or FaceScape, one identity's meshes share its
-shape and its skin detail, and the default split keeps test identities out of training.
+:mod:`dsm_lite.synthetic`, and so do its factor names and constants: import them from there).
+As in FaceWarehouse or FaceScape, one identity's meshes share its shape and its skin detail, and
+the default split keeps test identities out of training.
 
 Used in: ``00_synthetic_faces.ipynb`` and every later notebook (their default data).
 """
@@ -19,26 +20,11 @@ from scipy.spatial.transform import Rotation
 
 from dsm_lite._checks import check_int
 from dsm_lite.mesh import MESH_SUFFIXES, check_same_faces, load_mesh
-from dsm_lite.synthetic import (
-    AGE,
-    AGE_DETAIL_GAIN,
-    DETAIL_DEPTH,
-    DETAIL_FACTORS,
-    DETAIL_SHAPE,
-    DETAIL_WAVELENGTH,
-    EXPRESSION_DETAIL_GAIN,
-    EXPRESSION_FACTORS,
-    IDENTITY_EFFECT,
-    IDENTITY_FACTORS,
-    JAW_MAX_ANGLE,
-    SKIN_SEED,
-    WRINKLE_SEED,
-    SyntheticFaceModel,
-)
+from dsm_lite.synthetic import (AGE, DETAIL_FACTORS, DETAIL_SHAPE, EXPRESSION_FACTORS, IDENTITY_FACTORS, SKIN_SEED,
+                                WRINKLE_SEED, SyntheticFaceModel)
 
 __all__ = [
     "FaceDataset",
-    "SyntheticFaceModel",
     "synthetic_faces",
     "load_mesh_folder",
     "train_val_test_split",
@@ -48,16 +34,6 @@ __all__ = [
     "sample_poses",
     "LOW_FACTORS",
     "HIGH_FACTORS",
-    "IDENTITY_FACTORS",
-    "EXPRESSION_FACTORS",
-    "DETAIL_FACTORS",
-    "DETAIL_SHAPE",
-    "IDENTITY_EFFECT",
-    "DETAIL_DEPTH",
-    "DETAIL_WAVELENGTH",
-    "AGE_DETAIL_GAIN",
-    "EXPRESSION_DETAIL_GAIN",
-    "JAW_MAX_ANGLE",
     "EXCLUSIVE_EXPRESSIONS",
     "graded_rectangle",
 ]

@@ -24,23 +24,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dsm_lite._checks import check_int
-from dsm_lite.datasets import (
-    AGE,
-    DETAIL_FACTORS,
-    EXPRESSION_FACTORS,
-    IDENTITY_FACTORS,
-    JAW_MAX_ANGLE,
-    FaceDataset,
-    SyntheticFaceModel,
-    sample_identities,
-    synthetic_faces,
-    train_val_test_split,
-)
-from dsm_lite.dr import DeformationRepresentation
-from dsm_lite.features import DEFAULT_REFINE
+from dsm_lite.datasets import FaceDataset, sample_identities, synthetic_faces, train_val_test_split
+from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame, l1_error
 from dsm_lite.spectral import SpectralBasis, default_k
+from dsm_lite.synthetic import (AGE, DETAIL_FACTORS, EXPRESSION_FACTORS, IDENTITY_FACTORS, JAW_MAX_ANGLE,
+                                SyntheticFaceModel)
 
 __all__ = ["DifficultyReport", "difficulty", "pca_fit", "pca_reconstruct", "family_deformations"]
 
@@ -217,7 +207,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     k : int, optional
         Eigenvectors in the low band; default ``default_k(n)``.
     refine : int
-        DR refinement steps for the jaw round trip.
+        DR refinement steps for the jaw round trip (``DEFAULT_REFINE`` by default).
     seed : int
         Seeds the split of people and the detail draw.
 
@@ -343,7 +333,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     size = np.linalg.norm(opened - closed)
     jaw = {"chin miss mm": miss,
            "dr error": float(np.linalg.norm(dr.decode(features, refine=refine, centroid=centre) - opened) / size),
-           "dr error plain": float(np.linalg.norm(dr.decode(features, centroid=centre) - opened) / size)}
+           "dr error plain": float(np.linalg.norm(dr.decode(features, refine=0, centroid=centre) - opened) / size)}
 
     settings = {"meshes": len(ds), "people": int(len(np.unique(ds.identity))) if ds.identity is not None else len(ds),
                 "train meshes": len(train), "test meshes": len(test), "n_vertices": n, "k": basis.k,

@@ -43,6 +43,7 @@ __all__ = [
     "gradients_to_features",
     "features_to_gradients",
     "fit_weights",
+    "DEFAULT_REFINE",
     "N_FEATURES",
     "NORMAL_WEIGHT",
     "STRETCH_FLOOR",
@@ -66,6 +67,16 @@ WEIGHT_FLOOR = 1e-3
 #: the eigenvalue is raised to it. The high bands of the 200 default synthetic faces have
 #: eigenvalues in [0.64, 1.56], far above it.
 STRETCH_FLOOR = 1e-2
+#: Fixed-point refinement steps that every DR decode runs unless told otherwise
+#: (:meth:`DeformationRepresentation.decode` and ``round_trip``, the DR representations of
+#: :mod:`dsm_lite.features` and :class:`~dsm_lite.features.BandPipeline`). Chosen from notebook
+#: 03's round-trip table (section 4: the synthetic faces' high band, people unseen in training),
+#: whose asserts hold what this says: the error falls from about a quarter of the band to about
+#: 2 % by the fifth step, and each later step buys less than half a point for another encode and
+#: decode (section 5 times them). Features that carry noise, as a network's outputs do, decode
+#: better with fewer steps (section 6.3); a live view that must redraw quickly can pass
+#: ``refine=0``.
+DEFAULT_REFINE = 5
 
 _UPPER = np.triu_indices(3)
 # Batches are encoded and decoded this many vertices (meshes × n) at a time, bounding the
@@ -367,12 +378,13 @@ class DeformationRepresentation:
     vertex centroid is the reference's (or ``centroid``).
 
     DR is not lossless: the one-ring fit and the averaging :math:`\\tfrac12(T_i + T_j)` act as a
-    low-pass filter near the grid scale. A sinusoidal height field on a flat grid keeps, after
-    a round trip, 61 / 89 / 98 % of its amplitude at a wavelength of 4 / 8 / 20 edges on
-    equilateral triangles (50 / 85 / 98 % on a right-angled grid). ``decode(f, refine=r)`` runs
-    the fixed-point iteration
+    low-pass filter near the grid scale. A sinusoidal height field on a flat grid loses much of
+    its amplitude in a round trip at a wavelength of a few edges and little at twenty (notebook
+    03, section 5, draws this transfer function; ``tests/test_dr.py`` holds its bounds).
+    ``decode(f, refine=r)`` runs the fixed-point iteration
     :math:`x \\leftarrow x + \\mathrm{dec}(f) - \\mathrm{dec}(\\mathrm{enc}(x))` from
-    :math:`x = \\mathrm{dec}(f)`, which restores most of what the round trip damps.
+    :math:`x = \\mathrm{dec}(f)`, which restores most of what the round trip damps; it runs
+    ``DEFAULT_REFINE`` steps unless told otherwise.
 
     Used in: notebooks/03_dr_features.ipynb
     """
@@ -586,7 +598,7 @@ class DeformationRepresentation:
             raise ValueError(f"centroid must be finite, got {c}")
         return c
 
-    def decode(self, features, refine=0, centroid=None):
+    def decode(self, features, refine=DEFAULT_REFINE, centroid=None):
         """Meshes from DR features.
 
         Parameters
@@ -594,7 +606,8 @@ class DeformationRepresentation:
         features : (..., n, 9) float array
             DR features as returned by :meth:`encode`.
         refine : int
-            Fixed-point refinement steps (0: the plain inverse).
+            Fixed-point refinement steps; 0 gives the plain inverse (default:
+            ``DEFAULT_REFINE``).
         centroid : (3,) or (..., 3) float array, optional
             Vertex centroid of the decoded meshes; the reference's by default (features carry
             no translation).
@@ -620,13 +633,13 @@ class DeformationRepresentation:
         a fixed-point iteration for :math:`\\mathrm{dec}(\\mathrm{enc}(x)) = \\mathrm{dec}(f)`.
         Linearised, :math:`\\mathrm{dec}\\circ\\mathrm{enc}` has real eigenvalues
         :math:`g \\in (0, 1]` (checked numerically on regular and jittered grids), so each mode of
-        the error shrinks by :math:`1 - g` per step. On a regular grid its modes are sinusoids
-        and a wavelength of 4 edges (:math:`g \\approx 0.6`) is recovered to 0.3 % in 5 steps;
-        on an irregular triangulation some modes near the grid scale have :math:`g \\ll 1` and
-        converge slowly. Notebook 03 measures the error step by step on the synthetic faces'
-        high band (about a quarter of it plain, about 2 % after five steps), and
-        ``tests/test_dr.py`` holds it under 2 % after five. Each step costs one encode and one
-        decode.
+        the error shrinks by :math:`1 - g` per step. On a regular grid its modes are sinusoids,
+        and a wavelength of 4 edges (:math:`g \\approx 0.6`) converges in a few steps; on an
+        irregular triangulation some modes near the grid scale have :math:`g \\ll 1` and
+        converge slowly. Each step costs one encode and one decode. Notebook 03 measures the
+        error step by step, on the synthetic faces' high band (section 4) and on a grid
+        (section 5), and what the steps cost: that is how ``DEFAULT_REFINE`` was chosen.
+        ``tests/test_dr.py`` holds both errors to bounds.
 
         **Stretches that are not positive definite.** :math:`T_i = \\exp(r_i) S_i` keeps the
         orientation of the ring only when :math:`S_i` is positive definite, as :meth:`encode`
@@ -657,14 +670,15 @@ class DeformationRepresentation:
 
         return self._batched(features, run, 3, centre)
 
-    def round_trip(self, P, refine=0):
+    def round_trip(self, P, refine=DEFAULT_REFINE):
         """``decode(encode(P), refine)`` placed at ``P``'s own centroid, for measuring DR's loss.
 
         Parameters
         ----------
         P : (..., n, 3) float array
         refine : int
-            Refinement steps of :meth:`decode`.
+            Refinement steps of :meth:`decode` (default: ``DEFAULT_REFINE``; 0 measures the
+            plain inverse).
 
         Returns
         -------

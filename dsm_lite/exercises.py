@@ -12,11 +12,11 @@ import tracemalloc
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .datasets import SyntheticFaceModel
-from .dr import polar_decomposition
-from .laplacian import cotan_laplacian
-from .mesh import kabsch
-from .spectral import SpectralBasis
+from dsm_lite.dr import polar_decomposition
+from dsm_lite.laplacian import cotan_laplacian
+from dsm_lite.mesh import kabsch
+from dsm_lite.spectral import SpectralBasis
+from dsm_lite.synthetic import SyntheticFaceModel
 
 
 def _report(name: str, errors: list[str]) -> bool:

@@ -34,7 +34,7 @@ import numpy as np
 
 from dsm_lite._checks import check_int
 from dsm_lite._io import atomic_savez, read_saved
-from dsm_lite.dr import N_FEATURES, DeformationRepresentation
+from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
 from dsm_lite.mesh import DsmLiteWarning, check_finite, check_same_faces, validate_mesh
 from dsm_lite.spectral import SpectralBasis, default_k
 
@@ -47,7 +47,6 @@ __all__ = [
     "make_representation",
     "REPRESENTATIONS",
     "BandPipeline",
-    "DEFAULT_REFINE",
     "FRAME_TOLERANCE",
     "FrameWarning",
     "SCALE_FLOOR",
@@ -67,10 +66,6 @@ SCALE_FLOOR = 1e-3
 #: mean's size from the mean's. Aligned synthetic faces lie within 0.89-1.09 of their mean's size;
 #: the same faces in millimetres are about 100 times larger.
 FRAME_TOLERANCE = 2.0
-#: DR refinement steps the pipeline's decoder runs by default: on the synthetic faces' high band
-#: they take the round-trip error from about a quarter of the band to about 2 % (notebook 03
-#: measures it step by step, and its cost: each step is one DR encode and decode).
-DEFAULT_REFINE = 5
 
 _FILE_VERSION = 1
 
@@ -305,7 +300,8 @@ class DRFeatures(Representation):
     dr : DeformationRepresentation
         The DR solver on the reference mesh (in ``dsm_lite``: the training mean).
     refine : int
-        Fixed-point refinement steps of the inverse (see ``DeformationRepresentation.decode``).
+        Fixed-point refinement steps of the inverse (see ``DeformationRepresentation.decode``);
+        :data:`dsm_lite.dr.DEFAULT_REFINE` by default.
     weights : (n,) float array, optional
         Positive vertex weights that fix the translation of decoded meshes: their weighted
         centroid :math:`\\sum_i w_i p_i / \\sum_i w_i` is the reference's. Default: uniform, the
@@ -325,7 +321,7 @@ class DRFeatures(Representation):
     name = "dr"
     n_channels = N_FEATURES
 
-    def __init__(self, dr, refine=0, weights=None):
+    def __init__(self, dr, refine=DEFAULT_REFINE, weights=None):
         super().__init__()
         if not isinstance(dr, DeformationRepresentation):
             raise ValueError(f"dr must be a DeformationRepresentation, got {type(dr).__name__}")
@@ -413,7 +409,7 @@ class NormalisedDR(DRFeatures):
 
     name = "normalised_dr"
 
-    def __init__(self, dr, refine=0, weights=None):
+    def __init__(self, dr, refine=DEFAULT_REFINE, weights=None):
         super().__init__(dr, refine, weights)
         self.minimum = self.maximum = self.centre = self.half_range = None
 
@@ -470,7 +466,7 @@ def _check_refine(refine):
     return check_int(refine, "refine", 0)
 
 
-def make_representation(name, dr=None, refine=0, weights=None):
+def make_representation(name, dr=None, refine=DEFAULT_REFINE, weights=None):
     """An unfitted representation by name.
 
     Parameters
@@ -479,7 +475,7 @@ def make_representation(name, dr=None, refine=0, weights=None):
     dr : DeformationRepresentation, optional
         Required by the DR representations, ignored by the Euclidean ones.
     refine : int
-        Refinement steps of a DR inverse.
+        Refinement steps of a DR inverse (:data:`dsm_lite.dr.DEFAULT_REFINE` by default).
     weights : (n,) float array, optional
         Translation weights of a DR inverse (:class:`DRFeatures`).
 
@@ -544,18 +540,14 @@ class BandPipeline:
     :math:`P'` is exactly :math:`X(P'_\\text{low} - \\bar P) + \\bar P`: the low band round-trips
     to rounding, and :math:`P' - P = (I - X)(P'_\\text{high} - P_\\text{high})`, the part of the DR
     round-trip error that lies in the high band (never more than all of it in the M-norm).
+    ``tests/test_features.py`` checks both on held-out synthetic faces, with and without
+    refinement; notebook 03 (section 7) prints the errors of one test face.
 
     Translation: the first eigenvector is constant, so :math:`X` keeps constants and
     :math:`(I - X)` removes them; :math:`P_\\text{high}` therefore has the mass-weighted centroid
     of :math:`\\bar P`, and :math:`\\mathrm{DR}^{-1}` places :math:`P'_\\text{high}` there too.
     :math:`P'` does not depend on that placement. For the same reason the low band must keep a
     Euclidean representation: it carries the constant part of the mesh, which DR cannot encode.
-
-    Measured with the 34 training and 4 test faces of a 40-face split (3,500 vertices,
-    ``k = 140``), aligned frame: the low band of the test meshes round-trips to 3e-13 (the
-    eigenbasis is M-orthonormal to about 2e-11); the whole mesh to a mean absolute error of
-    5.1e-5 with ``refine = 0`` and 3.4e-6 with ``refine = 5``, against 5.4e-5 and 3.4e-6 for a DR
-    round trip of the high band alone.
 
     Used in: notebooks/03_dr_features.ipynb
     """
@@ -591,7 +583,8 @@ class BandPipeline:
         k : int, optional
             Eigenvectors in the low band; ``default_k(n)`` (4 % of n) by default.
         refine : int
-            Default DR refinement steps of :meth:`decode`.
+            Default DR refinement steps of :meth:`decode` (:data:`dsm_lite.dr.DEFAULT_REFINE`
+            by default).
         low : {"standardised_euclidean", "euclidean"}
             Low-band representation.
         high : {"normalised_dr", "dr", "standardised_euclidean", "euclidean"}

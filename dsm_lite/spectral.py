@@ -547,8 +547,8 @@ def default_k(n_vertices):
     with wavelength :math:`2\\pi / \\sqrt{\\lambda_k} = \\sqrt{\\pi A / k}`, and a triangulation with
     edge length :math:`h` covers :math:`A \\approx n \\tfrac{\\sqrt 3}{2} h^2`, so the cut lies at
     :math:`\\sqrt{\\pi \\sqrt 3 / (2 f)}\\, h \\approx 8.2\\, h` (the boundary term of Weyl's law
-    lengthens it on open meshes: 9.2 h measured on the synthetic faces). The paper's k = 500 on
-    meshes of 11,510 to 26,317 vertices is 2-4 % of n.
+    lengthens it on open meshes: notebook 02, section 2, measures it on the synthetic faces). The
+    paper's k = 500 on meshes of 11,510 to 26,317 vertices is 2-4 % of n.
 
     Used in: notebooks/02_band_splitting.ipynb and every later notebook.
     """
@@ -618,7 +618,7 @@ class SpectralBasis:
     # ---- construction --------------------------------------------------------------------
 
     @classmethod
-    def from_mesh(cls, V, F, k, *, mass="voronoi", solver="auto", allow_disconnected=False, seed=0):
+    def from_mesh(cls, V, F, k, *, mass_kind="voronoi", solver="auto", allow_disconnected=False, seed=0):
         """Compute the ``k`` smallest eigenpairs of ``L u = λ M u`` on a mesh.
 
         Parameters
@@ -629,13 +629,13 @@ class SpectralBasis:
             Triangles.
         k : int
             Number of eigenpairs, ``1 <= k < n``.
-        mass : {"voronoi", "barycentric"}
-            Mass matrix, see :func:`dsm_lite.laplacian.mass_matrix`.
+        mass_kind : {"voronoi", "barycentric"}
+            How the vertex areas of ``M`` are computed: the ``kind`` of
+            :func:`dsm_lite.laplacian.mass_matrix`. The areas become the attribute ``mass``.
         solver : {"auto", "slicing", "arpack", "dense"}
             See :func:`eigenpairs`; ``"auto"`` is dense for small meshes and spectrum slicing
-            otherwise, which agrees with the plain ARPACK call to about 1e-13 in the eigenvalues
-            and is about five times faster at k = 500 on an 11,500-vertex mesh
-            (``benchmarks/bench_spectral.py``).
+            otherwise, which agrees with the plain ARPACK call and is faster (the README's
+            spectral table, measured by ``benchmarks/bench_spectral.py``).
         allow_disconnected : bool
             A mesh with several connected components has one zero eigenvalue per component, and
             any combination of the per-component constants is an eigenvector: the low band then
@@ -647,12 +647,13 @@ class SpectralBasis:
         Returns
         -------
         basis : SpectralBasis
+            ``k`` eigenpairs of this mesh, with its mass diagonal, vertices and faces.
 
         Raises
         ------
         ValueError
-            For an invalid mesh, ``k`` outside ``[1, n)``, a vertex in no face, or a disconnected
-            mesh (unless ``allow_disconnected``).
+            For an invalid mesh, ``k`` outside ``[1, n)``, an unknown ``mass_kind`` or ``solver``,
+            a vertex in no face, or a disconnected mesh (unless ``allow_disconnected``).
 
         Notes
         -----
@@ -666,8 +667,8 @@ class SpectralBasis:
             raise ValueError(f"vertices must have shape (n, 3) (one mesh), got {V.shape}")
         n = V.shape[0]
         k = check_int(k, f"k (below the vertex count n = {n})", 1, n - 1)
-        if mass not in ("voronoi", "barycentric"):
-            raise ValueError(f"mass must be 'voronoi' or 'barycentric', got {mass!r}")
+        if mass_kind not in ("voronoi", "barycentric"):
+            raise ValueError(f"mass_kind must be 'voronoi' or 'barycentric', got {mass_kind!r}")
         if solver not in _SOLVERS:
             raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
         unused = np.setdiff1d(np.arange(n), F)
@@ -684,7 +685,7 @@ class SpectralBasis:
                 raise ValueError(msg + "; pass allow_disconnected=True to compute it anyway")
             warnings.warn(msg, UserWarning, stacklevel=2)
         L = _cotan_laplacian(V, F)
-        m = _mass_diagonal(V, F, mass)
+        m = _mass_diagonal(V, F, mass_kind)
         lam, U = eigenpairs(L, m, k, solver=solver, area=float(m.sum()),
                             perimeter=_boundary_length(V, F), min_block=n_components + 1, seed=seed)
         return cls(lam, U, m, V, F, n_components)
@@ -946,9 +947,8 @@ class SpectralBasis:
         Notes
         -----
         :math:`X_k = U_k U_k^\\top M` with :math:`U_k` the first :math:`k` eigenvectors, applied
-        as :meth:`split` does. On the synthetic faces (n = 3,500) a call at k = 500 costs about
-        5-10 ms in a plain process on two cores (2-3 times more inside a busy Jupyter kernel):
-        cheap enough for a slider.
+        as :meth:`split` does: a few products with ``U``, cheap enough for a slider (notebook 02
+        times a call beside its live view).
 
         Used in: notebooks/02_band_splitting.ipynb
         """
@@ -1004,6 +1004,7 @@ class SpectralBasis:
         Returns
         -------
         basis : SpectralBasis
+            The saved arrays, unchanged (no eigenproblem is solved).
 
         Raises
         ------

@@ -10,7 +10,7 @@ A view is cheap to update: :meth:`MeshViewer.update` assigns new arrays to the e
 by :func:`dsm_lite.render.render_mesh`) in the notebook, so that a page read without a kernel
 (GitHub, nbviewer) still shows the mesh.
 
-Used in: every notebook with a 3D view (``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``).
+Used in: every notebook with a 3D view (``00_synthetic_faces.ipynb`` to ``03_dr_features.ipynb``).
 """
 
 from __future__ import annotations
@@ -493,9 +493,10 @@ class InteractiveMesh:
         Viewer, sliders and log.
     """
 
-    def __init__(self, faces, compute, sliders, continuous_update=True, **viewer_kwargs):
+    def __init__(self, compute, faces, sliders, continuous_update=True, **viewer_kwargs):
         if not callable(compute):
-            raise ValueError(f"compute must be callable, got {compute!r}")
+            raise ValueError(f"compute must be callable (the order is compute, faces, sliders), "
+                             f"got {type(compute).__name__}")
         self.compute = compute
         self.panel = slider_panel(sliders, self._changed, continuous_update=continuous_update)
         vertices, scalars = self._evaluate(self.panel.values)
@@ -530,17 +531,18 @@ class InteractiveMesh:
         self.show()
 
 
-def interactive_mesh(faces, compute, sliders, continuous_update=True, **viewer_kwargs) -> InteractiveMesh:
+def interactive_mesh(compute, faces, sliders, continuous_update=True, **viewer_kwargs) -> InteractiveMesh:
     """A live mesh view reshaped by sliders: ``compute(values) -> (vertices, scalars)``.
 
     Parameters
     ----------
-    faces : (m, 3) int array_like
-        Shared triangles.
     compute : callable
         ``compute(values)`` with ``values`` a dict of str -> float returns ``(vertices, scalars)``:
         vertices (n, 3) or (B, n, 3) float array, scalars (n,) or (B, n) float array or None (keep
-        the colours).  Called once with the initial values to build the view.
+        the colours).  Called once with the initial values to build the view.  It comes first
+        because it gives the vertices, and vertices come before faces throughout the package.
+    faces : (m, 3) int array_like
+        Shared triangles.
     sliders : dict of str -> (float, float, float, float)
         ``name -> (min, max, value, step)``, as for :func:`slider_panel`.
     continuous_update : bool
@@ -554,6 +556,7 @@ def interactive_mesh(faces, compute, sliders, continuous_update=True, **viewer_k
         ``demo.viewer``, ``demo.sliders``, ``demo.widget``; displaying it shows the widget and a
         static PNG.
 
-    Used in: ``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``.
+    Used in: ``00_synthetic_faces.ipynb``, ``01_laplacian_eigenbases.ipynb``, ``02_band_splitting.ipynb``,
+    ``03_dr_features.ipynb``.
     """
-    return InteractiveMesh(faces, compute, sliders, continuous_update=continuous_update, **viewer_kwargs)
+    return InteractiveMesh(compute, faces, sliders, continuous_update=continuous_update, **viewer_kwargs)

@@ -51,7 +51,7 @@ def stretch(values):
     W = V * [1.0 + values["stretch"], 1.0, 1.0]
     return W, W[:, 0]
 
-demo = interactive_mesh(F, stretch, {"stretch": (0.0, 1.0, 0.0, 0.05)})
+demo = interactive_mesh(stretch, F, {"stretch": (0.0, 1.0, 0.0, 0.05)})
 demo""",
 ]
 

@@ -6,16 +6,9 @@ import scipy.linalg
 import scipy.sparse.linalg
 
 from dsm_lite.datasets import (
-    AGE_DETAIL_GAIN,
-    DETAIL_DEPTH,
-    DETAIL_SHAPE,
     EXCLUSIVE_EXPRESSIONS,
-    EXPRESSION_DETAIL_GAIN,
-    EXPRESSION_FACTORS,
     EXPRESSION_RANGE,
-    JAW_MAX_ANGLE,
     FaceDataset,
-    SyntheticFaceModel,
     graded_rectangle,
     load_mesh_folder,
     sample_expressions,
@@ -25,7 +18,19 @@ from dsm_lite.datasets import (
     synthetic_faces,
     train_val_test_split,
 )
-from dsm_lite.synthetic import JAW_HINGE, MOUTH_CORNER, MOUTH_T, _slit_distance
+from dsm_lite.synthetic import (
+    AGE_DETAIL_GAIN,
+    DETAIL_DEPTH,
+    DETAIL_SHAPE,
+    EXPRESSION_DETAIL_GAIN,
+    EXPRESSION_FACTORS,
+    JAW_HINGE,
+    JAW_MAX_ANGLE,
+    MOUTH_CORNER,
+    MOUTH_T,
+    SyntheticFaceModel,
+    _slit_distance,
+)
 from dsm_lite.laplacian import cotan_laplacian, mass_matrix
 from dsm_lite.mesh import edge_face_counts, face_areas, face_normals, save_mesh, validate_mesh, vertex_normals
 

@@ -4,8 +4,9 @@ data set's difficulty against the figures the method's claims need."""
 import numpy as np
 import pytest
 
-from dsm_lite.datasets import DETAIL_FACTORS, synthetic_faces
+from dsm_lite.datasets import synthetic_faces
 from dsm_lite.difficulty import difficulty, family_deformations, pca_fit, pca_reconstruct
+from dsm_lite.synthetic import DETAIL_FACTORS
 
 
 def test_pca_matches_the_covariance_eigenvectors():

@@ -16,6 +16,7 @@ import dsm_lite.dr as dr_module
 from conftest import grid_patch
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.dr import (
+    DEFAULT_REFINE,
     STRETCH_FLOOR,
     DeformationRepresentation,
     WEIGHT_FLOOR,
@@ -301,7 +302,7 @@ def test_encode_matches_a_per_vertex_loop(patch_dr):
     P = V + 0.03 * rng.standard_normal(V.shape) + 0.2 * np.sin(2 * V[:, [1, 2, 0]])
     assert np.abs(loop.encode(P) - dr.encode(P)).max() < 1e-12
     f = dr.encode(P)
-    assert np.abs(loop.decode(f) - dr.decode(f)).max() < 1e-12
+    assert np.abs(loop.decode(f) - dr.decode(f, refine=0)).max() < 1e-12
 
 
 def test_decode_solves_the_weighted_least_squares_problem(patch_dr):
@@ -319,7 +320,7 @@ def test_decode_solves_the_weighted_least_squares_problem(patch_dr):
     target = w[:, None] * np.einsum("eab,eb->ea", 0.5 * (T[i] + T[j]), V[i] - V[j])
     x = np.linalg.lstsq(D, target, rcond=None)[0]
     x += V.mean(axis=0) - x.mean(axis=0)
-    assert np.abs(dr.decode(f) - x).max() < 1e-10
+    assert np.abs(dr.decode(f, refine=0) - x).max() < 1e-10
 
 
 def quad_grid(n_side, shift, height):
@@ -360,7 +361,7 @@ def test_banded_and_sparse_lu_solvers_agree(patch_dr, monkeypatch):
     monkeypatch.setattr(dr_module, "_BANDED_MAX_ENTRIES", 0)
     lu = DeformationRepresentation(V, F)
     f = 0.1 * rng.standard_normal((3, len(V), 9))
-    assert np.abs(lu.decode(f) - dr.decode(f)).max() < 1e-12
+    assert np.abs(lu.decode(f, refine=0) - dr.decode(f, refine=0)).max() < 1e-12
 
 
 def test_batches_of_any_shape_match_single_meshes(patch_dr):
@@ -420,11 +421,21 @@ def test_refinement_contracts_every_mode(seed, jitter):
     n, eps = len(V), 1e-7
     P = np.repeat(V[None], 3 * n, axis=0)
     P.reshape(3 * n, 3 * n)[np.arange(3 * n), np.arange(3 * n)] += eps
-    G = (dr.round_trip(P) - V).reshape(3 * n, 3 * n).T / eps
+    G = (dr.round_trip(P, refine=0) - V).reshape(3 * n, 3 * n).T / eps
     g = np.linalg.eigvals(G)
     # measured: real parts in [0.03, 1], imaginary parts below 0.003
     assert g.real.min() > 0.01 and g.real.max() < 1 + 1e-5
     assert np.abs(1 - g).max() < 1
+
+
+def test_decode_and_round_trip_refine_by_default(patch_dr):
+    V, _, dr = patch_dr
+    P = V + 0.2 * np.sin(2 * V[:, [1, 2, 0]])
+    f = dr.encode(P)
+    assert DEFAULT_REFINE > 0
+    assert np.array_equal(dr.decode(f), dr.decode(f, refine=DEFAULT_REFINE))
+    assert not np.allclose(dr.decode(f), dr.decode(f, refine=0), rtol=0, atol=1e-9)
+    assert np.array_equal(dr.round_trip(P), dr.round_trip(P, refine=DEFAULT_REFINE))
 
 
 def test_high_band_of_the_faces_round_trips_with_refinement(face):
@@ -466,7 +477,7 @@ def test_improper_stretches_are_projected_before_integrating(patch_dr, eigenvalu
     expected = hand_projected(f, 17)
     assert np.abs(expected - f).max() > 5e-3 and np.array_equal(np.delete(expected, 17, 0), np.delete(f, 17, 0))
     T = features_to_gradients(expected)
-    assert np.abs(dr.decode(f) - dr.integrate(T)).max() < 1e-13
+    assert np.abs(dr.decode(f, refine=0) - dr.integrate(T)).max() < 1e-13
     assert np.abs(dr.decode(f, refine=2) - dr.decode(expected, refine=2)).max() < 1e-13
 
 
@@ -474,7 +485,7 @@ def test_proper_stretches_decode_unchanged(patch_dr):
     rng = np.random.default_rng(11)
     V, _, dr = patch_dr
     f = 0.05 * rng.standard_normal((2, len(V), 9))
-    assert np.abs(dr.decode(f) - dr.integrate(features_to_gradients(f))).max() < 1e-13
+    assert np.abs(dr.decode(f, refine=0) - dr.integrate(features_to_gradients(f))).max() < 1e-13
 
 
 def test_the_mirrored_cone_tip_decodes_with_its_stretch_projected(mirrored_cone):
@@ -484,7 +495,7 @@ def test_the_mirrored_cone_tip_decodes_with_its_stretch_projected(mirrored_cone)
     improper = np.flatnonzero(np.linalg.eigvalsh(S)[:, 0] < 0)
     assert len(improper) == 9                  # the tip and the rim; the flat base's centre is a half turn
     expected = dr.integrate(features_to_gradients(hand_projected(f, improper)))
-    assert np.abs(dr.decode(f) - expected).max() < 1e-13
+    assert np.abs(dr.decode(f, refine=0) - expected).max() < 1e-13
 
 
 # --------------------------------------------------------------------------------------------

@@ -3,13 +3,14 @@ statistics and exact inverses, the low band's exact round trip, the whole mesh's
 to the high band's DR loss, the translation convention, persistence, the warning for meshes outside
 the aligned frame, and refusal of bad input (inconsistent winding included)."""
 
+import inspect
 import warnings
 
 import numpy as np
 import pytest
 
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
-from dsm_lite.dr import DeformationRepresentation
+from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
 from dsm_lite.features import (
     FRAME_TOLERANCE,
     REPRESENTATIONS,
@@ -184,6 +185,15 @@ def test_unfitted_representation_refuses(name, data):
         rep.forward(P_test)
     with pytest.raises(RuntimeError, match="not fitted"):
         rep.state_dict()
+
+
+def test_every_dr_decoder_defaults_to_the_one_refine_constant(data):
+    _, P_test, faces = data
+    dr = DeformationRepresentation(P_test.mean(axis=0), faces)
+    reps = [DRFeatures(dr), NormalisedDR(dr), *(make_representation(name, dr=dr) for name in ("dr", "normalised_dr"))]
+    assert [rep.refine for rep in reps] == [DEFAULT_REFINE] * 4
+    for method in (BandPipeline.__init__, BandPipeline.fit):
+        assert inspect.signature(method).parameters["refine"].default == DEFAULT_REFINE
 
 
 def test_make_representation_refuses_bad_names_and_missing_dr():

@@ -14,8 +14,8 @@ from matplotlib.collections import PolyCollection
 from scipy.spatial import Delaunay
 from scipy.spatial.transform import Rotation
 
-from dsm_lite.datasets import SyntheticFaceModel
 from dsm_lite.render import BACKSIDE, VIEWS, render_grid, render_mesh, snapshot, view_rotation
+from dsm_lite.synthetic import SyntheticFaceModel
 
 
 @pytest.fixture(autouse=True)

@@ -258,8 +258,8 @@ def test_bad_solver_and_mass_are_refused(patch_mesh):
     V, F = patch_mesh
     with pytest.raises(ValueError, match=r"solver must be one of .* got 'lobpcg'"):
         SpectralBasis.from_mesh(V, F, 5, solver="lobpcg")
-    with pytest.raises(ValueError, match=r"mass must be 'voronoi' or 'barycentric', got 'full'"):
-        SpectralBasis.from_mesh(V, F, 5, mass="full")
+    with pytest.raises(ValueError, match=r"mass_kind must be 'voronoi' or 'barycentric', got 'full'"):
+        SpectralBasis.from_mesh(V, F, 5, mass_kind="full")
 
 
 def two_patches():
@@ -466,7 +466,7 @@ def test_eigenpairs_refuses_bad_matrices(patch_mesh):
 
 def test_barycentric_mass_basis_solves_its_own_problem(patch_mesh):
     V, F = patch_mesh
-    basis = SpectralBasis.from_mesh(V, F, 20, mass="barycentric", solver="slicing")
+    basis = SpectralBasis.from_mesh(V, F, 20, mass_kind="barycentric", solver="slicing")
     M = mass_matrix(V, F, kind="barycentric")
     np.testing.assert_allclose(basis.mass, M.diagonal())
     lam = la.eigh(cotan_laplacian(V, F).toarray(), M.toarray(), eigvals_only=True)[:20]

@@ -241,7 +241,7 @@ def test_interactive_mesh_reshapes_the_viewer_when_a_slider_moves(sphere):
         W = V * [1.0 + values["stretch"], 1.0, 1.0]
         return W, W[:, 0]
 
-    demo = interactive_mesh(F, compute, {"stretch": (0.0, 1.0, 0.0, 0.1)}, cmap="gray", clim=(-2.0, 2.0))
+    demo = interactive_mesh(compute, F, {"stretch": (0.0, 1.0, 0.0, 0.1)}, cmap="gray", clim=(-2.0, 2.0))
     assert isinstance(demo, InteractiveMesh) and seen == [{"stretch": 0.0}]
     position = attributes(demo.viewer)["position"]
     demo.sliders["stretch"].value = 0.5
@@ -254,7 +254,7 @@ def test_interactive_mesh_reshapes_the_viewer_when_a_slider_moves(sphere):
 
 def test_a_compute_without_scalars_keeps_the_colours(sphere):
     V, F = sphere
-    demo = interactive_mesh(F, lambda values: (V * (1 + values["s"]), None), {"s": (0, 1, 0, 0.1)})
+    demo = interactive_mesh(lambda values: (V * (1 + values["s"]), None), F, {"s": (0, 1, 0, 0.1)})
     demo.sliders["s"].value = 1.0
     np.testing.assert_allclose(demo.viewer.vertices[0], 2 * V)
     np.testing.assert_allclose(demo.viewer.colors[0], np.tile(CLAY, (len(V), 1)), atol=1e-7)
@@ -332,7 +332,14 @@ def test_bad_sliders_are_refused(sliders, callback, message):
 def test_compute_must_return_vertices_and_scalars(sphere):
     V, F = sphere
     with pytest.raises(ValueError, match=r"compute must return \(vertices, scalars or None\), got ndarray"):
-        interactive_mesh(F, lambda values: V, {"a": (0, 1, 0, 0.1)})
+        interactive_mesh(lambda values: V, F, {"a": (0, 1, 0, 0.1)})
+
+
+def test_faces_before_compute_is_refused_naming_the_order(sphere):
+    V, F = sphere
+    with pytest.raises(ValueError, match=r"compute must be callable \(the order is compute, faces, sliders\), "
+                                         r"got ndarray"):
+        interactive_mesh(F, lambda values: (V, None), {"a": (0, 1, 0, 0.1)})
 
 
 def test_an_error_in_compute_reaches_the_caller_outside_a_kernel(sphere):
@@ -343,7 +350,7 @@ def test_an_error_in_compute_reaches_the_caller_outside_a_kernel(sphere):
             raise RuntimeError("boom")
         return V, None
 
-    demo = interactive_mesh(F, compute, {"a": (0, 1, 0, 0.1)})
+    demo = interactive_mesh(compute, F, {"a": (0, 1, 0, 0.1)})
     with pytest.raises(RuntimeError, match="boom"):
         demo.sliders["a"].value = 1.0
 
@@ -368,7 +375,7 @@ def test_displaying_outputs_the_live_widget_then_a_png(sphere, monkeypatch):
     assert shown == [v.widget]
 
     shown.clear()
-    demo = interactive_mesh(F, lambda values: (V, None), {"a": (0, 1, 0, 0.1)})
+    demo = interactive_mesh(lambda values: (V, None), F, {"a": (0, 1, 0, 0.1)})
     demo._ipython_display_()
     assert shown[0] is demo.widget and "image/png" in DisplayFormatter().format(shown[1])[0]
 
