@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from .train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, train
+from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, train
 
 _HELP = {
     "model": "'dsm' (two conditioned VGAEs, low and high band) or 'baseline' (one whole-mesh VGAE)",

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import MeshModel
-from .train import load_model
+from dsm_lite.model import MeshModel
+from dsm_lite.train import load_model
 
 __all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode"]
 

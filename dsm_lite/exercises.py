@@ -279,7 +279,7 @@ def check_kl(fn, seed: int = 0) -> bool:
     """
     import torch
 
-    from .nn import kl_divergence
+    from dsm_lite.nn import kl_divergence
     rng = np.random.default_rng(seed)
     errors = []
     for case, (scale_mu, scale_ls) in enumerate([(0.0, 0.0), (1.0, 0.0), (0.5, 0.4), (2.0, 1.0)]):
@@ -318,7 +318,7 @@ def check_vcconv(fn, seed: int = 0) -> bool:
     """
     import torch
 
-    from .nn import VcConv
+    from dsm_lite.nn import VcConv
     rng = np.random.default_rng(seed)
     n_in, n_out, K, nb, c_in, c_out = 9, 4, 5, 3, 2, 3
     errors = []

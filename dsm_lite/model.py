@@ -12,9 +12,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .features import BandPipeline, DRFeatures, Representation
-from .mesh import Alignment
-from .nn import PAPER_BASIS, PAPER_CHANNELS, VGAE, Hierarchy, kl_divergence
+from dsm_lite.features import BandPipeline, DRFeatures, Representation
+from dsm_lite.mesh import Alignment
+from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VGAE, Hierarchy, kl_divergence
 
 __all__ = ["KL_WEIGHT", "DSMNet", "WholeMeshNet", "MeshModel", "conditioning", "network_inputs"]
 

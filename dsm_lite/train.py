@@ -24,13 +24,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._io import atomic_write
-from .datasets import synthetic_faces, train_val_test_split
-from .features import DEFAULT_REFINE, BandPipeline, make_representation
-from .mesh import Alignment, align
-from .metrics import dame, l1_error
-from .model import DSMNet, MeshModel, WholeMeshNet, network_inputs
-from .nn import PAPER_BASIS, PAPER_CHANNELS, VcConv, build_hierarchy, connectivity_hash
+from dsm_lite._io import atomic_write
+from dsm_lite.datasets import synthetic_faces, train_val_test_split
+from dsm_lite.dr import DEFAULT_REFINE
+from dsm_lite.features import BandPipeline, make_representation
+from dsm_lite.mesh import Alignment, align
+from dsm_lite.metrics import dame, l1_error
+from dsm_lite.model import DSMNet, MeshModel, WholeMeshNet, network_inputs
+from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VcConv, build_hierarchy, connectivity_hash
 
 __all__ = ["TrainConfig", "train", "load_model", "export_model", "ship", "unseen_meshes", "evaluate", "prepare_data", "CheckpointError"]
 
@@ -236,8 +237,8 @@ def _compact_pipeline(pipeline):
 
 
 def _pipeline_from_compact(state, path):
-    from .dr import DeformationRepresentation
-    from .spectral import SpectralBasis
+    from dsm_lite.dr import DeformationRepresentation
+    from dsm_lite.spectral import SpectralBasis
     mean, faces = state["mean"].numpy(), state["faces"].numpy()
     lam = state["eigenvalues"].numpy()
     basis = SpectralBasis.from_mesh(mean, faces, lam.size)
@@ -628,7 +629,7 @@ def evaluate(model: MeshModel, meshes: dict, faces, *, pca_components: int | Non
         ``{split: {method: {"l1": float, "dame": float}}}`` with methods "model", "mean" and
         "pca"; L1 and DAME are means over the split's meshes.
     """
-    from .difficulty import pca_fit, pca_reconstruct
+    from dsm_lite.difficulty import pca_fit, pca_reconstruct
     train = meshes["train"]
     if pca_components is None:
         pca_components = _latent_size(model)

@@ -22,8 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, shortest_path
 
-from .._checks import check_int
-from ..mesh import validate_faces
+from dsm_lite._checks import check_int
+from dsm_lite.mesh import validate_faces
 
 __all__ = ["Level", "Hierarchy", "build_hierarchy", "connectivity_hash", "adjacency"]
 

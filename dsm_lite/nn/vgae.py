@@ -8,9 +8,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._checks import check_int
-from .hierarchy import Hierarchy
-from .layers import MeshBlock
+from dsm_lite._checks import check_int
+from dsm_lite.nn.hierarchy import Hierarchy
+from dsm_lite.nn.layers import MeshBlock
 
 __all__ = ["VGAE", "kl_divergence", "PAPER_CHANNELS", "PAPER_BASIS"]
 
