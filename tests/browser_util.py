@@ -159,7 +159,10 @@ def start_lab(root_dir, work_dir, timeout=60.0) -> LabServer:
             raise AssertionError(f"jupyter lab exited with {process.returncode}:\n{log_path.read_text()[-3000:]}")
         # The runtime file names the port actually bound (port_retries may have moved it).
         for info in (work_dir / "runtime").glob("jpserver-*.json"):
-            url = json.loads(info.read_text())["url"].rstrip("/")
+            try:
+                url = json.loads(info.read_text())["url"].rstrip("/")
+            except json.JSONDecodeError:   # the server is still writing it
+                return None
             try:
                 with urllib.request.urlopen(f"{url}/api/status?token={token}", timeout=2) as reply:
                     if reply.status == 200:

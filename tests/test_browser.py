@@ -130,7 +130,10 @@ def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, la
         page.locator(".lm-Menu-itemLabel").get_by_text("Save Notebook", exact=True).click()
 
         def saved_outputs():
-            cells = json.loads(notebook.read_text())["cells"]
+            try:
+                cells = json.loads(notebook.read_text())["cells"]
+            except json.JSONDecodeError:   # read while Lab was still writing it: look again
+                return None
             outputs = [[list(o.get("data", {})) for o in c.get("outputs", [])] for c in cells]
             return outputs if any(outputs) else None
 

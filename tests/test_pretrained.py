@@ -1,0 +1,30 @@
+"""The shipped models: each file is small, loads, and reproduces the metrics recorded beside it."""
+
+import json
+
+import pytest
+
+from dsm_lite.editing import PRETRAINED, PRETRAINED_DIR, load_pretrained
+from dsm_lite.train import TrainConfig, evaluate, prepare_data, unseen_meshes
+
+MAX_BYTES = 20_000_000
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", PRETRAINED)
+def test_a_shipped_model_reproduces_its_recorded_metrics(name):
+    path = PRETRAINED_DIR / f"{name}.pt"
+    if not path.is_file():
+        pytest.skip(f"{name} is not shipped yet (README: Shipped models)")
+    assert path.stat().st_size < MAX_BYTES
+    recorded = json.loads(path.with_suffix(".json").read_text())
+    model = load_pretrained(name)
+    assert model.kind == ("baseline" if name.startswith("baseline") else "dsm")
+    cfg = TrainConfig.from_dict(model.config)
+    data = prepare_data(cfg, model.pipeline, model.representation)
+    metrics = evaluate(model, {"test": data.meshes["test"], "train": data.meshes["train"],
+                               "unseen": unseen_meshes(model)}, data.faces)
+    for split in ("test", "unseen"):
+        for method in ("model", "mean", "pca"):
+            for key in ("l1", "dame"):
+                assert metrics[split][method][key] == pytest.approx(recorded["metrics"][split][method][key], rel=1e-6)
