@@ -39,12 +39,21 @@ DENSE_MAX_VERTICES = 1500
 #: Shift used by the plain ARPACK reference solve, ``eigsh(L, k, M, sigma=ARPACK_SIGMA)``.
 ARPACK_SIGMA = -1e-8
 
-# Spectrum-slicing parameters, tuned on an 11,665-vertex mesh with k = 500 (benchmarks/).
+# Spectrum-slicing parameters, tuned on the 11,500-vertex benchmark mesh with k = 500
+# (benchmarks/bench_spectral.py; 2 cores).
 _SLICE_EIGENPAIRS = 100   # eigenpairs per slice: fewer means more factorisations, more means
                           # a longer Lanczos basis whose orthogonalisation grows quadratically
-_BLOCK = 8                # block size: the largest multiplicity a slice resolves at once
-_OVERLAP = 0.08           # each slice also converges this fraction of its neighbours' intervals
+_BLOCK = 4                # block size: a slice resolves this multiplicity at once; a 5-fold
+                          # eigenvalue (icosphere) is still found, from rounding, and the inertia
+                          # counts check it, but a much higher one can exhaust a slice's cap and
+                          # fall back to ARPACK (eigenpairs' min_block raises the block). Larger
+                          # blocks need longer bases: the benchmark's slices sum to 1,536 /
+                          # 1,758 / 1,936 vectors for b = 4 / 6 / 8
+_OVERLAP = 0.03           # each slice also converges this fraction of its neighbours' intervals
 _TOL = 1e-9               # relative residual of the shift-inverted Ritz pairs
+_START_PER_EIGENPAIR = 2.0  # a slice's first convergence check: this many vectors per eigenvalue
+                            # expected in its window (converged slices use 2.3-2.8)
+_STEP_PER_MISSING = 2.0   # then it grows by this many vectors per unconverged Ritz pair
 _CAP_PER_EIGENPAIR = 3    # a slice's Lanczos basis holds at most this many vectors per eigenvalue
 _CAP_BLOCKS = 16          # between its neighbouring shifts, plus this many blocks (see _Slicer)
 _CHUNK_COLUMNS = 256      # meshes × channels per product in project/split/bands: bounds the
@@ -134,18 +143,18 @@ def count_eigenvalues_below(L, M, sigma):
 
 
 class _LanczosSlice:
-    """Block Lanczos with full reorthogonalisation on ``S = D^{1/2} (L - σM)^{-1} D^{1/2}``.
+    """Block Lanczos with full reorthogonalisation on ``S = (Ã - σI)^{-1}``.
 
-    ``D = diag(M)``; ``S`` is symmetric, its eigenvalues ``θ = 1 / (λ - σ)`` are largest in
-    magnitude for the ``λ`` nearest ``σ`` (on both sides), and its eigenvectors are
+    ``Ã = D^{-1/2} L D^{-1/2}`` with ``D = diag(M)`` (see :class:`_Slicer`), so that ``S`` is
+    symmetric; ``lu`` factorises ``Ã - σI``. The eigenvalues ``θ = 1 / (λ - σ)`` of ``S`` are
+    largest in magnitude for the ``λ`` nearest ``σ`` (on both sides), and its eigenvectors are
     ``y = D^{1/2} u``.  The basis grows block by block until every Ritz value in the slice's
     window has converged, or until it holds ``max_dim`` vectors (a multiple of the block size):
     then :meth:`converge` raises ``RuntimeError``.
     """
 
-    def __init__(self, lu, sqrt_mass, sigma, block, rng, lo, hi, max_dim):
-        n = sqrt_mass.size
-        self.lu, self.sqrt_mass, self.sigma, self.b = lu, sqrt_mass, sigma, block
+    def __init__(self, lu, n, sigma, block, rng, lo, hi, max_dim):
+        self.lu, self.sigma, self.b = lu, sigma, block
         self.lo, self.hi = lo, hi
         self.max_dim = max(block, min(max_dim, n - block) // block * block)
         self.Q = np.empty((n, block), order="F")
@@ -167,22 +176,25 @@ class _LanczosSlice:
     def extend(self, dim):
         """Grow the basis to ``dim`` columns (a multiple of the block size); False at the cap."""
         dim = min(dim, self.max_dim)
-        b, s = self.b, self.sqrt_mass[:, None]
+        b = self.b
         self._grow(dim)
         while self.dim < dim:
             j = self.dim
             cur = slice(j, j + b)
             Qj = self.Q[:, cur]
-            W = s * self.lu.solve(s * Qj)
+            W = self.lu.solve(Qj)
             size = np.linalg.norm(W, axis=0).max()
             A = Qj.T @ W
             W -= Qj @ A
             if j:
                 W -= self.Q[:, j - b:j] @ self.T[j - b:j, cur]
             # One full reorthogonalisation pass after the three-term recurrence ("twice is
-            # enough") keeps the basis orthonormal to working precision.
+            # enough") keeps the basis orthonormal to working precision. It streams the whole
+            # basis twice per block and is the largest cost besides the solves; written as
+            # products with the (j, n) C-ordered transpose of the basis, OpenBLAS runs it
+            # 25-30 % faster than as basis @ (basis.T @ W).
             basis = self.Q[:, :j + b]
-            W -= basis @ (basis.T @ W)
+            W -= ((W.T @ basis) @ basis.T).T
             Qn, R = np.linalg.qr(W)
             self.Q[:, j + b:j + 2 * b] = self._deflate(Qn, R, basis, size)
             self.T[cur, cur] = 0.5 * (A + A.T)
@@ -221,20 +233,28 @@ class _LanczosSlice:
     def converge(self, dim):
         """Grow the basis from ``dim`` columns on until every Ritz pair in the window converged.
 
-        Sets ``values`` (Ritz values λ in the window, ascending) and ``vectors`` (their Ritz
-        vectors ``y = D^{1/2} u``, (n, values.size)).
+        Sets ``values`` (the Ritz values λ in the window, ascending); :meth:`vectors` forms
+        their Ritz vectors. After each check the basis grows by ``_STEP_PER_MISSING`` vectors per
+        Ritz pair in the window that has not converged yet (at least two blocks): late in a run
+        about every second new vector converges one more pair, so this lands near the smallest
+        sufficient basis with few checks (each costs a dense eigensolve of the projected matrix).
         """
         b = self.b
         while True:
             more = self.extend(dim)
             lam, rel, Z = self._ritz()
-            if np.all(rel <= _TOL):
-                self.values, self.vectors = lam, self.Q[:, :self.dim] @ Z
+            missing = int(np.count_nonzero(rel > _TOL))
+            if not missing:
+                self.values, self._Z = lam, Z
                 return
             if not more:
                 raise RuntimeError(f"the Lanczos basis of the slice at shift {self.sigma:.6g} reached "
                                    f"its cap of {self.dim} vectors without converging")
-            dim = self.dim + max(2 * b, self.dim // 10 // b * b)
+            dim = self.dim + max(2 * b, int(np.ceil(_STEP_PER_MISSING * missing / b)) * b)
+
+    def vectors(self, which, out):
+        """Write the Ritz vectors ``y`` of ``values[which]`` (indices) into ``out``, (n, which.size)."""
+        np.matmul(self.Q[:, :self.dim], self._Z[:, which], out=out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -284,8 +304,12 @@ class _Slicer:
     """Spectrum slicing of ``L u = λ M u`` over ``[0, λ_top]``; see the module docstring."""
 
     def __init__(self, L, mass, area, perimeter, block, seed):
-        self.L, self.M = L, sp.diags_array(mass, format="csr")
+        # Slices work on the congruent standard problem Ã y = λ y, Ã = D^{-1/2} L D^{-1/2},
+        # y = D^{1/2} u (D = diag(M)): it has the same eigenvalues and inertias, and its
+        # shift-invert operator needs no scaling around each solve.
         self.sqrt_mass = np.sqrt(mass)
+        scale = sp.diags_array(1.0 / self.sqrt_mass, format="csr")
+        self.L, self.M = sp.csr_matrix(scale @ L @ scale), sp.eye_array(mass.size, format="csr")
         self.area, self.perimeter = area, perimeter
         self.block, self.seed = block, seed
 
@@ -342,7 +366,7 @@ class _Slicer:
         (0 and λ_top at the ends), so it holds at most ``m = count(σ_{j+1}) - count(σ_{j-1})``
         eigenvalues (about twice its share), and the basis may grow to ``3 m`` vectors plus
         16 blocks (the last window's few eigenvalues past λ_top fit in those). Converged slices
-        use about half to 70 % of that; without the cap a slice that misses its tolerance would
+        use about 40 % of that; without the cap a slice that misses its tolerance would
         grow towards ``n`` vectors (7 GB at 30,000 vertices) before falling back. The
         factorisation at shift j + 1 is made now for the count and kept for slice j + 1.
         """
@@ -352,11 +376,11 @@ class _Slicer:
         below = self.counts[j - 1] if j else 0
         cap = _CAP_PER_EIGENPAIR * (above - below) + _CAP_BLOCKS * self.block
         lo, hi = self.lo[j], self.hi[j]
-        S = _LanczosSlice(lu, self.sqrt_mass, sigma, self.block,
+        S = _LanczosSlice(lu, self.sqrt_mass.size, sigma, self.block,
                           np.random.default_rng([self.seed, j]), lo, hi, cap)
         expected = self.calib * (self._weyl(hi) - self._weyl(max(lo, 0.0)))
-        # A window of m eigenvalues typically converges with a basis of 3-4 m vectors.
-        return S, count, int(np.ceil(3.0 * max(expected, self.block) / self.block)) * self.block
+        start = _START_PER_EIGENPAIR * max(expected, self.block)
+        return S, count, int(np.ceil(start / self.block)) * self.block
 
     def _counted(self, values, point, count):
         """Whether ``count`` values lie below ``point``, up to values within rounding of it."""
@@ -370,11 +394,13 @@ class _Slicer:
         self._factors, self.counts = {}, {}
         n_slices = self.shifts.size
         threads = min(threads, n_slices)
-        values, vectors = [], []
+        U = np.empty((self.sqrt_mass.size, k), order="F")
         prev, cut, n_done = None, -np.inf, 0
         # Slices converge in a thread pool and are joined in order: the inertia count at each
         # shift checks the interval that slice shares with the previous one, joined at the
         # widest gap of their overlap. On a mismatch both grow their bases and try again.
+        # Values join in ascending order, so the first k joined are the k smallest; a slice's
+        # Ritz vectors are formed (into U) only for the values it contributes.
         # Factorisations stay in this thread: SuperLU tracks its memory per thread, and a
         # factor freed by a thread other than its creator leaks.
         with ThreadPoolExecutor(max_workers=threads) as pool:
@@ -409,14 +435,19 @@ class _Slicer:
                     raise RuntimeError(f"spectrum slicing could not match the inertia count {count} "
                                        f"below the shift {cur.sigma:.6g}")
                 if prev is not None:
-                    values.append(theirs)
-                    vectors.append(prev.vectors[:, (prev.values >= cut) & (prev.values < mu)])
+                    self._emit(prev, (prev.values >= cut) & (prev.values < mu), U, n_done)
                     n_done += theirs.size
                 prev, cut = cur, mu
-        values.append(prev.values[prev.values >= cut])
-        vectors.append(prev.vectors[:, prev.values >= cut])
-        order = np.argsort(np.concatenate(values))[:k]
-        return np.concatenate(vectors, axis=1)[:, order] / self.sqrt_mass[:, None]
+        self._emit(prev, prev.values >= cut, U, n_done)
+        return U
+
+    def _emit(self, S, which, U, start):
+        """Write the eigenvectors ``u`` of slice S's values ``which`` into ``U[:, start:]``."""
+        which = np.flatnonzero(which)[:max(U.shape[1] - start, 0)]
+        if which.size:
+            block = U[:, start:start + which.size]
+            S.vectors(which, out=block)
+            block /= self.sqrt_mass[:, None]
 
     def _cut(self, prev, cur, j):
         """The middle of the widest gap between the eigenvalues in the overlap of two windows."""
@@ -510,13 +541,16 @@ def eigenpairs(L, mass, k, *, solver="auto", area=None, perimeter=0.0, min_block
             warnings.warn(f"{err}; falling back to ARPACK", RuntimeWarning, stacklevel=2)
             U = _arpack(L, mass, k, seed)
     # Rayleigh quotients against the exact L (the solves are only accurate to ~1e-10), then
-    # one M-normalisation and a deterministic sign per vector.
-    U = U / np.sqrt(np.einsum("ij,ij->j", U, mass[:, None] * U))[None, :]
-    lam = np.einsum("ij,ij->j", U, L @ U)
+    # one M-normalisation and a deterministic sign per vector, in place (U is (n, k): every
+    # copy costs tens of milliseconds at the benchmark's size).
+    norm2 = np.einsum("ij,i,ij->j", U, mass, U)
+    lam = np.einsum("ij,ij->j", U, L @ U) / norm2
     order = np.argsort(lam, kind="stable")
-    lam, U = lam[order], U[:, order]
-    peak = U[np.argmax(np.abs(U), axis=0), np.arange(U.shape[1])]
-    return lam, U * np.where(peak < 0, -1.0, 1.0)[None, :]
+    if np.any(order != np.arange(k)):  # slicing already returns them in order
+        lam, norm2, U = lam[order], norm2[order], U[:, order]
+    peak = U[np.argmax(np.abs(U), axis=0), np.arange(k)]
+    U *= (np.where(peak < 0, -1.0, 1.0) / np.sqrt(norm2))[None, :]
+    return lam, U
 
 
 # --------------------------------------------------------------------------------------------

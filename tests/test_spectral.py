@@ -165,6 +165,54 @@ def test_slicing_on_several_slices_agrees_with_dense(monkeypatch):
     assert subspace_distance(U[:, :kk], U_ref[:, :kk], mass) <= 1e-7
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no silent fallback to ARPACK
+def test_slicing_finds_multiplicities_above_the_block_size_across_many_joins(monkeypatch, sphere_mesh):
+    # The icosphere's multiplicities 3, 4 and 5 against blocks of 4 and slices of 12 eigenpairs:
+    # joins fall inside clusters, and a 5-fold eigenvalue needs one direction the block does not
+    # start with. Every eigenvalue is found once, against dense LAPACK.
+    assert spectral._BLOCK == 4
+    monkeypatch.setattr(spectral, "_SLICE_EIGENPAIRS", 12)
+    V, F = sphere_mesh
+    k = 120
+    lam_ref, U_ref, lam_all, _ = dense_reference(V, F, k)
+    basis = SpectralBasis.from_mesh(V, F, k, solver="slicing")
+    lam, U, mass = basis.eigenvalues, basis.eigenvectors, basis.mass
+    np.testing.assert_allclose(lam[1:], lam_ref[1:], rtol=1e-10)
+    sizes = np.diff(np.flatnonzero(np.diff(lam_ref, append=np.inf) > 1e-6 * lam_ref[-1]), prepend=-1)
+    assert sizes.max() == 5
+    np.testing.assert_allclose(U.T @ (mass[:, None] * U), np.eye(k), atol=1e-8)
+    kk = clean_cut(lam_all, k)
+    assert subspace_distance(U[:, :kk], U_ref[:, :kk], mass) <= 1e-7
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no silent fallback to ARPACK
+def test_slices_stop_growing_soon_after_their_window_converged(monkeypatch):
+    # The first convergence check comes at 2 vectors per expected eigenvalue, later ones after
+    # 2 more per unconverged Ritz pair: at the default slice size every slice ends below 3
+    # vectors per value it converged (2.3-2.9 measured, against 3-4 with the earlier fixed
+    # schedule), at most 60 % of its cap.
+    slices = []
+    start = spectral._Slicer._start_slice
+
+    def record_slice(self, j):
+        out = start(self, j)
+        slices.append(out[0])
+        return out
+
+    monkeypatch.setattr(spectral._Slicer, "_start_slice", record_slice)
+    V, F = grid_patch(n_side=50, seed=3)  # 2,500 vertices
+    k = 250
+    basis = SpectralBasis.from_mesh(V, F, k, solver="slicing")
+    assert len(slices) == 3
+    for S in slices:
+        assert S.dim < 3 * S.values.size and S.dim <= 0.6 * S.max_dim
+    # Converged pairs, and none missing below the last: the inertia count agrees.
+    L, M = cotan_laplacian(V, F), mass_matrix(V, F)
+    lam, U = basis.eigenvalues, basis.eigenvectors
+    assert np.abs(L @ U - (M @ U) * lam).max() <= 1e-8 * lam[-1] * M.diagonal().max()
+    assert count_eigenvalues_below(L, M, lam[-1] * (1 + 1e-9)) == k
+
+
 def test_a_slice_that_misses_its_tolerance_stops_at_its_cap_and_falls_back(monkeypatch):
     # A tolerance below rounding: no slice can converge, so each grows its Lanczos basis to its
     # cap, and then ARPACK takes over. The cap, three vectors per eigenvalue between the
