@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
+from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
 from dsm_lite.train import load_model
 
-__all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode"]
+__all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode", "reconstruction_frame"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -72,3 +73,37 @@ def decode(model: MeshModel, z_low, z_high, refine=None):
     single = z_low.ndim == 2
     P = model.decode(z_low[None] if single else z_low, z_high[None] if single else z_high, refine=refine)
     return P[0] if single else P
+
+
+def reconstruction_frame(model: MeshModel, P, index, refine=None):
+    """What a reconstruction view shows for mesh ``index`` of ``P``: [face, reconstruction, DAME map].
+
+    Parameters
+    ----------
+    model : MeshModel
+    P : (B, n, 3) float array
+        Aligned meshes.
+    index : int or float
+        Which mesh (a slider's value; rounded).
+    refine : int, optional
+        DR refinement steps of the decoder.
+
+    Returns
+    -------
+    meshes : (3, n, 3) float64 array
+        The face, its reconstruction, and the reconstruction again (to carry the map).
+    scalars : (3, n) float64 array
+        Zero on the first two; on the third the per-vertex DAME of the reconstruction against the
+        face, x 1e2 (:func:`dsm_lite.metrics.dame_vertex_map`).
+
+    Used in: notebooks/04_vgae_training.ipynb (the live view's callback).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    i = int(round(float(index)))
+    if not 0 <= i < len(P):
+        raise ValueError(f"index must be in [0, {len(P) - 1}], got {index!r}")
+    face = P[i]
+    rec = model.reconstruct(face[None], refine=refine)[0]
+    damage = dame_vertex_map(face, rec, model.faces) * 1e2
+    zeros = np.zeros_like(damage)
+    return np.stack([face, rec, rec]), np.stack([zeros, zeros, damage])

@@ -51,3 +51,20 @@ def test_raw_meshes_are_aligned_with_the_model_s_own_alignment(model):
     z_aligned = encode(m, m.align(raw))
     np.testing.assert_allclose(z_raw[0], z_aligned[0])
     assert abs(np.abs(m.align(raw)).max() - 1.0) < 0.3          # the model's frame: a cube of side ~2
+
+
+@pytest.mark.slow
+def test_reconstruction_frame_shows_face_reconstruction_and_its_damage(model):
+    from dsm_lite.editing import reconstruction_frame
+    from dsm_lite.metrics import dame, dame_vertex_map
+    m, cfg = model
+    P = prepare_data(cfg, m.pipeline, m.representation).meshes["test"]
+    meshes, scalars = reconstruction_frame(m, P, 1.2)            # a slider value: rounds to 1
+    np.testing.assert_array_equal(meshes[0], P[1])
+    np.testing.assert_allclose(meshes[1], m.reconstruct(P[1:2])[0])
+    np.testing.assert_array_equal(meshes[2], meshes[1])
+    assert not scalars[:2].any()
+    np.testing.assert_allclose(scalars[2], dame_vertex_map(P[1], meshes[1], m.faces) * 1e2)
+    assert scalars[2].max() > 0
+    with pytest.raises(ValueError, match=r"index must be in \[0, 3\], got 7"):
+        reconstruction_frame(m, P, 7)
