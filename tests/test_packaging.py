@@ -48,3 +48,14 @@ def test_readme_commands_exist_and_ci_runs_the_test_command():
     assert re.search(r"^export .*DSM_REQUIRE_BROWSER=1", ci, re.M) and re.search(r"^export .*DSM_REQUIRE_IGL=1", ci, re.M)
     lab = re.search(r"^lab:.*\n\t(.*)$", makefile, re.M).group(1)
     assert "127.0.0.1" in lab and "token" not in lab.lower()  # keeps token auth, localhost only
+
+
+def test_the_dsm_lite_command_is_declared_and_runs():
+    import pytest
+
+    from dsm_lite.cli import main
+    project = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert project["project"]["scripts"] == {"dsm-lite": "dsm_lite.cli:main"}
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
