@@ -5,6 +5,7 @@ Examples::
     dsm-lite train --model dsm --gamma 0.4 --out runs/dsm-gamma0.4 --epochs 200
     dsm-lite train --out runs/dsm-gamma0.4 --resume --epochs 300     # continue, train longer
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
+    dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4                     # export as a shipped model
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, train
+from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, ship, train
 
 _HELP = {
     "model": "'dsm' (two conditioned VGAEs, low and high band) or 'baseline' (one whole-mesh VGAE)",
@@ -69,6 +70,18 @@ def _config_from(args, base=None):
     return TrainConfig.from_dict(values)
 
 
+def _flags(cfg):
+    """The command-line flags that reproduce ``cfg`` (only the settings that differ from the defaults)."""
+    default = TrainConfig()
+    flags = []
+    for f in dataclasses.fields(TrainConfig):
+        value, base = getattr(cfg, f.name), getattr(default, f.name)
+        if value != base:
+            shown = " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+            flags.append(f"--{f.name.replace('_', '-')} {shown}")
+    return flags
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="dsm-lite", description="Deep Spectral Meshes, taught and "
                                      "reproduced: train and evaluate models on the synthetic faces.")
@@ -87,6 +100,12 @@ def main(argv=None):
                             "L1 and DAME beside the mean face and PCA of the same latent size.")
     p_eval.add_argument("run", help="a run directory (its best.pt) or a checkpoint file")
     p_eval.add_argument("--json", help="also write the metrics to this file")
+    p_ship = sub.add_parser("ship", help="export a run's best model as a shipped float16 file with its metrics",
+                            description="Write the run's best model to dsm_lite/pretrained/NAME.pt (or --to), "
+                            "evaluate the written file and record its metrics in NAME.json beside it.")
+    p_ship.add_argument("run", help="a run directory")
+    p_ship.add_argument("name", help="the shipped name, e.g. dsm-gamma1.0")
+    p_ship.add_argument("--to", help="folder to write to (default: the package's pretrained/ folder)")
     args = parser.parse_args(argv)
 
     if args.command == "train":
@@ -96,6 +115,16 @@ def main(argv=None):
             base = read_checkpoint(out / "last.pt")["config"]
         cfg = _config_from(args, base)
         train(cfg, out, resume=args.resume, progress=not args.quiet)
+        return 0
+    if args.command == "ship":
+        from dsm_lite.editing import PRETRAINED_DIR
+        dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
+        cfg = TrainConfig.from_dict(read_checkpoint(Path(args.run) / "best.pt")["config"])
+        command = "dsm-lite train " + " ".join(_flags(cfg)) + f" --out {args.run} && dsm-lite ship {args.run} {args.name}"
+        metrics = ship(args.run, dest, command=command)
+        test = metrics["test"]["model"]
+        print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * 1e3:.3f}e-3, "
+              f"DAME {test['dame'] * 1e2:.3f}e-2")
         return 0
     path = Path(args.run)
     path = path / "best.pt" if path.is_dir() else path

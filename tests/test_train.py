@@ -183,6 +183,10 @@ def test_cli_trains_resumes_and_evaluates(tmp_path, capsys):
     assert len(read_history(tmp_path / "r")["epoch"]) == 2
     assert main(["evaluate", str(tmp_path / "r"), "--json", str(tmp_path / "m.json")]) == 0
     assert "PCA" in capsys.readouterr().out and json.loads((tmp_path / "m.json").read_text())["test"]
+    assert main(["ship", str(tmp_path / "r"), "tiny", "--to", str(tmp_path / "shipped")]) == 0
+    meta = json.loads((tmp_path / "shipped" / "tiny.json").read_text())["meta"]
+    assert "--model baseline" in meta["command"] and "--n-vertices 600" in meta["command"]
+    assert meta["command"].endswith(f"dsm-lite ship {tmp_path / 'r'} tiny")
 
 
 @pytest.mark.slow
