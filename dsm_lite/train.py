@@ -38,6 +38,8 @@ __all__ = ["TrainConfig", "train", "load_model", "export_model", "ship", "unseen
 CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
 CHECKPOINT_VERSION = 1
 MODELS = ("dsm", "baseline")
+#: Settings a resumed run may change: how long it trains, and where and on how many threads.
+RESUME_MAY_CHANGE = ("epochs", "threads", "device")
 BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "normalised_dr")
 
 
@@ -449,7 +451,9 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
     resume : bool
         Continue the run in ``out`` from its ``last.pt``: same parameters, optimiser states,
         learning-rate schedule and random stream, so the result equals an uninterrupted run. Only
-        ``epochs`` may differ from the stored config (to train longer).
+        the settings in :data:`RESUME_MAY_CHANGE` may differ from the stored config: ``epochs``
+        (to train longer), and ``threads`` and ``device``, which change how the same run is
+        computed (and so its rounding: bit-for-bit equality holds only if they stay the same).
     progress : bool
         Show a tqdm progress bar with the losses.
 
@@ -467,7 +471,7 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         state = read_checkpoint(last)
         stored = TrainConfig.from_dict(state["config"])
         mine, theirs = cfg.to_dict(), stored.to_dict()
-        diff = {k: (theirs[k], mine[k]) for k in mine if k != "epochs" and mine[k] != theirs[k]}
+        diff = {k: (theirs[k], mine[k]) for k in mine if k not in RESUME_MAY_CHANGE and mine[k] != theirs[k]}
         if diff:
             raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
     elif last.is_file():

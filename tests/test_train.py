@@ -83,6 +83,8 @@ def test_resume_refuses_other_settings_and_a_fresh_run_refuses_an_old_one(run):
         train(tiny(epochs=8), out, progress=False)
     with pytest.raises(ValueError, match="settings differ.*'lr'"):
         train(tiny(epochs=9, lr=1e-3), out, resume=True, progress=False)
+    with pytest.raises(ValueError, match="settings differ.*'gamma'"):
+        train(tiny(epochs=9, gamma=0.5, threads=2), out, resume=True, progress=False)
 
 
 @pytest.mark.slow
