@@ -92,7 +92,8 @@ def main(argv=None):
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--resume", action="store_true",
                          help="continue the run in --out from its last checkpoint (settings are "
-                         "read from it; only --epochs, --threads and --device may change)")
+                         "read from it; only --epochs, --threads and --device may change; with no "
+                         "checkpoint there, a new run starts from the flags given)")
     p_train.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_options(p_train)
     p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",

@@ -454,6 +454,7 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         the settings in :data:`RESUME_MAY_CHANGE` may differ from the stored config: ``epochs``
         (to train longer), and ``threads`` and ``device``, which change how the same run is
         computed (and so its rounding: bit-for-bit equality holds only if they stay the same).
+        With no ``last.pt`` in ``out`` a new run starts.
     progress : bool
         Show a tqdm progress bar with the losses.
 
