@@ -4,7 +4,8 @@ The fast layers (``dsm_lite.nn.layers``: vertex-major tensors, the cheaper contr
 layer, a gather whose backward is ``index_add_``) against a straightforward implementation of the
 same layer with the same parameters: form every (vertex, slot) kernel from the basis with one
 einsum, apply the kernels to the gathered neighbours with a second einsum, and gather with plain
-indexing. Both are timed in the same run, alternating, so the ratios hold on a busy machine.
+indexing. Both are timed in the same run (fast, two-einsum, fast again; the median of a few steps
+each, the better of the two fast medians), so the ratios hold on a busy machine.
 Also one epoch of the bundled data set (170 training meshes) for DSM with the fast layers.
 
 Usage: ``python benchmarks/bench_train.py [--sizes 3500 11500] [--batch 16] [--steps 3] [--threads 1]``

@@ -15,6 +15,7 @@ from torch import nn
 from dsm_lite.features import BandPipeline, DRFeatures, Representation
 from dsm_lite.mesh import Alignment
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VGAE, Hierarchy, kl_divergence
+from dsm_lite.nn.vgae import check_batch
 
 __all__ = ["KL_WEIGHT", "DSMNet", "WholeMeshNet", "MeshModel", "conditioning", "network_inputs"]
 
@@ -29,8 +30,12 @@ def conditioning(z, gamma: float, training: bool):
     Kept entries are scaled by 1/gamma (inverted dropout, as ``torch.nn.functional.dropout``), so a
     decoder sees codes of the same expected size in training and at test time, when nothing is
     dropped. The paper calls this a dropout layer and does not say whether it rescales.
-    ``gamma = 1`` keeps everything (full conditioning); ``gamma = 0`` zeroes everything.
+    ``gamma = 1`` keeps everything (full conditioning); ``gamma = 0`` zeroes everything, at test
+    time too: a decoder that never saw the other band's code in training must not read it later
+    through weights that training never touched.
     """
+    if gamma <= 0.0:
+        return torch.zeros_like(z)
     if not training or gamma >= 1.0:
         return z
     return torch.nn.functional.dropout(z, p=1.0 - gamma, training=True)
@@ -98,9 +103,20 @@ class DSMNet(nn.Module):
         return (*self.low.encode(F_low), *self.high.encode(F_high))
 
     def decode(self, z_low, z_high):
-        """Normalised features (F_low', F_high') from the two codes (no dropout: eval semantics)."""
-        Z = torch.cat([z_high, z_low], dim=-1)
-        return self.low.decode(Z), self.high.decode(Z)
+        """Normalised features (F_low', F_high') from the codes z_low, z_high (B, n_latent, c) each.
+
+        Eval semantics: nothing is dropped (but with gamma = 0 a decoder never reads the other
+        band's code, as in training).
+        """
+        c = self.low.channels[-1]
+        z_low = check_batch(z_low, self.low.n_latent, c, "z_low")
+        z_high = check_batch(z_high, self.high.n_latent, c, "z_high")
+        if z_low.shape[0] != z_high.shape[0]:
+            raise ValueError(f"z_low and z_high must hold the same number of codes, got {z_low.shape[0]} "
+                             f"and {z_high.shape[0]}")
+        out_low = self.low.decode_unchecked(torch.cat([conditioning(z_high, self.gamma, False), z_low], dim=-1))
+        out_high = self.high.decode_unchecked(torch.cat([z_high, conditioning(z_low, self.gamma, False)], dim=-1))
+        return out_low, out_high
 
     def forward(self, F_low, F_high):
         """Reconstructions and codes: a dict with out_low, out_high, mu_*, log_sigma_*."""
@@ -109,8 +125,8 @@ class DSMNet(nn.Module):
         z_h = VGAE.sample(mu_h, ls_h) if self.training else mu_h
         other_h = conditioning(z_h.detach(), self.gamma, self.training)
         other_l = conditioning(z_l.detach(), self.gamma, self.training)
-        out_low = self.low.decode(torch.cat([other_h, z_l], dim=-1))
-        out_high = self.high.decode(torch.cat([z_h, other_l], dim=-1))
+        out_low = self.low.decode_unchecked(torch.cat([other_h, z_l], dim=-1))
+        out_high = self.high.decode_unchecked(torch.cat([z_h, other_l], dim=-1))
         return {"out_low": out_low, "out_high": out_high, "mu_low": mu_l, "log_sigma_low": ls_l,
                 "mu_high": mu_h, "log_sigma_high": ls_h}
 
@@ -125,6 +141,7 @@ class DSMNet(nn.Module):
                 "l1_low": l1_low, "l1_high": l1_high, "kl_low": kl_low, "kl_high": kl_high}
 
     def split_code(self, mu_low, mu_high):
+        """The two codes as (z_low, z_high), each (B, n_latent, channels[-1])."""
         return mu_low, mu_high
 
 
@@ -150,13 +167,18 @@ class WholeMeshNet(nn.Module):
         self.register_buffer("scale", torch.as_tensor(np.asarray(scale), dtype=torch.float32))
 
     def bands(self):
+        """The one network, under the name of its optimiser."""
         return {"whole": self.net}
 
     def encode(self, F):
+        """(mu, log_sigma), each (B, n_latent, 2 * channels[-1]), of features F (B, n, c)."""
         return self.net.encode(F)
 
     def decode(self, z_low, z_high):
-        return self.net.decode(torch.cat([z_low, z_high], dim=-1))
+        """Normalised features (B, n, c) from the code's two halves z_low, z_high (B, n_latent, channels[-1])."""
+        z_low = check_batch(z_low, self.net.n_latent, self.half, "z_low")
+        z_high = check_batch(z_high, self.net.n_latent, self.half, "z_high")
+        return self.net.decode_unchecked(torch.cat([z_low, z_high], dim=-1))
 
     def forward(self, F):
         out, mu, log_sigma = self.net(F)
@@ -169,6 +191,7 @@ class WholeMeshNet(nn.Module):
         return {"whole": l1 + KL_WEIGHT * kl, "l1": l1, "kl": kl}
 
     def split_code(self, mu):
+        """The code (B, n_latent, 2 c) as two halves of channels (z_low, z_high), each (B, n_latent, c)."""
         return mu[..., :self.half], mu[..., self.half:]
 
 

@@ -201,7 +201,12 @@ def build_net(cfg: TrainConfig, pipeline: BandPipeline, representation=None):
     """The untrained network of a config, on the hierarchy of the pipeline's template."""
     scales = _scales(cfg, pipeline, representation)
     faces = pipeline.faces
-    torch.manual_seed(cfg.seed)
+    with torch.random.fork_rng(devices=[]):      # the weights from cfg.seed, the caller's stream untouched
+        torch.manual_seed(cfg.seed)
+        return _net(cfg, faces, pipeline, scales)
+
+
+def _net(cfg, faces, pipeline, scales):
     hierarchy = build_hierarchy(faces, pipeline.n_vertices, cfg.n_levels, stride=cfg.stride,
                                 radius=cfg.radius, n_latent=cfg.n_latent)
     if cfg.model == "dsm":
@@ -334,8 +339,16 @@ def load_model(path, faces=None, which: str = "best") -> MeshModel:
     FileNotFoundError, CheckpointError
         For a missing, corrupt or truncated file, or a connectivity other than ``faces``.
     """
+    if which not in ("best", "last"):
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
     state = read_checkpoint(path)
-    cfg = TrainConfig.from_dict(state["config"])
+    missing = [k for k in ("config", "faces_hash", "alignment", "representation", "net") if k not in state]
+    if missing or not ("pipeline" in state or "pipeline_compact" in state):
+        raise CheckpointError(f"{path} is an incomplete dsm_lite checkpoint (missing {missing or ['pipeline']})")
+    try:
+        cfg = TrainConfig.from_dict(state["config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: its config is not a valid TrainConfig: {err}") from None
     shipped = "pipeline_compact" in state
     pipeline = (_pipeline_from_compact(state["pipeline_compact"], path) if shipped
                 else _pipeline_from_bytes(state["pipeline"]))
@@ -488,6 +501,7 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
     else:
         data = prepare_data(cfg)
     net = build_net(cfg, data.pipeline, data.representation).to(device)
+    torch.manual_seed(cfg.seed)                   # the sampling and dropout stream
     opts, scheds = _optimisers(cfg, net)
     history, best = [], {"epoch": -1, "val": math.inf, "net": None}
     start = 0
@@ -498,6 +512,8 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
             scheds[name].load_state_dict(state["schedulers"][name])
         history, best, start = state["history"], state["best"], state["epoch"] + 1
         torch.set_rng_state(state["rng"])
+        if device.type == "cuda" and state.get("cuda_rng"):
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
         log(f"resuming {out} at epoch {start}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
@@ -509,6 +525,8 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         "representation": _representation_state(data.representation),
         "alignment": {"scale": float(data.alignment.scale), "mean": torch.from_numpy(data.alignment.mean)},
     }
+    if state is not None:
+        _write_outputs(out, static, cfg, history, best)
     train_features = data.features["train"]
     n_train = train_features[0].shape[0]
     epochs = range(start, cfg.epochs)
@@ -538,33 +556,48 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
             for key, value in parts.items():
                 sums[key] = sums.get(key, 0.0) + float(value.detach()) * len(idx)
             count += len(idx)
+        row = {"epoch": epoch, "lr": opts[next(iter(opts))].param_groups[0]["lr"]}   # this epoch's rate
         for sched in scheds.values():
             sched.step()
-        row = {"epoch": epoch, "seconds": round(time.perf_counter() - t0, 3),
-               "lr": opts[next(iter(opts))].param_groups[0]["lr"]}
         row.update({f"train_{k}": v / count for k, v in sums.items()})
         val = validation_loss(net, data.features["val"], device) if data.meshes["val"].shape[0] else {}
+        if not all(math.isfinite(v) for v in val.values()):
+            raise FloatingPointError(f"validation loss became {val} at epoch {epoch}; stopped, keeping the last "
+                                     f"good checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
         row.update({f"val_{k}": v for k, v in val.items()})
-        val_total = sum(val.values()) if val else row["train_" + ("l1" if cfg.model == "baseline" else "l1_low")]
+        row["seconds"] = round(time.perf_counter() - t0, 3)
         history.append(row)
-        if val_total < best["val"]:
-            best = {"epoch": epoch, "val": val_total,
+        # model selection: the summed per-band validation L1 (each band in its own de-normalised
+        # units), or the summed training L1 when there is no validation split
+        score = sum(val.values()) if val else sum(v for k, v in row.items() if k.startswith("train_l1"))
+        if score < best["val"]:
+            best = {"epoch": epoch, "val": score,
                     "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}}
-        ckpt = dict(static, config=cfg.to_dict(), epoch=epoch, history=history, best=best,
-                    net={k: v.detach().cpu() for k, v in net.state_dict().items()},
-                    optimisers={k: o.state_dict() for k, o in opts.items()},
-                    schedulers={k: s.state_dict() for k, s in scheds.items()},
-                    rng=torch.get_rng_state())
-        save_checkpoint(last, ckpt)
-        save_checkpoint(out / "best.pt", dict(static, config=cfg.to_dict(), epoch=best["epoch"],
-                                              history=history, best=best, net=best["net"]))
-        _write_history(out, history)
+        # best.pt and the history first: a kill between the writes leaves last.pt one epoch
+        # behind, and resuming redoes that epoch and rewrites all three
+        _write_outputs(out, static, cfg, history, best)
+        save_checkpoint(last, dict(static, config=cfg.to_dict(), epoch=epoch, history=history, best=best,
+                                   net={k: v.detach().cpu() for k, v in net.state_dict().items()},
+                                   optimisers={k: o.state_dict() for k, o in opts.items()},
+                                   schedulers={k: s.state_dict() for k, s in scheds.items()},
+                                   rng=torch.get_rng_state(), cuda_rng=_cuda_rng_state(device)))
         if bar is not None:
             bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.startswith(("train_l1", "val_l1"))})
     if bar is not None:
         bar.close()
     plot_history(out)
     return load_model(out / "best.pt")
+
+
+def _cuda_rng_state(device):
+    return torch.cuda.get_rng_state_all() if device.type == "cuda" else []
+
+
+def _write_outputs(out, static, cfg, history, best):
+    """``best.pt`` and ``history.csv`` from the run's state (written before ``last.pt``)."""
+    save_checkpoint(out / "best.pt", dict(static, config=cfg.to_dict(), epoch=best["epoch"],
+                                          history=history, best=best, net=best["net"]))
+    _write_history(out, history)
 
 
 def _write_history(out, history):

@@ -48,6 +48,25 @@ def test_conditioning_factor_decides_whether_a_decoder_reads_the_other_code(hier
     assert torch.equal(a["out_high"], c["out_high"]) is not depends
 
 
+def test_with_gamma_zero_a_decoder_never_reads_the_other_code_at_test_time_either(hierarchy):
+    net = make(hierarchy, 0.0).eval()
+    F_low, F_high = inputs(hierarchy)
+    _, F_high_other = inputs(hierarchy, seed=2)
+    assert torch.equal(net(F_low, F_high)["out_low"], net(F_low, F_high_other)["out_low"])
+    mu_l, _, mu_h, _ = net.encode(F_low, F_high)
+    low, _ = net.decode(mu_l, torch.randn_like(mu_h))
+    torch.testing.assert_close(low, net.decode(mu_l, mu_h)[0])
+
+
+def test_decode_names_the_code_of_the_wrong_shape(hierarchy):
+    net = make(hierarchy, 1.0)
+    z = torch.zeros(2, 8, 4)
+    with pytest.raises(ValueError, match=r"z_high must have shape \(B, 8, 4\), got \(2, 8, 3\)"):
+        net.decode(z, torch.zeros(2, 8, 3))
+    with pytest.raises(ValueError, match="same number of codes"):
+        net.decode(z, torch.zeros(3, 8, 4))
+
+
 def test_conditioning_is_inverted_dropout():
     torch.manual_seed(0)
     z = torch.ones(20000)

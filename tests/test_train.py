@@ -70,10 +70,23 @@ def test_killed_and_resumed_equals_uninterrupted(tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "_batches", real)
     assert torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["epoch"] == 1
     train(cfg, tmp_path / "killed", resume=True, progress=False)
-    a, b = _params(tmp_path / "straight"), _params(tmp_path / "killed")
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    for which in ("last", "best"):
+        a, b = _params(tmp_path / "straight", which), _params(tmp_path / "killed", which)
+        assert all(torch.equal(a[k], b[k]) for k in a), which
+    sa, sb = (torch.load(tmp_path / run / "last.pt", weights_only=True) for run in ("straight", "killed"))
+    assert sa["best"]["epoch"] == sb["best"]["epoch"]
+    assert sa["schedulers"] == sb["schedulers"]
+    for name in sa["optimisers"]:
+        for key, moments in sa["optimisers"][name]["state"].items():
+            for m, value in moments.items():
+                assert torch.equal(value, sb["optimisers"][name]["state"][key][m]), (name, key, m)
     ha, hb = read_history(tmp_path / "straight"), read_history(tmp_path / "killed")
-    np.testing.assert_array_equal(ha["train_l1_low"], hb["train_l1_low"])
+    assert set(ha) == set(hb)
+    for key in ha:
+        if key != "seconds":
+            np.testing.assert_array_equal(ha[key], hb[key], err_msg=key)
+    best = torch.load(tmp_path / "killed" / "best.pt", weights_only=True)
+    assert len(best["history"]) == 4 and best["epoch"] == sa["best"]["epoch"]
 
 
 @pytest.mark.slow
@@ -106,6 +119,20 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, 
 
 
 @pytest.mark.slow
+def test_a_diverging_network_stops_with_a_floating_point_error(tmp_path):
+    # lr = 1e4: Adam moves every weight by about 1e4 a step, and the activations overflow at once
+    with pytest.raises(FloatingPointError, match=r"loss became (nan|inf) at epoch 0.*Try a lower lr"):
+        train(tiny(epochs=2, lr=1e4), tmp_path, progress=False)
+    assert not (tmp_path / "last.pt").exists()
+
+
+def test_the_history_records_each_epoch_s_own_learning_rate(run):
+    out, _ = run
+    h = read_history(out)
+    np.testing.assert_allclose(h["lr"], 1e-2 * 0.99 ** h["epoch"])
+
+
+@pytest.mark.slow
 def test_checkpoints_refuse_corrupt_truncated_and_foreign_files(run, tmp_path):
     out, _ = run
     data = (out / "best.pt").read_bytes()
@@ -120,6 +147,11 @@ def test_checkpoints_refuse_corrupt_truncated_and_foreign_files(run, tmp_path):
         load_model(tmp_path / "other.pt")
     with pytest.raises(FileNotFoundError, match="no checkpoint at"):
         load_model(tmp_path / "missing.pt")
+    torch.save({"format": "dsm_lite.checkpoint", "version": 1, "net": {}}, tmp_path / "partial.pt")
+    with pytest.raises(CheckpointError, match=r"incomplete.*'config'"):
+        load_model(tmp_path / "partial.pt")
+    with pytest.raises(ValueError, match="which must be"):
+        load_model(out / "best.pt", which="newest")
     other = synthetic_faces(n_meshes=1, n_expressions=1, n_vertices=800)
     with pytest.raises(CheckpointError, match="another connectivity"):
         load_model(out / "best.pt", faces=other.faces)

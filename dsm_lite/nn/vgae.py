@@ -33,7 +33,7 @@ def kl_divergence(mu, log_sigma):
     return (-0.5 - log_sigma + 0.5 * mu ** 2 + 0.5 * torch.exp(2 * log_sigma)).mean()
 
 
-def _checked(x, n, c, name):
+def check_batch(x, n, c, name):
     """Refuse a batch that is not a (B, n, c) tensor of finite values, naming the problem."""
     if not torch.is_tensor(x) or x.ndim != 3 or tuple(x.shape[1:]) != (n, c):
         shape = tuple(x.shape) if torch.is_tensor(x) else type(x).__name__
@@ -118,14 +118,19 @@ class VGAE(nn.Module):
 
     def encode(self, features):
         """(mu, log_sigma), each (B, n_latent, channels[-1]), of features (B, n, in_channels)."""
-        x = _checked(features, self.n_vertices, self.in_channels, "features").transpose(0, 1)
+        x = check_batch(features, self.n_vertices, self.in_channels, "features").transpose(0, 1)
         for block in self.encoder:
             x = block(x)
         return self.mu_head(x).transpose(0, 1), self.log_sigma_head(x).transpose(0, 1)
 
     def decode(self, z):
         """Features (B, n, in_channels) from codes ``z`` (B, n_latent, decoder_in)."""
-        x = _checked(z, self.n_latent, self.decoder_in, "z").transpose(0, 1)
+        return self.decode_unchecked(check_batch(z, self.n_latent, self.decoder_in, "z"))
+
+    def decode_unchecked(self, z):
+        """:meth:`decode` without the input check, for codes the model made itself (so that a NaN
+        from a diverging network reaches the loss, where training reports it)."""
+        x = z.transpose(0, 1)
         for block in self.decoder:
             x = block(x)
         return x.transpose(0, 1)
@@ -139,4 +144,4 @@ class VGAE(nn.Module):
         """(reconstruction, mu, log_sigma): sample in training mode, the mean ``mu`` in eval mode."""
         mu, log_sigma = self.encode(features)
         z = self.sample(mu, log_sigma) if self.training else mu
-        return self.decode(z), mu, log_sigma
+        return self.decode_unchecked(z), mu, log_sigma
