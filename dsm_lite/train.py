@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dsm_lite._checks import check_int
 from dsm_lite._io import atomic_write
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE
@@ -76,7 +77,8 @@ class TrainConfig:
     channels : tuple of int
         Encoder output channels, the last the latent channels per band.
     n_basis, stride, radius, n_levels, n_latent : int
-        The network and its hierarchy (:func:`dsm_lite.nn.build_hierarchy`).
+        The network and its hierarchy (:func:`dsm_lite.nn.build_hierarchy`; the shipped models use
+        ``n_latent = 8``, the paper's latent vertex count).
     seed : int
         Seeds the weights, the shuffling and the sampling.
     device : {"auto", "cpu", "cuda"}
@@ -111,27 +113,34 @@ class TrainConfig:
     threads: int = 0
 
     def __post_init__(self):
+        for name, low in (("n_meshes", 1), ("n_expressions", 1), ("n_vertices", 1), ("data_seed", 0),
+                          ("split_seed", 0), ("refine", 0), ("epochs", 1), ("batch_size", 1), ("n_basis", 1),
+                          ("stride", 1), ("radius", 1), ("n_levels", 1), ("n_latent", 1), ("seed", 0),
+                          ("threads", 0)):
+            check_int(getattr(self, name), name, low)
+        if self.k is not None:
+            check_int(self.k, "k", 1)
+        for name in ("gamma", "lr", "lr_decay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
         self.betas = tuple(float(b) for b in self.betas)
         self.split = tuple(float(f) for f in self.split)
-        self.channels = tuple(int(c) for c in self.channels)
+        self.channels = tuple(check_int(c, "channels", 1) for c in self.channels)
         checks = [
             (self.model in MODELS, f"model must be one of {MODELS}, got {self.model!r}"),
             (0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma!r}"),
             (self.representation in BASELINE_REPRESENTATIONS,
              f"representation must be one of {BASELINE_REPRESENTATIONS}, got {self.representation!r}"),
-            (self.epochs >= 1, f"epochs must be >= 1, got {self.epochs!r}"),
-            (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size!r}"),
-            (self.lr > 0 and math.isfinite(self.lr), f"lr must be positive, got {self.lr!r}"),
+            (self.lr > 0, f"lr must be positive, got {self.lr!r}"),
             (0.0 <= self.lr_decay < 1.0, f"lr_decay must be in [0, 1), got {self.lr_decay!r}"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              f"betas must be two numbers in [0, 1), got {self.betas!r}"),
-            (len(self.channels) == self.n_levels + 1 and min(self.channels) >= 1,
+            (len(self.split) == 3 and min(self.split) >= 0 and abs(sum(self.split) - 1) < 1e-9,
+             f"split must be three non-negative shares summing to 1, got {self.split!r}"),
+            (len(self.channels) == self.n_levels + 1,
              f"channels must be {self.n_levels + 1} positive integers (n_levels + 1), got {self.channels!r}"),
-            (self.n_basis >= 1, f"n_basis must be >= 1, got {self.n_basis!r}"),
-            (self.refine >= 0, f"refine must be >= 0, got {self.refine!r}"),
-            (self.n_meshes >= 1, f"n_meshes must be >= 1, got {self.n_meshes!r}"),
             (self.device in ("auto", "cpu", "cuda"), f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}"),
-            (self.threads >= 0, f"threads must be >= 0, got {self.threads!r}"),
         ]
         for ok, message in checks:
             if not ok:

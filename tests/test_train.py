@@ -190,9 +190,12 @@ def test_evaluate_reports_model_mean_and_pca_per_split(run):
 
 @pytest.mark.parametrize("bad, message", [
     (dict(model="vae"), "model must be one of"), (dict(gamma=-0.1), "gamma must be in"),
-    (dict(epochs=0), "epochs must be >= 1"), (dict(lr=0.0), "lr must be positive"),
+    (dict(epochs=0), "epochs must be an integer >= 1, got 0"), (dict(lr=0.0), "lr must be positive"),
     (dict(channels=(8, 8, 4)), "channels must be 5"), (dict(device="tpu"), "device must be"),
     (dict(representation="pca"), "representation must be one of"),
+    (dict(epochs=2.5), r"epochs must be an integer >= 1, got 2.5"), (dict(n_latent=0), "n_latent must be"),
+    (dict(split=(0.5, 0.5)), "split must be three"), (dict(lr=float("nan")), "lr must be a finite number"),
+    (dict(k=0), "k must be an integer >= 1"),
 ])
 def test_config_values_out_of_range_are_named(bad, message):
     with pytest.raises(ValueError, match=message):
