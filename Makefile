@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.dsm-lite-installed
 NBVAL  := --nbval-lax --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600
 
-.PHONY: install lab test test-fast notebooks bench clean
+.PHONY: install lab test test-fast notebooks bench train-shipped clean
 
 install: $(STAMP)
 
@@ -44,6 +44,14 @@ bench: install
 	$(BIN)/python benchmarks/bench_dr.py
 	$(BIN)/python benchmarks/bench_datasets.py
 	$(BIN)/python benchmarks/bench_train.py
+
+# Train (or resume) the three shipped models one after another in runs/ (hours on two cores);
+# each run continues exactly where it stopped. Ship them with `dsm-lite ship runs/NAME NAME`.
+SHIPPED := dsm-gamma1.0:--gamma=1.0 dsm-gamma0.4:--gamma=0.4 baseline-euclidean-std:--model=baseline
+train-shipped: install
+	for spec in $(SHIPPED); do name=$${spec%%:*}; flag=$${spec#*:}; \
+	  $(BIN)/dsm-lite train --out runs/$$name --resume $$flag --n-meshes 1000 --lr 1e-3 --epochs 300 \
+	    --threads 2 --quiet || exit 1; done
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
