@@ -131,7 +131,7 @@ def main(argv=None):
     path = path / "best.pt" if path.is_dir() else path
     model = load_model(path)
     cfg = TrainConfig.from_dict(model.config)
-    data = prepare_data(cfg, model.pipeline, model.representation)
+    data = prepare_data(cfg, model.pipeline, model.representation, features=False)
     metrics = evaluate(model, data.meshes, data.faces)
     print(f"{path}: L1 x 1e-3 / DAME x 1e-2 (PCA with {metrics['pca_components']} components)")
     print(f"{'split':8s} {'model':>16s} {'mean face':>16s} {'PCA':>16s}")

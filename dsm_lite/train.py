@@ -174,10 +174,13 @@ class Data:
     features: dict = field(default_factory=dict)    # split name -> tuple of float32 tensors
 
 
-def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, representation=None) -> Data:
+def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, representation=None, *,
+                 features: bool = True) -> Data:
     """The data set of a config, split by person, aligned on the training people, with features.
 
     ``pipeline`` and ``representation`` (from a checkpoint) are used instead of fitting new ones.
+    ``features=False`` leaves the network inputs out (``Data.features`` empty): enough to evaluate a
+    loaded model, which computes its own inputs, in a fraction of the time.
     """
     ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
                          n_expressions=cfg.n_expressions)
@@ -192,7 +195,8 @@ def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, represe
         representation = make_representation(cfg.representation, dr=pipeline.dr, refine=cfg.refine,
                                               weights=pipeline.basis.mass).fit(P_train)
     data = Data(ds.faces, meshes, alignment, pipeline, representation)
-    data.features = {name: network_inputs(cfg.model, pipeline, representation, P) for name, P in meshes.items()}
+    if features:
+        data.features = {name: network_inputs(cfg.model, pipeline, representation, P) for name, P in meshes.items()}
     return data
 
 
@@ -620,18 +624,29 @@ def _write_history(out, history):
     atomic_write(out / "history.csv", write)
 
 
-def read_history(out) -> dict:
-    """A run's ``history.csv`` as {column: float array}."""
-    with open(Path(out) / "history.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+def read_history(source) -> dict:
+    """A loss history as {column: float array}.
+
+    ``source`` is a run directory (its ``history.csv``) or a loaded model, whose checkpoint carries
+    the history of the run it came from (``model.info["history"]``; shipped models too).
+    """
+    if isinstance(source, MeshModel):
+        rows = (getattr(source, "info", None) or {}).get("history")
+        if not rows:
+            raise ValueError("this model carries no training history (it was not loaded from a checkpoint)")
+    else:
+        with open(Path(source) / "history.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-def plot_history(out, ax=None):
-    """Plot a run's training and validation L1 per epoch (log scale); saves ``losses.png`` if no ax."""
-    import matplotlib
+def plot_history(source, ax=None, title=None):
+    """Plot training and validation L1 per epoch (log scale) of a run directory or a loaded model.
+
+    Without ``ax``, a run directory's plot is saved as its ``losses.png``.
+    """
     import matplotlib.pyplot as plt
-    h = read_history(out)
+    h = read_history(source)
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -643,10 +658,12 @@ def plot_history(out, ax=None):
     ax.set_xlabel("epoch")
     ax.set_ylabel("L1 (de-normalised units)")
     ax.legend(fontsize=8)
-    ax.set_title(Path(out).name)
-    if own:
+    if title is None:
+        title = "" if isinstance(source, MeshModel) else Path(source).name
+    ax.set_title(title)
+    if own and not isinstance(source, MeshModel):
         fig.tight_layout()
-        fig.savefig(Path(out) / "losses.png", dpi=110)
+        fig.savefig(Path(source) / "losses.png", dpi=110)
         plt.close(fig)
     return ax
 
@@ -655,7 +672,7 @@ def plot_history(out, ax=None):
 # evaluation
 
 
-def evaluate(model: MeshModel, meshes: dict, faces, *, pca_components: int | None = None,
+def evaluate(model: MeshModel, meshes: dict, faces, *, splits=None, pca_components: int | None = None,
              refine=None) -> dict:
     """L1 and DAME of a model on aligned meshes, beside the mean face and PCA of the same latent size.
 
@@ -665,6 +682,8 @@ def evaluate(model: MeshModel, meshes: dict, faces, *, pca_components: int | Non
     meshes : dict of name -> (B, n, 3) aligned meshes
         Must contain "train" (PCA and the mean are fitted on it).
     faces : (m, 3) int array
+    splits : sequence of str, optional
+        The splits to measure (all of ``meshes`` by default); "train" fits the references either way.
     pca_components : int, optional
         PCA size; the model's total latent size (64 for the paper's 8 x 8) by default.
     refine : int, optional
@@ -682,8 +701,12 @@ def evaluate(model: MeshModel, meshes: dict, faces, *, pca_components: int | Non
         pca_components = _latent_size(model)
     pca_components = min(pca_components, train.shape[0] - 1)
     mean_x, comps = pca_fit(train.reshape(len(train), -1), pca_components)
+    unknown = sorted(set(splits or ()) - set(meshes))
+    if unknown:
+        raise ValueError(f"splits {unknown} are not among the meshes given ({sorted(meshes)})")
     results = {}
-    for name, P in meshes.items():
+    for name in (meshes if splits is None else splits):
+        P = meshes[name]
         if P.shape[0] == 0:
             continue
         recs = {"model": model.reconstruct(P, refine=refine),
@@ -727,7 +750,7 @@ def ship(run, dest, *, command: str, wall_seconds: float | None = None) -> dict:
             else round(sum(r["seconds"] for r in state["history"]), 1)}
     export_model(run, dest, meta=meta)
     model = load_model(dest)
-    data = prepare_data(cfg, model.pipeline, model.representation)
+    data = prepare_data(cfg, model.pipeline, model.representation, features=False)
     metrics = evaluate(model, {**data.meshes, "unseen": unseen_meshes(model)}, data.faces)
     export_model(run, dest, meta=meta, metrics=metrics)
     return metrics

@@ -21,9 +21,8 @@ def test_a_shipped_model_reproduces_its_recorded_metrics(name):
     model = load_pretrained(name)
     assert model.kind == ("baseline" if name.startswith("baseline") else "dsm")
     cfg = TrainConfig.from_dict(model.config)
-    data = prepare_data(cfg, model.pipeline, model.representation)
-    metrics = evaluate(model, {"test": data.meshes["test"], "train": data.meshes["train"],
-                               "unseen": unseen_meshes(model)}, data.faces)
+    data = prepare_data(cfg, model.pipeline, model.representation, features=False)
+    metrics = evaluate(model, {**data.meshes, "unseen": unseen_meshes(model)}, data.faces, splits=["test", "unseen"])
     for split in ("test", "unseen"):
         for method in ("model", "mean", "pca"):
             for key in ("l1", "dame"):

@@ -9,7 +9,9 @@ import torch
 import dsm_lite.train as train_mod
 from dsm_lite.cli import main
 from dsm_lite.datasets import synthetic_faces
-from dsm_lite.train import CheckpointError, TrainConfig, evaluate, load_model, prepare_data, read_history, train
+from dsm_lite.model import MeshModel
+from dsm_lite.train import (CheckpointError, TrainConfig, evaluate, load_model, plot_history, prepare_data,
+                            read_history, train)
 
 # a tiny model on a small mesh: 12 people x 2 expressions, 600 vertices, three levels
 TINY = dict(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
@@ -186,6 +188,28 @@ def test_evaluate_reports_model_mean_and_pca_per_split(run):
         assert set(metrics[split]) == {"model", "mean", "pca"}
         assert metrics[split]["mean"]["l1"] > 0
     assert metrics["train"]["pca"]["l1"] < metrics["train"]["mean"]["l1"]
+    bare = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation, features=False)
+    assert bare.features == {}
+    for split in data.meshes:
+        np.testing.assert_array_equal(bare.meshes[split], data.meshes[split])
+    only_test = evaluate(model, bare.meshes, bare.faces, splits=["test"])
+    assert set(only_test) == {"test", "pca_components"} and only_test["test"] == metrics["test"]
+    with pytest.raises(ValueError, match=r"splits \['tset'\]"):
+        evaluate(model, bare.meshes, bare.faces, splits=["tset"])
+
+
+@pytest.mark.slow
+def test_a_loaded_model_carries_its_history_and_plots_it(run):
+    out, model = run
+    loaded = load_model(out / "best.pt")
+    from_model, from_csv = read_history(loaded), read_history(out)
+    assert from_model.keys() == from_csv.keys()
+    for key in from_csv:
+        np.testing.assert_allclose(from_model[key], from_csv[key], rtol=1e-12)
+    ax = plot_history(loaded, title="shipped")
+    assert ax.get_title() == "shipped" and len(ax.lines) == 4     # train and val L1 of both bands
+    with pytest.raises(ValueError, match="no training history"):
+        read_history(MeshModel(loaded.net, loaded.pipeline, loaded.alignment, loaded.representation, loaded.config))
 
 
 @pytest.mark.parametrize("bad, message", [
