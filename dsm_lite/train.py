@@ -627,13 +627,15 @@ def _write_history(out, history):
 def read_history(source) -> dict:
     """A loss history as {column: float array}.
 
-    ``source`` is a run directory (its ``history.csv``) or a loaded model, whose checkpoint carries
-    the history of the run it came from (``model.info["history"]``; shipped models too).
+    ``source`` is a run directory (its ``history.csv``), a checkpoint file (shipped files too: each
+    carries the history of the run it came from) or a model loaded from one (``model.info``).
     """
     if isinstance(source, MeshModel):
         rows = (getattr(source, "info", None) or {}).get("history")
         if not rows:
             raise ValueError("this model carries no training history (it was not loaded from a checkpoint)")
+    elif Path(source).is_file():
+        rows = read_checkpoint(source)["history"]
     else:
         with open(Path(source) / "history.csv", newline="") as f:
             rows = list(csv.DictReader(f))
@@ -641,7 +643,7 @@ def read_history(source) -> dict:
 
 
 def plot_history(source, ax=None, title=None):
-    """Plot training and validation L1 per epoch (log scale) of a run directory or a loaded model.
+    """Plot training and validation L1 per epoch (log scale); ``source`` as in :func:`read_history`.
 
     Without ``ax``, a run directory's plot is saved as its ``losses.png``.
     """
@@ -659,9 +661,9 @@ def plot_history(source, ax=None, title=None):
     ax.set_ylabel("L1 (de-normalised units)")
     ax.legend(fontsize=8)
     if title is None:
-        title = "" if isinstance(source, MeshModel) else Path(source).name
+        title = "" if isinstance(source, MeshModel) else Path(source).stem
     ax.set_title(title)
-    if own and not isinstance(source, MeshModel):
+    if own and not isinstance(source, MeshModel) and Path(source).is_dir():
         fig.tight_layout()
         fig.savefig(Path(source) / "losses.png", dpi=110)
         plt.close(fig)

@@ -202,10 +202,11 @@ def test_evaluate_reports_model_mean_and_pca_per_split(run):
 def test_a_loaded_model_carries_its_history_and_plots_it(run):
     out, model = run
     loaded = load_model(out / "best.pt")
-    from_model, from_csv = read_history(loaded), read_history(out)
-    assert from_model.keys() == from_csv.keys()
-    for key in from_csv:
-        np.testing.assert_allclose(from_model[key], from_csv[key], rtol=1e-12)
+    from_csv = read_history(out)
+    for other in (read_history(loaded), read_history(out / "last.pt")):
+        assert other.keys() == from_csv.keys()
+        for key in from_csv:
+            np.testing.assert_allclose(other[key], from_csv[key], rtol=1e-12)
     ax = plot_history(loaded, title="shipped")
     assert ax.get_title() == "shipped" and len(ax.lines) == 4     # train and val L1 of both bands
     with pytest.raises(ValueError, match="no training history"):
