@@ -45,13 +45,14 @@ bench: install
 	$(BIN)/python benchmarks/bench_datasets.py
 	$(BIN)/python benchmarks/bench_train.py
 
-# Train (or resume) the three shipped models one after another in runs/ (hours on two cores);
-# each run continues exactly where it stopped. Ship them with `dsm-lite ship runs/NAME NAME`.
-SHIPPED := dsm-gamma1.0:--gamma=1.0 dsm-gamma0.4:--gamma=0.4 baseline-euclidean-std:--model=baseline
+# Train (or resume) the three shipped models one after another in runs/ and ship each
+# (dsm_lite/pretrained/NAME.pt and .json); hours on two cores. Each run continues exactly where it
+# stopped. Epoch budgets from the validation curves (README, "Shipped models").
+SHIPPED := dsm-gamma1.0:--gamma=1.0:110 dsm-gamma0.4:--gamma=0.4:110 baseline-euclidean-std:--model=baseline:120
 train-shipped: install
-	for spec in $(SHIPPED); do name=$${spec%%:*}; flag=$${spec#*:}; \
-	  $(BIN)/dsm-lite train --out runs/$$name --resume $$flag --n-meshes 1000 --lr 1e-3 --epochs 300 \
-	    --threads 2 --quiet || exit 1; done
+	for spec in $(SHIPPED); do name=$${spec%%:*}; rest=$${spec#*:}; flag=$${rest%%:*}; epochs=$${rest#*:}; \
+	  $(BIN)/dsm-lite train --out runs/$$name --resume $$flag --n-meshes 1000 --lr 1e-3 --epochs $$epochs \
+	    --threads 2 --quiet && $(BIN)/dsm-lite ship runs/$$name $$name || exit 1; done
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

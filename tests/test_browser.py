@@ -305,11 +305,11 @@ def test_notebook_03_refine_and_noise_sliders_redraw_the_damage_in_jupyterlab(ju
 def test_notebook_04_face_slider_shows_another_reconstruction_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
     page = lab_page
     with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
-        # The one live view: [test face, reconstruction, its DAME map], after a short training run.
+        # The one live view: [test face, the shipped DSM model's reconstruction, its DAME map].
         (view,) = run_project_notebook(page, jupyter_lab, "04_vgae_training.ipynb", 1, timeout=480)
         before = element_pixels(view)
         third = before.shape[1] // 3
         assert all(drawn_fraction(before[:, j * third:(j + 1) * third]) > 0.05 for j in range(3))
-        readout = move_slider(page, "face", view, fraction=0.5)   # track 0 .. 19
-        assert 5 <= readout <= 19, readout
+        readout = move_slider(page, "face", view, fraction=0.5)   # track 0 .. 99
+        assert 30 <= readout <= 70, readout
         wait_for_change(view, before, min_fraction=0.02)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dsm_lite.editing import PRETRAINED, PRETRAINED_DIR, decode, encode, load_pretrained
+from dsm_lite.editing import PRETRAINED, decode, encode, load_pretrained
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.train import TrainConfig, prepare_data, train
 
@@ -23,9 +23,9 @@ def test_unknown_names_list_the_shipped_ones():
 
 
 @pytest.mark.parametrize("name", PRETRAINED)
-def test_a_missing_shipped_model_says_how_to_make_it(name):
-    if (PRETRAINED_DIR / f"{name}.pt").is_file():
-        pytest.skip(f"{name} is shipped; tests/test_pretrained.py checks it")
+def test_a_missing_shipped_model_says_how_to_make_it(name, tmp_path, monkeypatch):
+    import dsm_lite.editing
+    monkeypatch.setattr(dsm_lite.editing, "PRETRAINED_DIR", tmp_path)     # an installation without the files
     with pytest.raises(FileNotFoundError, match="Shipped models"):
         load_pretrained(name)
 
