@@ -6,7 +6,10 @@
    ``loop_decode`` below: one one-ring fit, SVD and rotation conversion per vertex, one sparse
    solve per mesh). The loop runs on a few meshes and its time per mesh is compared; both give
    the same features and meshes (checked here, and in tests/test_dr.py on a small mesh). The
-   default decode, with ``DEFAULT_REFINE`` steps, is timed on a tenth of the meshes.
+   default decode, with ``DEFAULT_REFINE`` steps, is timed on a tenth of the meshes, against the
+   same fixed-point steps taken literally (``refine_the_long_way``: every step re-encodes to
+   features and decodes them, where ``decode`` skips the feature round trip wherever it is the
+   identity).
 2. DAME of 200 mesh pairs (each face against its DR round trip), in one batched call and one
    pair at a time.
 
@@ -154,6 +157,9 @@ def main():
     few = max(1, B // 10)
     rec_refined, t_refine = timed(dr.decode, features[:few], refine=DEFAULT_REFINE)
     t_refine /= few
+    rec_long, t_long = timed(refine_the_long_way, dr, features[:few], DEFAULT_REFINE)
+    t_long /= few
+    long_diff = float(np.abs(rec_long - rec_refined).max())
 
     loop, t_loop_setup = timed(LoopDR, mean, F, dr.edges, dr.weights, dr.normal_weight)
     loop_enc, loop_dec, feat_diff, rec_diff = [], [], 0.0, 0.0
@@ -199,7 +205,9 @@ def main():
          f"{loop_total / ours_total:.0f}× faster"),
         (f"DR encode + decode, {B} meshes (s)", f"{B * loop_total:.0f} (extrapolated)",
          f"{B * ours_total:.2f}", ""),
-        (f"decode with refine={DEFAULT_REFINE} (the default), per mesh (ms)", "", f"{ms * t_refine:.1f}", ""),
+        (f"decode with refine={DEFAULT_REFINE} (the default), per mesh (ms); baseline: every step re-encodes "
+         f"through the features", f"{ms * t_long:.1f}", f"{ms * t_refine:.1f}", f"{t_long / t_refine:.0f}× faster"),
+        ("refined decode, the long way vs dsm_lite: max position difference", "", f"{long_diff:.1e}", ""),
         ("loop vs vectorised: max feature / position difference", "", f"{feat_diff:.1e} / {rec_diff:.1e}", ""),
         (f"DAME, {B} pairs in one call, per pair (ms)", "", f"{ms * t_dame_batch:.2f}", ""),
         ("DAME, one pair per call (ms)", "", f"{ms * t_dame_single:.2f}", ""),
@@ -214,6 +222,17 @@ def main():
           f"from the mean without refinement, {100 * refined_err:.1f} % with refine={DEFAULT_REFINE} on "
           f"the first {few} meshes. DAME × 10² of the faces rebuilt with that round trip: "
           f"mean {100 * values.mean():.3f}, max {100 * values.max():.3f}.")
+
+
+def refine_the_long_way(dr, features, refine):
+    """decode's fixed-point refinement with dec(enc(x)) taken literally: polar decomposition,
+    rotation vectors and the stretch projection at every vertex in every step (the baseline)."""
+    centroid = dr._centre(None, features.shape[:-2])[:, None, :]
+    target = dr._decode(features, centroid)
+    x = target
+    for _ in range(refine):
+        x = x + (target - dr._decode(dr._encode(x), centroid))
+    return x
 
 
 if __name__ == "__main__":

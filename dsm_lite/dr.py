@@ -220,6 +220,33 @@ def _proper_stretch(features):
     return out
 
 
+def _re_encoded_gradients(T):
+    """``features_to_gradients(_proper_stretch(gradients_to_features(T)))``, doing the work only where
+    it is not the identity.
+
+    With ``T = R S`` (:func:`polar_decomposition`) the round trip rebuilds ``R`` from its rotation
+    vector and ``S`` from its upper triangle, so it returns ``T`` itself (to rounding) unless the
+    stretch is projected: the eigenvalues of ``S`` are the singular values of ``T``, the smallest
+    with the sign of ``det T``, so ``T`` passes unchanged exactly where ``det T > 0`` and
+    ``TᵀT - STRETCH_FLOOR² I`` is positive definite (Sylvester's leading minors). Only the other
+    matrices, mirrored or nearly singular fits, pay for the decomposition. This is what makes the
+    refinement steps of :meth:`DeformationRepresentation.decode` cheap.
+    """
+    c0, c1, c2 = T[..., :, 0], T[..., :, 1], T[..., :, 2]
+    det = np.einsum("...i,...i->...", c0, np.cross(c1, c2))
+    g00, g01, g02 = (c0 * c0).sum(-1), (c0 * c1).sum(-1), (c0 * c2).sum(-1)
+    g11, g12, g22 = (c1 * c1).sum(-1), (c1 * c2).sum(-1), (c2 * c2).sum(-1)
+    floor = STRETCH_FLOOR ** 2
+    a, d, g = g00 - floor, g11 - floor, g22 - floor
+    minor3 = a * (d * g - g12 * g12) - g01 * (g01 * g - g12 * g02) + g02 * (g01 * g12 - d * g02)
+    bad = ~((det > 0) & (a > 0) & (a * d - g01 * g01 > 0) & (minor3 > 0))
+    if not bad.any():
+        return T
+    out = T.copy()
+    out[bad] = features_to_gradients(_proper_stretch(gradients_to_features(T[bad])))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # reference-mesh quantities
 
@@ -664,8 +691,8 @@ class DeformationRepresentation:
         def run(f, c):
             target = self._decode(f, c)
             x = target
-            for _ in range(int(refine)):
-                x = x + (target - self._decode(self._encode(x), c))
+            for _ in range(int(refine)):    # dec(enc(x)) without the feature round trip's identity work
+                x = x + (target - self._integrate(_re_encoded_gradients(self._gradients(x)), c))
             return x
 
         return self._batched(features, run, 3, centre)

@@ -498,6 +498,40 @@ def test_the_mirrored_cone_tip_decodes_with_its_stretch_projected(mirrored_cone)
     assert np.abs(dr.decode(f, refine=0) - expected).max() < 1e-13
 
 
+def full_re_encoding(T):
+    """What a refinement step's dec(enc(x)) integrates, the long way: polar, features, projection, back."""
+    return features_to_gradients(dr_module._proper_stretch(gradients_to_features(T)))
+
+
+def test_re_encoding_shortcut_equals_the_full_feature_round_trip():
+    rng = np.random.default_rng(12)
+    Q = Rotation.random(600, random_state=13).as_matrix()
+    sigma = rng.uniform(0.5, 1.5, (600, 3))
+    sigma[:100, 2] *= -1                                        # mirrored
+    sigma[100:200, 2] = rng.uniform(0.0, 2 * STRETCH_FLOOR, 100)  # nearly singular, about the floor
+    sigma[200:220] = STRETCH_FLOOR * np.array([1.0, 1.0, 1.0 - 1e-9])   # just below the floor
+    W = Rotation.random(600, random_state=14).as_matrix()
+    T = (Q * sigma[:, None, :]) @ W
+    fast, slow = dr_module._re_encoded_gradients(T), full_re_encoding(T)
+    assert np.abs(fast - slow).max() < 1e-12
+    changed = ~np.isclose(slow, T, rtol=0, atol=1e-12).all(axis=(1, 2))
+    assert changed[:100].all() and not changed[220:].any()      # only the improper ones are projected
+    assert np.shares_memory(dr_module._re_encoded_gradients(T[300:]), T[300:])   # nothing to do: no copy
+
+
+def test_refinement_equals_the_fixed_point_iteration_written_out(face):
+    _, mean, _, high, dr = face
+    rng = np.random.default_rng(15)
+    f = dr.encode(high[:2]) + rng.standard_normal((2, len(mean), 9))   # wild, as an untrained network's
+    target = dr.decode(f, refine=0)
+    x = target
+    for _ in range(3):
+        x = x + (target - dr.decode(dr.encode(x), refine=0))
+    assert relative(dr.decode(f, refine=3), x) < 1e-12
+    T = dr.deformation_gradients(x)
+    assert (~np.isclose(full_re_encoding(T), T, rtol=0, atol=1e-9).all(axis=(-1, -2))).sum() > 100   # mirrored fits
+
+
 # --------------------------------------------------------------------------------------------
 # bad input
 
