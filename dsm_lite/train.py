@@ -652,10 +652,13 @@ def plot_history(source, ax=None, title=None):
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(6, 3.5))
+    bands = []                                      # one colour per band, solid training, dashed validation
     for key in h:
         if "_l1" in key:
+            band = key.split("_l1", 1)[1]
+            bands += [band] if band not in bands else []
             style = "-" if key.startswith("train") else "--"
-            ax.plot(h["epoch"], h[key], style, label=key.replace("_", " "))
+            ax.plot(h["epoch"], h[key], style, color=f"C{bands.index(band)}", label=key.replace("_", " "))
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("L1 (de-normalised units)")

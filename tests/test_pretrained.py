@@ -14,8 +14,7 @@ MAX_BYTES = 20_000_000
 @pytest.mark.parametrize("name", PRETRAINED)
 def test_a_shipped_model_reproduces_its_recorded_metrics(name):
     path = PRETRAINED_DIR / f"{name}.pt"
-    if not path.is_file():
-        pytest.skip(f"{name} is not shipped yet (README: Shipped models)")
+    assert path.is_file(), f"{name} is not in {PRETRAINED_DIR} (README: Shipped models)"
     assert path.stat().st_size < MAX_BYTES
     recorded = json.loads(path.with_suffix(".json").read_text())
     model = load_pretrained(name)
