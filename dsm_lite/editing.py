@@ -1,19 +1,30 @@
-"""Latent codes of meshes and meshes of latent codes: the shipped models and their interface.
+"""Latent codes of meshes and meshes of latent codes: the shipped models, their interface, and the
+multi-frequency edits built on it.
+
+Plain functions on arrays, so the tests call them without a browser: encode meshes to
+``(z_low, z_high)``, decode codes to meshes (decoders, DR inverse, final assembly), move one band's
+code along a direction while keeping the other (:func:`edit_band` with :func:`band_directions` or
+:func:`latent_unit`), and interpolate two faces with separate weights for the bands
+(:func:`interpolation_grid`, against :func:`vertex_interpolation`).
 
 Used in: notebooks/04_vgae_training.ipynb
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from dsm_lite._checks import check_int
 from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
 from dsm_lite.train import load_model
 
-__all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode", "reconstruction_frame"]
+__all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode", "reconstruction_frame",
+           "BANDS", "BandDirections", "band_directions", "latent_unit", "edit_band", "interpolate_codes",
+           "interpolation_grid", "vertex_interpolation"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -107,3 +118,133 @@ def reconstruction_frame(model: MeshModel, P, index, refine=None):
     damage = dame_vertex_map(face, rec, model.faces) * 1e2
     zeros = np.zeros_like(damage)
     return np.stack([face, rec, rec]), np.stack([zeros, zeros, damage])
+
+
+# --------------------------------------------------------------------------------------------
+# editing: one band's code moved, the other kept
+
+#: The two codes a model answers with, in the order ``encode`` returns them.
+BANDS = ("low", "high")
+
+
+def _band(band):
+    if band not in BANDS:
+        raise ValueError(f"band must be one of {BANDS}, got {band!r}")
+    return BANDS.index(band)
+
+
+@dataclass(frozen=True)
+class BandDirections:
+    """Principal directions of one band's codes over a set of meshes, by decreasing variance.
+
+    ``mean`` (n_latent, c) is the codes' mean, ``directions`` (k, n_latent, c) orthonormal (as
+    flattened vectors), ``std`` (k,) the codes' standard deviation along each.
+    """
+
+    band: str
+    mean: np.ndarray
+    directions: np.ndarray
+    std: np.ndarray
+
+    def __len__(self):
+        return len(self.directions)
+
+    def step(self, i, amount: float):
+        """Direction ``i`` scaled to ``amount`` standard deviations of the codes along it."""
+        i = check_int(i, "i", 0, len(self) - 1)
+        return float(amount) * self.std[i] * self.directions[i]
+
+
+def band_directions(model: MeshModel, P, band: str, n_directions: int | None = None) -> BandDirections:
+    """Principal directions of one band's codes over meshes ``P`` (the training split, as a rule).
+
+    Parameters
+    ----------
+    model : MeshModel
+    P : (B, n, 3) float array
+        Aligned meshes; B >= 2.
+    band : {"low", "high"}
+        Which code. For a baseline model, which half of its single code (``encode``'s Notes).
+    n_directions : int, optional
+        How many to keep (all ``min(B - 1, n_latent * c)`` by default).
+
+    Returns
+    -------
+    BandDirections
+    """
+    from dsm_lite.difficulty import pca_fit
+    k = _band(band)
+    codes = encode(model, np.asarray(P, dtype=np.float64))[k]
+    if codes.ndim != 3 or len(codes) < 2:
+        raise ValueError(f"P must hold at least 2 meshes (B, n, 3), got shape {np.shape(P)}")
+    X = codes.reshape(len(codes), -1)
+    most = min(len(X) - 1, X.shape[1])
+    n_directions = most if n_directions is None else check_int(n_directions, "n_directions", 1, most)
+    mean, comps = pca_fit(X, n_directions)
+    std = np.sqrt(((X - mean) @ comps.T).var(axis=0, ddof=1))
+    return BandDirections(band, mean.reshape(codes.shape[1:]), comps.reshape((-1,) + codes.shape[1:]), std)
+
+
+def latent_unit(z, vertex: int, channel: int):
+    """The unit code with a one at latent ``vertex``, ``channel`` and zeros elsewhere, shaped like one code of ``z``."""
+    shape = np.shape(z)[-2:]
+    unit = np.zeros(shape)
+    unit[check_int(vertex, "vertex", 0, shape[0] - 1), check_int(channel, "channel", 0, shape[1] - 1)] = 1.0
+    return unit
+
+
+def edit_band(z_low, z_high, band: str, delta):
+    """Codes with ``delta`` added to one band's code and the other band's code unchanged.
+
+    ``delta`` has one code's shape (n_latent, c) (for example ``BandDirections.step(i, amount)`` or
+    ``amount * latent_unit(z, vertex, channel)``) and is added to every code of a batch.
+    Returns new arrays ``(z_low, z_high)``; decode them with :func:`decode`.
+    """
+    z = [np.array(z_low, dtype=np.float64), np.array(z_high, dtype=np.float64)]
+    k = _band(band)
+    delta = np.asarray(delta, dtype=np.float64)
+    if delta.shape != z[k].shape[-2:]:
+        raise ValueError(f"delta must have one code's shape {z[k].shape[-2:]}, got {delta.shape}")
+    if not np.isfinite(delta).all():
+        raise ValueError("delta must be finite, got NaN or infinite entries")
+    z[k] = z[k] + delta
+    return z[0], z[1]
+
+
+def interpolate_codes(codes_1, codes_2, alpha, beta):
+    """``Z(α, β)``: the low band's code ``(1 - β) Z₁ˡ + β Z₂ˡ``, the high band's ``(1 - α) Z₁ʰ + α Z₂ʰ``.
+
+    ``codes_1``, ``codes_2`` are ``(z_low, z_high)`` pairs of single codes (n_latent, c); ``alpha``
+    weighs the high band (detail) and ``beta`` the low band (shape), as in DESIGN.md 3.8. Weights
+    outside [0, 1] extrapolate.
+    """
+    (l1, h1), (l2, h2) = codes_1, codes_2
+    alpha, beta = float(alpha), float(beta)
+    if not (np.isfinite(alpha) and np.isfinite(beta)):
+        raise ValueError(f"alpha and beta must be finite, got {alpha!r}, {beta!r}")
+    return (1 - beta) * np.asarray(l1) + beta * np.asarray(l2), (1 - alpha) * np.asarray(h1) + alpha * np.asarray(h2)
+
+
+def interpolation_grid(model: MeshModel, P_1, P_2, alphas, betas, refine=None):
+    """Decoded meshes of ``Z(α, β)`` between two faces, one row per ``β`` (shape), one column per ``α`` (detail).
+
+    Returns a (len(betas), len(alphas), n, 3) array in the aligned frame; the whole grid is
+    decoded as one batch. See :func:`vertex_interpolation` for the comparison in vertex space.
+    """
+    codes_1, codes_2 = encode(model, P_1), encode(model, P_2)
+    if codes_1[0].ndim != 2 or codes_2[0].ndim != 2:
+        raise ValueError(f"P_1 and P_2 must be single meshes (n, 3), got {np.shape(P_1)} and {np.shape(P_2)}")
+    alphas, betas = np.atleast_1d(np.asarray(alphas, dtype=np.float64)), np.atleast_1d(np.asarray(betas, dtype=np.float64))
+    grid = [interpolate_codes(codes_1, codes_2, a, b) for b in betas for a in alphas]
+    z_low, z_high = np.stack([g[0] for g in grid]), np.stack([g[1] for g in grid])
+    P = decode(model, z_low, z_high, refine=refine)
+    return P.reshape(len(betas), len(alphas), *P.shape[1:])
+
+
+def vertex_interpolation(P_1, P_2, t):
+    """``(1 - t) P_1 + t P_2`` for each weight in ``t``: (len(t), n, 3), or (n, 3) for a scalar ``t``."""
+    P_1, P_2 = np.asarray(P_1, dtype=np.float64), np.asarray(P_2, dtype=np.float64)
+    if P_1.shape != P_2.shape:
+        raise ValueError(f"P_1 and P_2 must have the same shape, got {P_1.shape} and {P_2.shape}")
+    t = np.asarray(t, dtype=np.float64)
+    return (1 - t[..., None, None]) * P_1 + t[..., None, None] * P_2

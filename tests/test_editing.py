@@ -68,3 +68,97 @@ def test_reconstruction_frame_shows_face_reconstruction_and_its_damage(model):
     assert scalars[2].max() > 0
     with pytest.raises(ValueError, match=r"index must be in \[0, 3\], got 7"):
         reconstruction_frame(m, P, 7)
+
+
+# --------------------------------------------------------------------------------------------
+# band edits and interpolation
+
+
+@pytest.fixture(scope="module")
+def test_meshes(model):
+    m, cfg = model
+    data = prepare_data(cfg, m.pipeline, m.representation, features=False)
+    return data.meshes["train"], data.meshes["test"]
+
+
+@pytest.mark.slow
+def test_band_directions_are_orthonormal_and_ordered_by_variance(model, test_meshes):
+    from dsm_lite.editing import band_directions
+    m, _ = model
+    train_meshes, _ = test_meshes
+    for band, k in (("low", 0), ("high", 1)):
+        d = band_directions(m, train_meshes, band)
+        codes = encode(m, train_meshes)[k].reshape(len(train_meshes), -1)
+        flat = d.directions.reshape(len(d), -1)
+        assert len(d) == min(len(codes) - 1, codes.shape[1])
+        np.testing.assert_allclose(flat @ flat.T, np.eye(len(d)), atol=1e-10)
+        np.testing.assert_allclose(d.mean.ravel(), codes.mean(axis=0))
+        assert np.all(np.diff(d.std) <= 1e-12) and d.std[0] > 0
+        # the std along each direction, by a plain loop
+        for i in range(len(d)):
+            np.testing.assert_allclose(d.std[i], np.std((codes - codes.mean(0)) @ flat[i], ddof=1), rtol=1e-10)
+        assert np.linalg.norm(d.step(0, 2.0)) == pytest.approx(2.0 * d.std[0])
+    assert len(band_directions(m, train_meshes, "high", n_directions=3)) == 3
+
+
+@pytest.mark.slow
+def test_a_band_edit_moves_only_that_band_s_code(model, test_meshes):
+    from dsm_lite.editing import edit_band, latent_unit
+    m, _ = model
+    z_low, z_high = encode(m, test_meshes[1][:2])
+    unit = latent_unit(z_low, 3, 1)
+    assert unit.shape == z_low.shape[1:] and unit.sum() == 1 and unit[3, 1] == 1
+    low2, high2 = edit_band(z_low, z_high, "low", 0.5 * unit)
+    np.testing.assert_array_equal(high2, z_high)
+    np.testing.assert_allclose(low2 - z_low, np.broadcast_to(0.5 * unit, z_low.shape))
+    low3, high3 = edit_band(z_low, z_high, "high", np.zeros_like(unit))
+    np.testing.assert_array_equal(low3, z_low)
+    np.testing.assert_array_equal(decode(m, low3, high3), decode(m, z_low, z_high))
+    assert not np.allclose(decode(m, low2, high2), decode(m, z_low, z_high))
+
+
+@pytest.mark.slow
+def test_interpolation_grid_corners_are_the_two_faces_and_mixed_corners_swap_bands(model, test_meshes):
+    from dsm_lite.editing import interpolate_codes, interpolation_grid, vertex_interpolation
+    m, _ = model
+    P1, P2 = test_meshes[1][0], test_meshes[1][1]
+    c1, c2 = encode(m, P1), encode(m, P2)
+    mid = interpolate_codes(c1, c2, 0.25, 0.75)
+    np.testing.assert_allclose(mid[0], 0.25 * c1[0] + 0.75 * c2[0])       # beta weighs the low band
+    np.testing.assert_allclose(mid[1], 0.75 * c1[1] + 0.25 * c2[1])       # alpha the high band
+    grid = interpolation_grid(m, P1, P2, alphas=[0.0, 1.0], betas=[0.0, 0.5, 1.0])
+    assert grid.shape == (3, 2) + P1.shape
+    np.testing.assert_allclose(grid[0, 0], decode(m, *c1), atol=1e-10)
+    np.testing.assert_allclose(grid[2, 1], decode(m, *c2), atol=1e-10)
+    np.testing.assert_allclose(grid[0, 1], decode(m, c1[0], c2[1]), atol=1e-10)   # shape of 1, detail of 2
+    np.testing.assert_allclose(grid[2, 0], decode(m, c2[0], c1[1]), atol=1e-10)
+    lerp = vertex_interpolation(P1, P2, [0.0, 0.5, 1.0])
+    np.testing.assert_array_equal(lerp[0], P1)
+    np.testing.assert_allclose(lerp[1], 0.5 * (P1 + P2))
+    np.testing.assert_array_equal(vertex_interpolation(P1, P2, 1.0), P2)
+
+
+@pytest.mark.slow
+def test_editing_refuses_bad_input_by_name(model, test_meshes):
+    from dsm_lite.editing import band_directions, edit_band, interpolate_codes, interpolation_grid, latent_unit, vertex_interpolation
+    m, _ = model
+    train_meshes, test = test_meshes
+    z_low, z_high = encode(m, test[:2])
+    with pytest.raises(ValueError, match="band must be one of"):
+        edit_band(z_low, z_high, "middle", np.zeros(z_low.shape[1:]))
+    with pytest.raises(ValueError, match=r"delta must have one code's shape \(8, 4\), got \(4, 8\)"):
+        edit_band(z_low, z_high, "low", np.zeros((4, 8)))
+    with pytest.raises(ValueError, match="delta must be finite"):
+        edit_band(z_low, z_high, "low", np.full(z_low.shape[1:], np.nan))
+    with pytest.raises(ValueError, match="vertex"):
+        latent_unit(z_low, 8, 0)
+    with pytest.raises(ValueError, match="n_directions"):
+        band_directions(m, train_meshes, "low", n_directions=0)
+    with pytest.raises(ValueError, match="at least 2 meshes"):
+        band_directions(m, train_meshes[:1], "low")
+    with pytest.raises(ValueError, match="alpha and beta must be finite"):
+        interpolate_codes((z_low[0], z_high[0]), (z_low[1], z_high[1]), np.nan, 0.0)
+    with pytest.raises(ValueError, match="single meshes"):
+        interpolation_grid(m, test[:2], test[2], [0.0], [0.0])
+    with pytest.raises(ValueError, match="same shape"):
+        vertex_interpolation(test[0], test[0][:10], 0.5)
