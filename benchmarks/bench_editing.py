@@ -1,0 +1,115 @@
+"""Benchmark a slider move of the editor: one band's code edited, then decoded to vertex positions.
+
+A move is ``edit_band`` (the low band's code along one latent entry) followed by ``decode``: both
+decoders, the inverse of the band features (the DR inverse with its refinement steps for the high
+band) and the final assembly. Timed at 3,500 vertices on the shipped ``dsm-gamma1.0`` model and at
+11,500 on an untrained network of the same configuration with a pipeline fitted on 20 faces (the
+time does not depend on the weights), each with refine = 0, 1 and ``DEFAULT_REFINE``, and the
+default against the same refinement steps taken literally (every step re-encodes to DR features and
+decodes them: the baseline, measured in the same run). The network's share is timed separately.
+Beside each refinement count, the DR round trip's error on the high band of held-out faces (10 test
+faces at 3,500, 5 at 11,500), relative to the band's deviation from the mean: what refinement buys.
+Targets: 30 ms at 3,500 and 100 ms at 11,500 vertices per move.
+
+Usage: ``python benchmarks/bench_editing.py [--sizes 3500 11500] [--moves 15] [--threads 1]``
+"""
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+import dsm_lite.dr as dr_module
+from dsm_lite.dr import DEFAULT_REFINE
+from dsm_lite.editing import decode, edit_band, encode, latent_unit, load_pretrained
+from dsm_lite.model import MeshModel
+from dsm_lite.train import TrainConfig, build_net, prepare_data
+
+
+def literal_re_encoding(T):
+    """The feature round trip a refinement step takes literally (polar decomposition at every vertex)."""
+    return dr_module.features_to_gradients(dr_module._proper_stretch(dr_module.gradients_to_features(T)))
+
+
+def model_at(n_vertices):
+    if n_vertices == 3500:
+        model = load_pretrained("dsm-gamma1.0")
+        cfg = TrainConfig.from_dict(model.config)
+        faces = prepare_data(cfg, model.pipeline, model.representation, features=False).meshes["test"][:10]
+        return model, faces, "shipped dsm-gamma1.0"
+    cfg = TrainConfig(model="dsm", n_meshes=20, n_expressions=2, n_vertices=n_vertices, split=(0.5, 0.25, 0.25))
+    data = prepare_data(cfg, features=False)
+    model = MeshModel(build_net(cfg, data.pipeline).eval(), data.pipeline, data.alignment, None, cfg.to_dict())
+    return model, data.meshes["test"], "untrained, same configuration"
+
+
+def median_ms(fn, moves):
+    times = []
+    for i in range(moves):
+        t = time.perf_counter()
+        fn(i)
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def high_band_error(model, faces, refine):
+    pipeline = model.pipeline
+    _, high = pipeline.basis.split(faces - pipeline.mean)
+    high = high + pipeline.mean
+    rec = pipeline.dr.round_trip(high, refine=refine)
+    return float(np.linalg.norm(rec - high) / np.linalg.norm(high - pipeline.mean))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[3500, 11500])
+    parser.add_argument("--moves", type=int, default=15, help="slider moves timed per setting (median taken)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    load_start = os.getloadavg()
+    rows = []
+    for n in args.sizes:
+        model, faces, what = model_at(n)
+        z_low, z_high = encode(model, faces[:1])
+        unit = latent_unit(z_low, 2, 1)
+
+        def move(i, refine):
+            decode(model, *edit_band(z_low, z_high, "low", 0.05 * (i % 7) * unit), refine=refine)
+
+        tl, th = torch.tensor(z_low, dtype=torch.float32), torch.tensor(z_high, dtype=torch.float32)
+        with torch.no_grad():
+            net_ms = median_ms(lambda i: model.net.decode(tl, th), args.moves)
+        for refine in (0, 1, DEFAULT_REFINE):
+            ms = median_ms(lambda i: move(i, refine), args.moves)
+            rows.append((n, what, refine, "dsm_lite", ms, net_ms, high_band_error(model, faces, refine)))
+        fast = dr_module._re_encoded_gradients
+        dr_module._re_encoded_gradients = literal_re_encoding
+        try:
+            literal = median_ms(lambda i: move(i, DEFAULT_REFINE), max(3, args.moves // 3))
+        finally:
+            dr_module._re_encoded_gradients = fast
+        rows.append((n, what, DEFAULT_REFINE, "literal steps (baseline)", literal, net_ms, rows[-1][-1]))
+    load_end = os.getloadavg()
+    print(f"# bench_editing: slider move -> vertex positions (edit_band + decode), {args.threads} thread(s)\n")
+    print(f"machine: {os.cpu_count()} CPUs, load average {load_start[0]:.1f} at start and {load_end[0]:.1f} at "
+          f"end; Python {platform.python_version()}, torch {torch.__version__}\n")
+    print("| vertices | model | refine | form | per move (ms) | of which the network (ms) | high-band DR error | target |")
+    print("|---:|---|---:|---|---:|---:|---:|---|")
+    for n, what, refine, form, ms, net_ms, err in rows:
+        target = 30 if n <= 3500 else 100
+        verdict = "met" if ms <= target else "missed"
+        print(f"| {n:,} | {what} | {refine} | {form} | {ms:.1f} | {net_ms:.1f} | {100 * err:.1f} % | "
+              f"{target} ms: {verdict} |")
+    for n in args.sizes:
+        fast_ms = [r[4] for r in rows if r[0] == n and r[2] == DEFAULT_REFINE and r[3] == "dsm_lite"][0]
+        literal_ms = [r[4] for r in rows if r[0] == n and r[3] != "dsm_lite"][0]
+        print(f"\n{n:,} vertices: the refined move is {literal_ms / fast_ms:.1f}x faster than with literal steps.", end="")
+    print()
+
+
+if __name__ == "__main__":
+    main()
