@@ -138,6 +138,37 @@ def test_residual_weights_are_a_partition_of_unity(small):
     assert (w >= 0).all() and (w[torch.from_numpy(lev.pool == lev.n_fine)] == 0).all()
 
 
+@pytest.mark.parametrize("table", ["pool", "unpool"])
+def test_inference_reuses_parameter_tensors_until_a_parameter_changes(small, table):
+    V, F = small
+    lev = build_hierarchy(F, len(V), n_levels=1, n_latent=None).levels[0]
+    nbr, n_in = (lev.pool, lev.n_fine) if table == "pool" else (lev.unpool, lev.n_coarse)
+    torch.manual_seed(3)
+    block = MeshBlock(nbr, n_in, 3, 3, 5)
+    fresh = MeshBlock(nbr, n_in, 3, 3, 5)
+    x = torch.randn(n_in, 2, 3)
+
+    def reference():          # the same block computed with gradients on: nothing cached
+        return block(x).detach()
+
+    with torch.no_grad():
+        first = block(x)
+        assert block.conv.__dict__["_inference_cache"]                 # filled under no_grad
+        torch.testing.assert_close(first, reference(), rtol=0, atol=0)
+        block.conv.coefficients.mul_(-0.5)                             # an in-place change, as an optimiser makes
+        torch.testing.assert_close(block(x), reference(), rtol=0, atol=0)
+        block.rho.add_(torch.rand_like(block.rho))
+        torch.testing.assert_close(block(x), reference(), rtol=0, atol=0)
+        block.load_state_dict(fresh.state_dict())
+        torch.testing.assert_close(block(x), fresh(x), rtol=0, atol=0)
+    block.double()
+    with torch.no_grad():
+        torch.testing.assert_close(block(x.double()), fresh.double()(x.double()), rtol=0, atol=0)
+    y = block(x.double()).sum()                                         # training: gradients still reach them
+    y.backward()
+    assert block.conv.coefficients.grad.abs().sum() > 0 and block.rho.grad.abs().sum() > 0
+
+
 def test_kl_is_zero_at_the_prior_and_matches_torch_distributions():
     mu, log_sigma = torch.zeros(2, 8, 4), torch.zeros(2, 8, 4)
     assert kl_divergence(mu, log_sigma) == 0

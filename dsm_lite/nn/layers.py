@@ -44,6 +44,25 @@ def gather(x, index):
     return _Gather.apply(x, index)
 
 
+def _cached(module, name, tensors, compute):
+    """``compute()``, reused while no gradient is recorded and ``tensors`` are unchanged.
+
+    Inference (an editor decoding on every slider move) recomputes tensors that depend only on
+    parameters: masked coefficients, their in-major gather, normalised residual weights. Under
+    ``torch.no_grad`` the result is kept on the module, keyed on each tensor's storage and version
+    counter, which every in-place change (an optimiser step, ``load_state_dict``) and every
+    ``.to()`` / ``.double()`` changes. With gradients enabled nothing is cached.
+    """
+    if torch.is_grad_enabled():
+        return compute()
+    key = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors)
+    cache = module.__dict__.setdefault("_inference_cache", {})
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        hit = cache[name] = (key, compute())
+    return hit[1]
+
+
 def _pad_vertex(x):
     """Append the zero vertex that padded neighbourhood slots point to: (n, B, c) -> (n + 1, B, c)."""
     return torch.cat([x, x.new_zeros((1,) + x.shape[1:])], dim=0)
@@ -135,7 +154,7 @@ class VcConv(nn.Module):
         may be passed when the caller has them (the residual branch reuses them).
         """
         B = x.shape[1]
-        c = self.masked_coefficients()
+        c = _cached(self, "c", (self.coefficients, self.mask), self.masked_coefficients)
         if self.order == "gather":
             if gathered is None:
                 gathered = self.gather_neighbours(x)
@@ -149,8 +168,10 @@ class VcConv(nn.Module):
             basis = (x.reshape(-1, self.in_channels) @ self.weight.permute(1, 0, 2).reshape(self.in_channels, -1))
             basis = basis.view(self.n_in, B, self.n_basis, self.out_channels).permute(0, 2, 1, 3)
             basis = basis.reshape(self.n_in, self.n_basis, B * self.out_channels)
-            c_flat = torch.cat([c.reshape(-1, self.n_basis), c.new_zeros(1, self.n_basis)])
-            c_in = gather(c_flat, self.pair_coefficient).view(self.n_in, self.in_width, self.n_basis)
+            def in_major():
+                c_flat = torch.cat([c.reshape(-1, self.n_basis), c.new_zeros(1, self.n_basis)])
+                return gather(c_flat, self.pair_coefficient).view(self.n_in, self.in_width, self.n_basis)
+            c_in = _cached(self, "c_in", (self.coefficients, self.mask), in_major)
             pairs = torch.bmm(c_in, basis).view(-1, B, self.out_channels)
             y = x.new_zeros(self.n_out + 1, B, self.out_channels)
             y.index_add_(0, self.pair_target, pairs)
@@ -212,7 +233,8 @@ class MeshBlock(nn.Module):
             y = torch.nn.functional.elu(y)
         if self.residual:
             n_out, K = self.conv.n_out, self.conv.K
-            r = torch.bmm(self.residual_weights()[:, None, :], gathered.reshape(n_out, K, -1))
+            w = _cached(self, "rho", (self.rho, self.conv.mask), self.residual_weights)
+            r = torch.bmm(w[:, None, :], gathered.reshape(n_out, K, -1))
             r = r.view(n_out, *x.shape[1:])
             if self.linear is not None:
                 r = self.linear(r)
