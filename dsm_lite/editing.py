@@ -24,7 +24,7 @@ from dsm_lite.train import load_model
 
 __all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode", "reconstruction_frame",
            "BANDS", "BandDirections", "band_directions", "latent_unit", "edit_band", "interpolate_codes",
-           "interpolation_grid", "vertex_interpolation"]
+           "interpolation_grid", "vertex_interpolation", "band_leakage"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -248,3 +248,43 @@ def vertex_interpolation(P_1, P_2, t):
         raise ValueError(f"P_1 and P_2 must have the same shape, got {P_1.shape} and {P_2.shape}")
     t = np.asarray(t, dtype=np.float64)
     return (1 - t[..., None, None]) * P_1 + t[..., None, None] * P_2
+
+
+def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None):
+    """How much an edit of one band's code moves the *other* band of the decoded mesh.
+
+    Decodes the codes before and after :func:`edit_band`, splits the change of each mesh into its
+    low and high band with the model's eigenbasis (``basis.split``, linear), and returns, per mesh,
+    the mass-weighted norm of the change in the band *not* edited over that in the band edited:
+    0 is a perfectly separated edit, 1 an edit that moves both bands alike.
+
+    Parameters
+    ----------
+    model : MeshModel
+    z_low, z_high : (B, n_latent, c) float arrays
+    band : {"low", "high"}
+        The band whose code is edited.
+    delta : (n_latent, c) float array
+        The edit (as for :func:`edit_band`).
+    refine : int, optional
+        DR refinement steps of the decoder.
+
+    Returns
+    -------
+    ratio : (B,) float64 array
+
+    Notes
+    -----
+    The final assembly puts the low decoder's output in the low band and the high decoder's in
+    the high band, so the other band moves only through conditioning: the other decoder reading the
+    edited code. With γ = 0 it reads none and the ratio is 0 (to rounding).
+    """
+    k = _band(band)
+    before = decode(model, z_low, z_high, refine=refine)
+    after = decode(model, *edit_band(z_low, z_high, band, delta), refine=refine)
+    parts = model.basis.split(after - before)                 # (low, high) of the change
+    norm = lambda D: np.sqrt(np.einsum("bnc,n,bnc->b", D, model.basis.mass, D))
+    edited, other = norm(parts[k]), norm(parts[1 - k])
+    if np.any(edited == 0):
+        raise ValueError("the edit does not move the band it edits (a zero delta?)")
+    return other / edited

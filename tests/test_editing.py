@@ -162,3 +162,24 @@ def test_editing_refuses_bad_input_by_name(model, test_meshes):
         interpolation_grid(m, test[:2], test[2], [0.0], [0.0])
     with pytest.raises(ValueError, match="same shape"):
         vertex_interpolation(test[0], test[0][:10], 0.5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gamma", [0.0, 1.0])
+def test_band_leakage_is_zero_without_conditioning_and_not_with_it(tmp_path, gamma):
+    from dsm_lite.editing import band_leakage, latent_unit
+    cfg = TrainConfig(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
+                      channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1, gamma=gamma)
+    train(cfg, tmp_path / "run", progress=False)
+    m = load_pretrained(str(tmp_path / "run"))
+    P = prepare_data(cfg, m.pipeline, m.representation, features=False).meshes["test"]
+    z_low, z_high = encode(m, P)
+    for band in ("low", "high"):
+        ratio = band_leakage(m, z_low, z_high, band, 2.0 * latent_unit(z_low, 1, 2))
+        assert ratio.shape == (len(P),)
+        if gamma == 0:
+            assert ratio.max() < 1e-9          # the other decoder never reads the edited code
+        else:
+            assert ratio.min() > 1e-4          # it does, and the other band moves
+    with pytest.raises(ValueError, match="does not move"):
+        band_leakage(m, z_low, z_high, "low", np.zeros(z_low.shape[1:]))
