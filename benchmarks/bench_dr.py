@@ -7,7 +7,7 @@
    solve per mesh). The loop runs on a few meshes and its time per mesh is compared; both give
    the same features and meshes (checked here, and in tests/test_dr.py on a small mesh). The
    default decode, with ``DEFAULT_REFINE`` steps, is timed on a tenth of the meshes, against the
-   same fixed-point steps taken literally (``refine_the_long_way``: every step re-encodes to
+   same fixed-point steps taken literally (``refined_the_long_way``: every step re-encodes to
    features and decodes them, where ``decode`` skips the feature round trip wherever it is the
    identity).
 2. DAME of 200 mesh pairs (each face against its DR round trip), in one batched call and one
@@ -30,6 +30,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.spatial.transform import Rotation
 
+import dsm_lite.dr as dr_module
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
 from dsm_lite.mesh import align
@@ -157,7 +158,7 @@ def main():
     few = max(1, B // 10)
     rec_refined, t_refine = timed(dr.decode, features[:few], refine=DEFAULT_REFINE)
     t_refine /= few
-    rec_long, t_long = timed(refine_the_long_way, dr, features[:few], DEFAULT_REFINE)
+    rec_long, t_long = timed(refined_the_long_way, dr, features[:few])
     t_long /= few
     long_diff = float(np.abs(rec_long - rec_refined).max())
 
@@ -224,15 +225,15 @@ def main():
           f"mean {100 * values.mean():.3f}, max {100 * values.max():.3f}.")
 
 
-def refine_the_long_way(dr, features, refine):
-    """decode's fixed-point refinement with dec(enc(x)) taken literally: polar decomposition,
-    rotation vectors and the stretch projection at every vertex in every step (the baseline)."""
-    centroid = dr._centre(None, features.shape[:-2])[:, None, :]
-    target = dr._decode(features, centroid)
-    x = target
-    for _ in range(refine):
-        x = x + (target - dr._decode(dr._encode(x), centroid))
-    return x
+def refined_the_long_way(dr, features):
+    """The default decode with every refinement step re-encoding to features and decoding them at
+    every vertex (``dsm_lite.dr._feature_round_trip``), as the fixed point is written: the baseline."""
+    fast = dr_module._re_encoded_gradients
+    dr_module._re_encoded_gradients = dr_module._feature_round_trip
+    try:
+        return dr.decode(features, refine=DEFAULT_REFINE)
+    finally:
+        dr_module._re_encoded_gradients = fast
 
 
 if __name__ == "__main__":

@@ -29,11 +29,6 @@ from dsm_lite.model import MeshModel
 from dsm_lite.train import TrainConfig, build_net, prepare_data
 
 
-def literal_re_encoding(T):
-    """The feature round trip a refinement step takes literally (polar decomposition at every vertex)."""
-    return dr_module.features_to_gradients(dr_module._proper_stretch(dr_module.gradients_to_features(T)))
-
-
 def model_at(n_vertices):
     if n_vertices == 3500:
         model = load_pretrained("dsm-gamma1.0")
@@ -87,7 +82,7 @@ def main():
             ms = median_ms(lambda i: move(i, refine), args.moves)
             rows.append((n, what, refine, "dsm_lite", ms, net_ms, high_band_error(model, faces, refine)))
         fast = dr_module._re_encoded_gradients
-        dr_module._re_encoded_gradients = literal_re_encoding
+        dr_module._re_encoded_gradients = dr_module._feature_round_trip   # every step, every vertex
         try:
             literal = median_ms(lambda i: move(i, DEFAULT_REFINE), max(3, args.moves // 3))
         finally:

@@ -220,9 +220,14 @@ def _proper_stretch(features):
     return out
 
 
+def _feature_round_trip(T):
+    """What decoding the features of gradients ``T`` integrates: polar decomposition, rotation
+    vectors, the stretch projection, and back (at every matrix)."""
+    return features_to_gradients(_proper_stretch(gradients_to_features(T)))
+
+
 def _re_encoded_gradients(T):
-    """``features_to_gradients(_proper_stretch(gradients_to_features(T)))``, doing the work only where
-    it is not the identity.
+    """:func:`_feature_round_trip` of ``T``, doing the work only where it is not the identity.
 
     With ``T = R S`` (:func:`polar_decomposition`) the round trip rebuilds ``R`` from its rotation
     vector and ``S`` from its upper triangle, so it returns ``T`` itself (to rounding) unless the
@@ -243,7 +248,7 @@ def _re_encoded_gradients(T):
     if not bad.any():
         return T
     out = T.copy()
-    out[bad] = features_to_gradients(_proper_stretch(gradients_to_features(T[bad])))
+    out[bad] = _feature_round_trip(T[bad])
     return out
 
 

@@ -256,7 +256,9 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     Decodes the codes before and after :func:`edit_band`, splits the change of each mesh into its
     low and high band with the model's eigenbasis (``basis.split``, linear), and returns, per mesh,
     the mass-weighted norm of the change in the band *not* edited over that in the band edited:
-    0 is a perfectly separated edit, 1 an edit that moves both bands alike.
+    0 is a perfectly separated edit, 1 an edit that moves both bands alike. (Both bands are
+    synthesised: ``basis.energy_fractions`` would skip that but finds the high band's energy as a
+    difference, which loses leakages below about 1e-8 to rounding.)
 
     Parameters
     ----------
