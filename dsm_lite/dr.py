@@ -668,9 +668,12 @@ class DeformationRepresentation:
         the error shrinks by :math:`1 - g` per step. On a regular grid its modes are sinusoids,
         and a wavelength of 4 edges (:math:`g \\approx 0.6`) converges in a few steps; on an
         irregular triangulation some modes near the grid scale have :math:`g \\ll 1` and
-        converge slowly. Each step costs one encode and one decode. Notebook 03 measures the
-        error step by step, on the synthetic faces' high band (section 4) and on a grid
-        (section 5), and what the steps cost: that is how ``DEFAULT_REFINE`` was chosen.
+        converge slowly. Each step costs one gradient fit and one solve: re-encoding to features and
+        decoding them gives the fitted gradients back wherever no stretch is projected, so that round
+        trip runs only at mirrored or nearly singular fits (:func:`_re_encoded_gradients`).
+        Notebook 03 measures the error step by step, on the synthetic faces' high band (section
+        4) and on a grid (section 5), and what the steps cost: that is how ``DEFAULT_REFINE`` was
+        chosen.
         ``tests/test_dr.py`` holds both errors to bounds.
 
         **Stretches that are not positive definite.** :math:`T_i = \\exp(r_i) S_i` keeps the
