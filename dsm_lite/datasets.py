@@ -110,6 +110,38 @@ class FaceDataset:
             raise ValueError("this data set stores no rigid poses (it was not generated)")
         return (self.vertices - self.translations[:, None, :]) @ self.rotations
 
+    def with_factors(self, **values) -> "FaceDataset":
+        """The same faces regenerated with some factors changed, each mesh in its own pose.
+
+        Parameters
+        ----------
+        **values : float or (B,) array_like
+            New values by factor name (``SyntheticFaceModel.parameter_names``), e.g.
+            ``age=1.0``: the same people and expressions, older.
+
+        Returns
+        -------
+        FaceDataset
+            New ``vertices`` and ``factors``; everything else shared.
+
+        Raises
+        ------
+        ValueError
+            If the data set was not generated (no ``model``), or for a name or value that
+            :meth:`SyntheticFaceModel.generate` refuses.
+        """
+        if self.model is None or not self.factors:
+            raise ValueError("only generated faces can be regenerated (this data set has no model)")
+        factors = {name: v.copy() for name, v in self.factors.items()}
+        for name, value in values.items():
+            if name not in factors:
+                raise ValueError(f"unknown factor {name!r}; the generator's are {tuple(factors)}")
+            factors[name] = np.broadcast_to(np.asarray(value, dtype=np.float64), (len(self),)).copy()
+        P = self.model.generate(factors)
+        if self.rotations is not None:
+            P = P @ np.swapaxes(self.rotations, 1, 2) + self.translations[:, None, :]
+        return replace(self, vertices=P, factors=factors)
+
     def subset(self, index) -> "FaceDataset":
         """The meshes at ``index`` (an int array or slice) as a new data set sharing the faces."""
         index = np.arange(len(self))[index]

@@ -34,7 +34,8 @@ from dsm_lite.metrics import dame, l1_error
 from dsm_lite.model import DSMNet, MeshModel, WholeMeshNet, network_inputs
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VcConv, build_hierarchy, connectivity_hash
 
-__all__ = ["TrainConfig", "train", "load_model", "export_model", "ship", "unseen_meshes", "evaluate", "prepare_data", "CheckpointError"]
+__all__ = ["TrainConfig", "train", "load_model", "export_model", "ship", "unseen_faces", "unseen_meshes", "evaluate", "prepare_data", "split_datasets",
+           "CheckpointError"]
 
 CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -174,6 +175,15 @@ class Data:
     features: dict = field(default_factory=dict)    # split name -> tuple of float32 tensors
 
 
+def split_datasets(cfg: TrainConfig) -> dict:
+    """A config's data set, split by person: ``{"train", "val", "test"} -> FaceDataset`` (raw poses,
+    with their factors, people and generator), the meshes :func:`prepare_data` aligns."""
+    ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
+                         n_expressions=cfg.n_expressions)
+    return dict(zip(("train", "val", "test"),
+                    (ds.subset(index) for index in train_val_test_split(ds, cfg.split, seed=cfg.split_seed))))
+
+
 def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, representation=None, *,
                  features: bool = True) -> Data:
     """The data set of a config, split by person, aligned on the training people, with features.
@@ -182,19 +192,17 @@ def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, represe
     ``features=False`` leaves the network inputs out (``Data.features`` empty): enough to evaluate a
     loaded model, which computes its own inputs, in a fraction of the time.
     """
-    ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
-                         n_expressions=cfg.n_expressions)
-    parts = dict(zip(("train", "val", "test"), train_val_test_split(ds, cfg.split, seed=cfg.split_seed)))
-    P_train, alignment = align(ds.vertices[parts["train"]])
+    parts = split_datasets(cfg)
+    P_train, alignment = align(parts["train"].vertices)
     meshes = {"train": P_train}
     for name in ("val", "test"):
-        meshes[name] = alignment.align_new(ds.vertices[parts[name]])[0] if parts[name].size else P_train[:0]
+        meshes[name] = alignment.align_new(parts[name].vertices)[0] if len(parts[name]) else P_train[:0]
     if pipeline is None:
-        pipeline = BandPipeline.fit(P_train, ds.faces, cfg.k, refine=cfg.refine)
+        pipeline = BandPipeline.fit(P_train, parts["train"].faces, cfg.k, refine=cfg.refine)
     if cfg.model == "baseline" and representation is None:
         representation = make_representation(cfg.representation, dr=pipeline.dr, refine=cfg.refine,
                                               weights=pipeline.basis.mass).fit(P_train)
-    data = Data(ds.faces, meshes, alignment, pipeline, representation)
+    data = Data(parts["train"].faces, meshes, alignment, pipeline, representation)
     if features:
         data.features = {name: network_inputs(cfg.model, pipeline, representation, P) for name, P in meshes.items()}
     return data
@@ -727,13 +735,19 @@ def evaluate(model: MeshModel, meshes: dict, faces, *, splits=None, pca_componen
 UNSEEN_SEED = 12345
 
 
-def unseen_meshes(model: MeshModel, n_meshes: int = 100):
-    """Aligned meshes of people from a generator seed no model saw (:data:`UNSEEN_SEED`)."""
+def unseen_faces(model: MeshModel, n_meshes: int = 100):
+    """A data set (raw poses, with factors and generator) of people from a generator seed no model
+    saw (:data:`UNSEEN_SEED`), at the model's resolution."""
     cfg = TrainConfig.from_dict(model.config)
     ds = synthetic_faces(n_meshes=n_meshes, n_vertices=cfg.n_vertices, seed=UNSEEN_SEED,
                          n_expressions=cfg.n_expressions)
     model.pipeline.check_faces(ds.faces)
-    return model.align(ds.vertices)
+    return ds
+
+
+def unseen_meshes(model: MeshModel, n_meshes: int = 100):
+    """Aligned meshes of :func:`unseen_faces`."""
+    return model.align(unseen_faces(model, n_meshes).vertices)
 
 
 def ship(run, dest, *, command: str, wall_seconds: float | None = None) -> dict:
