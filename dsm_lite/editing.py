@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from dsm_lite._checks import check_int
+from dsm_lite.mesh import as_real_array, validate_vertices
 from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
 from dsm_lite.train import load_model
 
 __all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode", "reconstruction_frame",
            "BANDS", "BandDirections", "band_directions", "latent_unit", "edit_band", "interpolate_codes",
-           "interpolation_grid", "vertex_interpolation", "band_leakage"]
+           "interpolation_grid", "vertex_interpolation", "band_leakage", "FaceEditor"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -290,3 +291,229 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     if np.any(edited == 0):
         raise ValueError("the edit does not move the band it edits (a zero delta?)")
     return other / edited
+
+
+# --------------------------------------------------------------------------------------------
+# an editing session: the state behind the multi-frequency editor
+
+
+class FaceEditor:
+    """One editing session: a model, a starting face, and amounts along each band's principal directions.
+
+    The state behind :func:`dsm_lite.viewer.band_editor`, kept here as plain arrays so that the
+    tests drive it without a browser. Each band's code of the starting face is moved along the
+    first ``n_directions`` principal directions of that band's codes over ``training_faces``
+    (:func:`band_directions`), by amounts in standard deviations of the codes along each.
+
+    Parameters
+    ----------
+    models : dict of str -> MeshModel
+        The models to switch between (for example the shipped ones, :func:`load_pretrained`),
+        sharing one connectivity: equal ``model.faces`` and vertex count n. The first is selected.
+    faces : (B, n, 3) float array
+        Aligned starting faces to choose from (in the models' frame, like ``prepare_data``'s).
+    training_faces : (T, n, 3) float array
+        Aligned meshes (the training split, as a rule) whose codes give the principal directions,
+        computed once per model and band on the model's first selection; T >= 2.
+    n_directions : int
+        Directions per band, in [1, T - 1] (and at most a code's size, checked on selection).
+    refine : int, optional
+        DR refinement steps of every decode; default: each model's own.
+    face_names : list of B str, optional
+        Names of the starting faces (default "face 0", "face 1", ...).
+
+    Attributes
+    ----------
+    models : dict of str -> MeshModel
+    faces : (B, n, 3) float64 array
+    training_faces : (T, n, 3) float64 array
+    n_directions : int
+    refine : int or None
+    face_names : list of B str
+
+    Notes
+    -----
+    With amounts :math:`a_i` (low band) and :math:`b_i` (high band), principal directions
+    :math:`d_i` and standard deviations :math:`\\sigma_i` of each band's codes, the edited codes of
+    a starting face with codes :math:`(z_\\text{low}, z_\\text{high})` are
+
+    .. math::
+        z'_\\text{low} = z_\\text{low} + \\sum_i a_i \\sigma^\\text{low}_i d^\\text{low}_i, \\qquad
+        z'_\\text{high} = z_\\text{high} + \\sum_i b_i \\sigma^\\text{high}_i d^\\text{high}_i,
+
+    each sum the :meth:`BandDirections.step` of the amounts (:func:`edit_band` adds them). The
+    codes of each (model, face) pair and their decoding (the reconstruction, all amounts zero) are
+    computed once and cached; a change of amounts costs one decode, at the next :meth:`positions`
+    or :meth:`change`, and none while all amounts are zero.
+
+    Used in: notebooks/05_multifrequency_editing.ipynb
+    """
+
+    def __init__(self, models, faces, training_faces, n_directions=3, refine=None, face_names=None):
+        if not isinstance(models, dict) or not models:
+            raise ValueError(f"models must be a non-empty dict name -> MeshModel, got {models!r}")
+        for name, model in models.items():
+            if not isinstance(model, MeshModel):
+                raise ValueError(f"models[{name!r}] must be a MeshModel, got {type(model).__name__}")
+        names = list(models)
+        first = models[names[0]]
+        n = len(first.mean)
+        for name in names[1:]:
+            other = models[name]
+            if len(other.mean) != n or not np.array_equal(other.faces, first.faces):
+                counts = [(len(m.mean), len(m.faces)) for m in (first, other)]
+                detail = ("the same counts but different triangles" if counts[0] == counts[1] else
+                          "{} vertices and {} triangles against {} and {}".format(*counts[0], *counts[1]))
+                raise ValueError(f"models must share one connectivity (model.faces and the vertex count), but "
+                                 f"{names[0]!r} and {name!r} differ: {detail}")
+        self.models = dict(models)
+        self.faces = self._meshes(faces, "faces", n, 1)
+        self.training_faces = self._meshes(training_faces, "training_faces", n, 2)
+        self.n_directions = check_int(n_directions, "n_directions", 1, len(self.training_faces) - 1)
+        self.refine = None if refine is None else check_int(refine, "refine", 0)
+        if face_names is None:
+            face_names = [f"face {i}" for i in range(len(self.faces))]
+        elif isinstance(face_names, str) or len(face_names) != len(self.faces):
+            raise ValueError(f"face_names must hold one name per face ({len(self.faces)}), got {face_names!r}")
+        self.face_names = [str(name) for name in face_names]
+        self._directions = {}   # (model name, band) -> BandDirections
+        self._start = {}        # (model name, face index) -> (z_low, z_high, reconstruction)
+        self._low, self._high = np.zeros(self.n_directions), np.zeros(self.n_directions)
+        self._edited = None     # the decoded edit of the current state, until the state changes
+        self._model_name, self._face_index = names[0], 0
+        self.select()
+
+    @staticmethod
+    def _meshes(P, name, n, at_least):
+        P = validate_vertices(P, name)
+        if P.ndim != 3 or P.shape[1] != n or len(P) < at_least:
+            raise ValueError(f"{name} must be a stack of at least {at_least} aligned meshes (B, {n}, 3) with the "
+                             f"models' {n} vertices, got shape {P.shape}")
+        return P
+
+    @property
+    def model_names(self) -> tuple:
+        """The names of the models, in the order given."""
+        return tuple(self.models)
+
+    @property
+    def model_name(self) -> str:
+        """The name of the selected model."""
+        return self._model_name
+
+    @property
+    def model(self) -> MeshModel:
+        """The selected model."""
+        return self.models[self._model_name]
+
+    @property
+    def face_index(self) -> int:
+        """Which of ``faces`` is the starting face."""
+        return self._face_index
+
+    @property
+    def low(self) -> np.ndarray:
+        """(n_directions,) float64 array: a copy of the low band's amounts, in standard deviations."""
+        return self._low.copy()
+
+    @property
+    def high(self) -> np.ndarray:
+        """(n_directions,) float64 array: a copy of the high band's amounts, in standard deviations."""
+        return self._high.copy()
+
+    def directions(self, band: str) -> BandDirections:
+        """The selected model's principal directions of ``band``'s codes (``n_directions`` of them)."""
+        return self._directions[(self._model_name, BANDS[_band(band)])]
+
+    def select(self, model=None, face=None):
+        """Switch the model and/or the starting face; the amounts are kept.
+
+        Parameters
+        ----------
+        model : str, optional
+            One of :attr:`model_names`; default: keep the selected one.
+        face : int, optional
+            Index into ``faces``; default: keep the selected one.
+
+        Notes
+        -----
+        The first selection of a model computes its principal directions (one encoding of
+        ``training_faces``); the first of a (model, face) pair encodes the face and decodes its
+        reconstruction. Nothing changes if either raises.
+        """
+        name = self._model_name if model is None else model
+        if name not in self.models:
+            raise ValueError(f"model must be one of {self.model_names}, got {model!r}")
+        index = self._face_index if face is None else check_int(face, "face", 0, len(self.faces) - 1)
+        chosen = self.models[name]
+        for band in BANDS:
+            if (name, band) not in self._directions:
+                self._directions[(name, band)] = band_directions(chosen, self.training_faces, band, self.n_directions)
+        if (name, index) not in self._start:
+            z_low, z_high = encode(chosen, self.faces[index])
+            self._start[(name, index)] = (z_low, z_high, decode(chosen, z_low, z_high, refine=self.refine))
+        self._model_name, self._face_index, self._edited = name, index, None
+
+    def set_amounts(self, low=None, high=None):
+        """Set the amounts of one band or both, in standard deviations along each direction.
+
+        Parameters
+        ----------
+        low, high : (n_directions,) float array_like, optional
+            New amounts of the low and the high band, by decreasing variance of the direction;
+            None keeps that band's.
+        """
+        new = {}
+        for band, amounts in (("low", low), ("high", high)):
+            if amounts is None:
+                continue
+            a = as_real_array(amounts, band)
+            if a.shape != (self.n_directions,):
+                raise ValueError(f"{band} must hold one amount per direction, shape ({self.n_directions},), "
+                                 f"got {a.shape}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"{band} amounts must be finite, got {a}")
+            new[band] = a.copy()
+        self._low, self._high = new.get("low", self._low), new.get("high", self._high)
+        if new:
+            self._edited = None
+
+    def reset(self):
+        """All amounts back to zero: :meth:`positions` is the reconstruction again."""
+        self.set_amounts(low=np.zeros(self.n_directions), high=np.zeros(self.n_directions))
+
+    def start(self) -> np.ndarray:
+        """(n, 3) float64 array: the starting face (aligned frame), as given."""
+        return self.faces[self._face_index].copy()
+
+    def reconstruction(self) -> np.ndarray:
+        """(n, 3) float64 array: the selected model's reconstruction of the starting face (all amounts zero)."""
+        return self._start[(self._model_name, self._face_index)][2].copy()
+
+    def _edit(self):
+        if self._edited is None:
+            z_low, z_high, reconstruction = self._start[(self._model_name, self._face_index)]
+            if not (self._low.any() or self._high.any()):
+                self._edited = reconstruction
+            else:
+                low, high = self.directions("low"), self.directions("high")
+                z = edit_band(z_low, z_high, "low", np.tensordot(self._low * low.std, low.directions, axes=1))
+                z = edit_band(*z, "high", np.tensordot(self._high * high.std, high.directions, axes=1))
+                self._edited = decode(self.model, *z, refine=self.refine)
+        return self._edited
+
+    def positions(self) -> np.ndarray:
+        """(n, 3) float64 array: the edited face in the aligned frame (the codes' edit, decoded)."""
+        return self._edit().copy()
+
+    def change(self, raw: bool = False) -> np.ndarray:
+        """(n,) float64 array: how far each vertex of the edited face is from the reconstruction.
+
+        Parameters
+        ----------
+        raw : bool
+            In the raw meshes' units (millimetres for the synthetic faces), dividing the aligned
+            frame's distances by the selected model's alignment scale; default: aligned units.
+        """
+        distance = np.linalg.norm(self._edit() - self._start[(self._model_name, self._face_index)][2], axis=1)
+        return distance / self.model.alignment.scale if raw else distance

@@ -10,7 +10,12 @@ A view is cheap to update: :meth:`MeshViewer.update` assigns new arrays to the e
 by :func:`dsm_lite.render.render_mesh`) in the notebook, so that a page read without a kernel
 (GitHub, nbviewer) still shows the mesh.
 
-Used in: every notebook with a 3D view (``00_synthetic_faces.ipynb`` to ``03_dr_features.ipynb``).
+:func:`band_editor` is the multi-frequency face editor (the state lives in
+:class:`dsm_lite.editing.FaceEditor`), and :func:`mesh_grid` shows a grid of meshes, such as an
+interpolation grid, in one scene.
+
+Used in: every notebook with a 3D view (``00_synthetic_faces.ipynb`` to ``03_dr_features.ipynb``);
+``05_multifrequency_editing.ipynb`` (:func:`band_editor`, :func:`mesh_grid`).
 """
 
 from __future__ import annotations
@@ -21,20 +26,32 @@ import numbers
 
 import ipywidgets as widgets
 import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import pythreejs as three
 from IPython.display import Image, display
 from matplotlib.figure import Figure
 
 from dsm_lite._checks import check_int
-from dsm_lite.mesh import validate_faces, validate_vertices, vertex_normals
-from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, render_mesh, view_rotation
+from dsm_lite.mesh import as_real_array, validate_faces, validate_vertices, vertex_normals
+from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, render_grid, render_mesh, view_rotation
 
-__all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh"]
+__all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh", "CHANGE_CLIM",
+           "BandEditor", "band_editor", "MeshGrid", "mesh_grid"]
 
 #: Vertical field of view of the camera, in degrees.  A narrow angle keeps perspective distortion
 #: small, so the live view looks like the orthographic static picture.
 FOV = 30.0
+
+
+def _label_row(texts, width):
+    """Centred labels side by side over ``width`` pixels, one equal share each."""
+    labels = [
+        widgets.HTML(f"<div style='text-align:center'>{html.escape(str(t))}</div>",
+                     layout=widgets.Layout(width=f"{width / len(texts):.0f}px"))
+        for t in texts
+    ]
+    return widgets.HBox(labels, layout=widgets.Layout(width=f"{width}px"))
 
 
 def _show(widget, snapshot, static):
@@ -68,9 +85,14 @@ class MeshViewer:
     titles : list of B str, optional
         Shown above the canvas, one over each mesh.
     spacing : float, optional
-        Distance between the centres of neighbouring meshes.  Default: 1.15 times the widest mesh.
+        Distance between the centres of neighbouring meshes, along a row and down a column.
+        Default: 1.15 times the widest mesh along rows and 1.15 times the tallest down columns.
     background : str
         Background colour (any CSS colour pythreejs accepts).
+    columns : int, optional
+        Lay the meshes out in rows of ``columns``, filled left to right and top to bottom (the last
+        row may be short).  Default: all B in one row.  Titles need a single row (for a grid,
+        :func:`mesh_grid` labels rows and columns).
 
     Attributes
     ----------
@@ -85,6 +107,8 @@ class MeshViewer:
     faces : (m, 3) int64 array
     offsets : (B, 3) float64 array
         Where each mesh is placed in the scene (see Notes).
+    columns : int
+        Meshes per row.
     cmap : matplotlib Colormap
     clim : (float, float) or None
         Colour limits of the scalars; may be set.
@@ -96,9 +120,11 @@ class MeshViewer:
     -----
     The meshes share one scene, one camera and one ``OrbitControls``, so they turn together when
     the reader drags, and a notebook with many views uses one WebGL context per view (browsers
-    drop contexts beyond about sixteen).  Mesh :math:`b` of :math:`B` is shifted by
-    :math:`((b - (B-1)/2)\\,s, 0, 0) - c` with :math:`s` the spacing and :math:`c` the centre of the
-    bounding box of all meshes.  Normals are area-weighted vertex normals
+    drop contexts beyond about sixteen).  Mesh :math:`b`, in row :math:`r` and column :math:`q` of
+    :math:`R` rows of :math:`Q` columns, is shifted by
+    :math:`((q - (Q-1)/2)\\,s_x, ((R-1)/2 - r)\\,s_y, 0) - c` with :math:`s_x, s_y` the spacings and
+    :math:`c` the centre of the bounding box of all meshes; in one row,
+    :math:`((b - (B-1)/2)\\,s_x, 0, 0) - c`.  Normals are area-weighted vertex normals
     (:func:`dsm_lite.mesh.vertex_normals`), recomputed on every update.  A light is attached to
     the camera from the same direction as :data:`dsm_lite.render.LIGHT`, so the live view and the
     static picture are lit alike.
@@ -125,6 +151,7 @@ class MeshViewer:
         titles=None,
         spacing=None,
         background="white",
+        columns=None,
     ):
         if isinstance(meshes, (list, tuple)):
             shapes = {np.shape(m) for m in meshes}
@@ -138,21 +165,30 @@ class MeshViewer:
         self.faces = validate_faces(faces, n)
         self.cmap = colormap(cmap)
         self._clim = None if clim is None else check_clim(clim)
+        self.columns = B if columns is None else check_int(columns, "columns", 1, B)
+        rows = -(-B // self.columns)
         if titles is not None and len(titles) != B:
             raise ValueError(f"titles must have one entry per mesh ({B}), got {len(titles)}")
+        if titles is not None and rows > 1:
+            raise ValueError(f"titles label one row of meshes, got {rows} rows of {self.columns}; "
+                             f"mesh_grid labels the rows and columns of a grid")
         if width is None:
-            width = 480 if B == 1 else min(320 * B, 960)
+            width = 480 if B == 1 else min(320 * self.columns, 960)
         width, height = (check_int(value, f"{name} (in pixels)", 16) for name, value in
                          (("width", width), ("height", height)))
 
         lo, hi = self._vertices.min(axis=(0, 1)), self._vertices.max(axis=(0, 1))
-        widest = float((self._vertices[..., 0].max(axis=1) - self._vertices[..., 0].min(axis=1)).max())
         if spacing is None:
-            spacing = 1.15 * widest if widest > 0 else 1.0
+            extent = (self._vertices[..., :2].max(axis=1) - self._vertices[..., :2].min(axis=1)).max(axis=0)
+            spacings = np.where(extent > 0, 1.15 * extent, 1.0)    # widest, tallest
         elif not (isinstance(spacing, numbers.Real) and np.isfinite(spacing) and spacing > 0):
             raise ValueError(f"spacing must be a positive number, got {spacing!r}")
-        slots = (np.arange(B) - (B - 1) / 2.0) * float(spacing)
-        self.offsets = np.column_stack([slots, np.zeros(B), np.zeros(B)]) - 0.5 * (lo + hi)
+        else:
+            spacings = np.full(2, float(spacing))
+        row, column = np.divmod(np.arange(B), self.columns)
+        slots = np.column_stack([(column - (self.columns - 1) / 2.0) * spacings[0],
+                                 ((rows - 1) / 2.0 - row) * spacings[1], np.zeros(B)])
+        self.offsets = slots - 0.5 * (lo + hi)
 
         normals = vertex_normals(self._vertices, self.faces)
         index = self.faces.astype(np.uint32).ravel()
@@ -216,14 +252,7 @@ class MeshViewer:
         )
         children = [self.renderer]
         if titles is not None:
-            labels = [
-                widgets.HTML(
-                    f"<div style='text-align:center'>{html.escape(str(t))}</div>",
-                    layout=widgets.Layout(width=f"{width / B:.0f}px"),
-                )
-                for t in titles
-            ]
-            children.insert(0, widgets.HBox(labels, layout=widgets.Layout(width=f"{width}px")))
+            children.insert(0, _label_row(titles, width))
         self.widget = widgets.VBox(children)
         self.width, self.height, self.titles = width, height, None if titles is None else [str(t) for t in titles]
 
@@ -351,9 +380,9 @@ class MeshViewer:
         Returns
         -------
         image : IPython.display.Image
-            PNG of ``width`` x ``height`` pixels, the meshes side by side at one scale under their
-            titles, in the colours the live view shows; displaying it leaves an ``image/png``
-            output in the notebook.
+            PNG of ``width`` x ``height`` pixels, the meshes laid out as in the live view, at one
+            scale, under their titles, in the colours the live view shows; displaying it leaves
+            an ``image/png`` output in the notebook.
 
         Notes
         -----
@@ -367,8 +396,11 @@ class MeshViewer:
         colors = self.colors.astype(np.float64)
         fig = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
         top = 1.0 if self.titles is None else 1.0 - 24.0 / self.height
+        Q = self.columns
+        R = -(-B // Q)
         for b in range(B):
-            ax = fig.add_axes((b / B, 0.0, 1.0 / B, top))
+            r, q = divmod(b, Q)
+            ax = fig.add_axes((q / Q, top * (R - 1 - r) / R, 1.0 / Q, top / R))
             paint = {}
             if self._painted[b]:
                 paint = dict(
@@ -560,3 +592,308 @@ def interactive_mesh(compute, faces, sliders, continuous_update=True, **viewer_k
     ``03_dr_features.ipynb``.
     """
     return InteractiveMesh(compute, faces, sliders, continuous_update=continuous_update, **viewer_kwargs)
+
+
+#: Default colour limits of :func:`band_editor`'s change map, in the raw meshes' units (mm for the
+#: synthetic faces).  Three standard deviations along a shipped DSM model's first low-band
+#: directions move a face by up to about 7-13 mm, along its high-band ones by 1-1.5 mm: 5 mm
+#: shows both, a large shape edit saturating first.
+CHANGE_CLIM = (0.0, 5.0)
+
+
+class BandEditor:
+    """A live view of a :class:`dsm_lite.editing.FaceEditor`: the edited face beside its reconstruction.
+
+    Built by :func:`band_editor`.
+
+    Attributes
+    ----------
+    editor : FaceEditor
+        The session's state; the widgets only set it and show it.
+    viewer : MeshViewer
+        Two meshes: the edited face, coloured by its change from the reconstruction (raw units,
+        ``editor.change(raw=True)``), and the reconstruction (all amounts zero), in clay.
+    sliders : dict of str -> ipywidgets.FloatSlider
+        ``"low 1"`` ... ``"low k"`` then ``"high 1"`` ... ``"high k"``: the amount of each band
+        along its principal direction of that rank (1 the largest variance), in standard deviations.
+    reset_button : ipywidgets.Button
+        All amounts back to zero.
+    face_menu : ipywidgets.Dropdown
+        The starting face (``editor.face_names``); its value is the face index.
+    model_buttons : ipywidgets.ToggleButtons
+        The model (``editor.model_names``).
+    log : ipywidgets.Output
+        Where an error raised while updating is shown (as in :class:`InteractiveMesh`).
+    widget : ipywidgets.VBox
+        Viewer, model and face choice with the reset button, the two bands' sliders, and the log.
+
+    Notes
+    -----
+    Every change costs at most one decode (none while all amounts are zero) and updates the
+    viewer in place (:meth:`MeshViewer.update`).  Resetting, or a failed switch of face or model,
+    sets the widgets back to the editor's state with their callbacks held off, then draws once.
+    """
+
+    def __init__(self, editor, amount_range=3.0, step=0.1, continuous_update=True, **viewer_kwargs):
+        from dsm_lite.editing import FaceEditor  # here, not at the top: it imports torch
+
+        if not isinstance(editor, FaceEditor):
+            raise ValueError(f"editor must be a dsm_lite.editing.FaceEditor, got {type(editor).__name__}")
+        for name, value in (("amount_range", amount_range), ("step", step)):
+            if not (isinstance(value, numbers.Real) and np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number (standard deviations), got {value!r}")
+        self.editor = editor
+        self._quiet = False
+        k, r = editor.n_directions, float(amount_range)
+        panels = {}
+        for band, amounts in (("low", editor.low), ("high", editor.high)):
+            specs = {f"{band} {i + 1}": (-r, r, float(np.clip(a, -r, r)), step) for i, a in enumerate(amounts)}
+            panels[band] = slider_panel(specs, self._moved, continuous_update=continuous_update,
+                                        description_width="4em")
+        self.sliders = {**panels["low"].sliders, **panels["high"].sliders}
+        self.reset_button = widgets.Button(description="Reset", tooltip="all amounts back to zero")
+        self.reset_button.on_click(lambda button: self.reset())
+        self.face_menu = widgets.Dropdown(options=[(name, i) for i, name in enumerate(editor.face_names)],
+                                          value=editor.face_index, description="start face")
+        self.face_menu.observe(lambda change: self._choose(face=change["new"]), names="value")
+        self.model_buttons = widgets.ToggleButtons(options=editor.model_names, value=editor.model_name)
+        self.model_buttons.observe(lambda change: self._choose(model=change["new"]), names="value")
+
+        viewer_kwargs.setdefault("clim", CHANGE_CLIM)
+        viewer_kwargs.setdefault("titles", ["edited", "reconstruction"])
+        self.viewer = MeshViewer(np.stack([editor.positions(), editor.reconstruction()]), editor.model.faces,
+                                 **viewer_kwargs)
+        self.viewer.update(scalars=editor.change(raw=True), index=0)
+        self.log = widgets.Output()
+        heading = "<b>{} band</b> ({}): standard deviations along principal directions 1-{}"
+        columns = [widgets.VBox([widgets.HTML(heading.format(band, meaning, k)), panels[band]])
+                   for band, meaning in (("low", "shape"), ("high", "detail"))]
+        self.widget = widgets.VBox([
+            self.viewer.widget,
+            widgets.HBox([self.model_buttons, self.face_menu, self.reset_button]),
+            widgets.HBox(columns),
+            self.log,
+        ])
+
+    def _amounts(self, band):
+        return [self.sliders[f"{band} {i + 1}"].value for i in range(self.editor.n_directions)]
+
+    def _moved(self, values):
+        if not self._quiet:
+            self._run(lambda: self.editor.set_amounts(low=self._amounts("low"), high=self._amounts("high")))
+
+    def _choose(self, **choice):
+        if not self._quiet:
+            self._run(lambda: self.editor.select(**choice), resync=True, both=True)
+
+    def reset(self):
+        """All amounts back to zero, sliders included, with one update of the view."""
+        self._run(self.editor.reset, resync=True)
+
+    def _run(self, change, resync=False, both=False):
+        """Apply ``change()`` to the editor, then draw the edited face (and, if ``both``, the
+        reconstruction); with ``resync``, first set the widgets to the editor's state, even if
+        ``change`` failed."""
+        self.log.outputs = ()
+        # Inside a kernel the Output widget shows a traceback and swallows it; elsewhere
+        # (pytest) the exception propagates.
+        with self.log:
+            try:
+                change()
+            finally:
+                if resync:
+                    self._sync()
+            P, scalars = self.editor.positions(), self.editor.change(raw=True)
+            if both:
+                self.viewer.update(vertices=self.editor.reconstruction(), index=1)
+            self.viewer.update(vertices=P, scalars=scalars, index=0)
+
+    def _sync(self):
+        """Set every widget to the editor's state, with the callbacks held off."""
+        self._quiet = True
+        try:
+            for band, amounts in (("low", self.editor.low), ("high", self.editor.high)):
+                for i, a in enumerate(amounts):
+                    self.sliders[f"{band} {i + 1}"].value = float(a)
+            self.face_menu.value = self.editor.face_index
+            self.model_buttons.value = self.editor.model_name
+        finally:
+            self._quiet = False
+
+    def show(self, static=True):
+        """Display the editor and, below it (unless ``static=False``), a static PNG of the two
+        meshes, as :meth:`MeshViewer.show` does."""
+        _show(self.widget, self.viewer.snapshot, static)
+
+    def _ipython_display_(self):
+        self.show()
+
+
+def band_editor(editor, amount_range=3.0, step=0.1, continuous_update=True, **viewer_kwargs) -> BandEditor:
+    """The multi-frequency face editor: sliders for each band's principal directions, a face and a model choice.
+
+    Parameters
+    ----------
+    editor : dsm_lite.editing.FaceEditor
+        The models, the starting faces and the principal directions; it holds the state.
+    amount_range : float
+        Each slider spans ``[-amount_range, amount_range]`` standard deviations.
+    step : float
+        Slider step, in standard deviations.
+    continuous_update : bool
+        Decode while a slider is dragged; False waits for the release (for a slow model).
+    **viewer_kwargs
+        Passed on to :class:`MeshViewer`; ``clim`` defaults to :data:`CHANGE_CLIM` (raw units, mm
+        for the synthetic faces), fixed so that a colour means one distance while sliding, and
+        ``titles`` to ``["edited", "reconstruction"]``.
+
+    Returns
+    -------
+    demo : BandEditor
+        ``demo.widget``, ``demo.viewer``, ``demo.sliders``; displaying it shows the widget and a
+        static PNG.
+
+    Used in: ``05_multifrequency_editing.ipynb``.
+    """
+    return BandEditor(editor, amount_range=amount_range, step=step, continuous_update=continuous_update,
+                      **viewer_kwargs)
+
+
+class MeshGrid:
+    """Meshes in rows and columns of one live scene (an interpolation grid, say), with row and column titles.
+
+    Built by :func:`mesh_grid`.
+
+    Attributes
+    ----------
+    viewer : MeshViewer
+        The R x C meshes in one scene, row by row (``viewer.columns == C``); mesh ``r * C + c`` is
+        row ``r``, column ``c``.
+    shape : (int, int)
+        (R, C).
+    row_titles : list of R str or None
+        Shown left of the canvas, one beside each row.
+    col_titles : list of C str or None
+        Shown above the canvas, one over each column.
+    widget : ipywidgets.VBox
+    """
+
+    def __init__(self, meshes, faces, row_titles=None, col_titles=None, scalars=None, **viewer_kwargs):
+        V = as_real_array(meshes, "meshes")
+        if V.ndim != 4 or V.shape[-1] != 3 or 0 in V.shape:
+            raise ValueError(f"meshes must have shape (R, C, n, 3): rows and columns of meshes, got {V.shape}")
+        R, C, n = V.shape[:3]
+        for name, titles, count in (("row_titles", row_titles, R), ("col_titles", col_titles, C)):
+            if titles is not None and (isinstance(titles, str) or len(titles) != count):
+                raise ValueError(f"{name} must have one entry per {name[:3]} ({count}), got {titles!r}")
+        if scalars is not None:
+            scalars = as_real_array(scalars, "scalars")
+            if scalars.shape != (R, C, n):
+                raise ValueError(f"scalars must have shape (R, C, n) = {(R, C, n)}, got {scalars.shape}")
+            scalars = scalars.reshape(R * C, n)
+        viewer_kwargs.setdefault("width", min(240 * C, 960))
+        viewer_kwargs.setdefault("height", int(round(viewer_kwargs["width"] / C * R * 1.1)))
+        self.viewer = MeshViewer(V.reshape(R * C, n, 3), faces, scalars=scalars, columns=C, **viewer_kwargs)
+        self.shape = (R, C)
+        self.row_titles = None if row_titles is None else [str(t) for t in row_titles]
+        self.col_titles = None if col_titles is None else [str(t) for t in col_titles]
+
+        width, height = self.viewer.width, self.viewer.height
+        canvas = [self.viewer.renderer]
+        if self.col_titles is not None:
+            canvas.insert(0, _label_row(self.col_titles, width))
+        body = widgets.VBox(canvas)
+        if self.row_titles is not None:
+            rows = [widgets.HTML(f"<div style='text-align:right'>{html.escape(t)}</div>",
+                                 layout=widgets.Layout(height=f"{height / R:.0f}px", display="flex",
+                                                       align_items="center"))
+                    for t in self.row_titles]
+            # The spacer lifts the row titles over the column titles, so each sits beside its row.
+            spacer = [widgets.HTML("<div>&nbsp;</div>")] if self.col_titles is not None else []
+            body = widgets.HBox([widgets.VBox(spacer + rows, layout=widgets.Layout(width="7em")), body])
+        self.widget = widgets.VBox([body])
+
+    def _panel_titles(self):
+        """One title per mesh for the static picture: "row title · column title"."""
+        R, C = self.shape
+        if self.row_titles is None and self.col_titles is None:
+            return None
+        rows = self.row_titles or [""] * R
+        cols = self.col_titles or [""] * C
+        return [" · ".join(t for t in (rows[r], cols[c]) if t) for r in range(R) for c in range(C)]
+
+    def snapshot(self, view="front", dpi=100, **kwargs) -> Image:
+        """A static picture of the grid, drawn by :func:`dsm_lite.render.render_grid`.
+
+        Parameters
+        ----------
+        view : str or (float, float)
+            A name from :data:`dsm_lite.render.VIEWS` or (elevation, azimuth) in degrees.
+        dpi : int
+        **kwargs
+            Passed on to :func:`dsm_lite.render.render_mesh` (``light``, ``shading``, ...).
+
+        Returns
+        -------
+        image : IPython.display.Image
+            PNG about ``viewer.width`` pixels wide, R rows of C panels at one scale, each titled
+            with its row's and column's titles, in the colours the live view shows.
+
+        Notes
+        -----
+        The live colours of all R C meshes go into one listed colour map, indexed by mesh and
+        vertex (the trick of :meth:`MeshViewer.snapshot`), as ``render_grid`` takes one map for
+        the grid; a view without any scalars or colours is drawn in clay.
+        """
+        B, n = self.viewer.n_meshes, self.viewer.vertices.shape[1]
+        paint = {}
+        if self.viewer._painted.any():
+            paint = dict(
+                scalars=np.arange(B * n, dtype=np.float64).reshape(B, n),
+                cmap=matplotlib.colors.ListedColormap(self.viewer.colors.reshape(-1, 3).astype(np.float64)),
+                clim=(-0.5, B * n - 0.5),
+            )
+        R, C = self.shape
+        fig = render_grid(self.viewer.vertices, self.viewer.faces, ncols=C, titles=self._panel_titles(),
+                          view=view, panel_size=self.viewer.width / (C * dpi), **paint, **kwargs)
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=dpi)
+        plt.close(fig)  # render_grid draws on a pyplot figure: without this, inline backends show it twice
+        return Image(data=buffer.getvalue(), format="png")
+
+    def show(self, static=True):
+        """Display the live grid and, below it (unless ``static=False``), its static PNG."""
+        _show(self.widget, self.snapshot, static)
+
+    def _ipython_display_(self):
+        self.show()
+
+
+def mesh_grid(meshes, faces, row_titles=None, col_titles=None, scalars=None, **kwargs) -> MeshGrid:
+    """A live grid of meshes, R rows of C columns in one scene, that also leaves a static picture.
+
+    Parameters
+    ----------
+    meshes : (R, C, n, 3) float array_like
+        The meshes, for example :func:`dsm_lite.editing.interpolation_grid`'s (one row per
+        shape weight β, one column per detail weight α).
+    faces : (m, 3) int array_like
+        Shared triangles.
+    row_titles : list of R str, optional
+    col_titles : list of C str, optional
+    scalars : (R, C, n) float array_like, optional
+        Per-vertex values, coloured with one set of colour limits for the whole grid.
+    **kwargs
+        Passed on to :class:`MeshViewer` (``cmap``, ``clim``, ``spacing``, ...); ``width``
+        defaults to 240 pixels a column (at most 960) and ``height`` to the panels' width a row,
+        plus a tenth.
+
+    Returns
+    -------
+    grid : MeshGrid
+        ``grid.viewer`` (a :class:`MeshViewer` with ``columns=C``), ``grid.widget``; displaying it
+        shows the widget and a static PNG.
+
+    Used in: ``05_multifrequency_editing.ipynb``.
+    """
+    return MeshGrid(meshes, faces, row_titles=row_titles, col_titles=col_titles, scalars=scalars, **kwargs)

@@ -183,3 +183,174 @@ def test_band_leakage_is_zero_without_conditioning_and_not_with_it(tmp_path, gam
             assert ratio.min() > 1e-4          # it does, and the other band moves
     with pytest.raises(ValueError, match="does not move"):
         band_leakage(m, z_low, z_high, "low", np.zeros(z_low.shape[1:]))
+
+
+# --------------------------------------------------------------------------------------------
+# the face editor's state
+
+
+@pytest.fixture(scope="module")
+def partial_model(model, tmp_path_factory):
+    """A second tiny DSM model on the same data, trained with partial conditioning (gamma 0.4)."""
+    import dataclasses
+    _, cfg = model
+    out = tmp_path_factory.mktemp("gamma0.4")
+    train(dataclasses.replace(cfg, gamma=0.4), out, progress=False)
+    return load_pretrained(str(out))
+
+
+@pytest.fixture
+def editor(model, partial_model, test_meshes):
+    from dsm_lite.editing import FaceEditor
+    train_meshes, test = test_meshes
+    return FaceEditor({"full": model[0], "partial": partial_model}, test, train_meshes, n_directions=3)
+
+
+def by_hand(m, face, train_meshes, low=(0, 0, 0), high=(0, 0, 0)):
+    """The edited face computed from the library's parts: directions, steps, edit_band, decode."""
+    from dsm_lite.editing import band_directions, edit_band
+    z = encode(m, face)
+    for band, amounts in (("low", low), ("high", high)):
+        d = band_directions(m, train_meshes, band, 3)
+        z = edit_band(*z, band, sum(d.step(i, a) for i, a in enumerate(amounts)))
+    return decode(m, *z)
+
+
+@pytest.mark.slow
+def test_face_editor_with_zero_amounts_shows_the_reconstruction(model, editor, test_meshes):
+    m, _ = model
+    _, test = test_meshes
+    assert editor.model_names == ("full", "partial") and editor.model_name == "full" and editor.model is m
+    assert editor.face_index == 0 and editor.face_names == ["face 0", "face 1", "face 2", "face 3"]
+    np.testing.assert_array_equal(editor.low, np.zeros(3))
+    np.testing.assert_array_equal(editor.high, np.zeros(3))
+    np.testing.assert_array_equal(editor.start(), test[0])
+    np.testing.assert_allclose(editor.positions(), m.reconstruct(test[:1])[0], atol=1e-10)
+    np.testing.assert_array_equal(editor.reconstruction(), editor.positions())
+    assert editor.change().shape == (len(test[0]),) and not editor.change().any()
+
+
+@pytest.mark.slow
+def test_face_editor_moves_each_band_by_its_direction_steps(model, editor, test_meshes):
+    from dsm_lite.editing import band_directions
+    m, _ = model
+    train_meshes, test = test_meshes
+    editor.set_amounts(low=[0.0, 1.5, 0.0])
+    expected = by_hand(m, test[0], train_meshes, low=(0, 1.5, 0))
+    np.testing.assert_allclose(editor.positions(), expected, atol=1e-10)
+    assert np.abs(expected - editor.reconstruction()).max() > 1e-4, "the edit moves the face"
+    editor.set_amounts(high=[-2.0, 0.0, 0.5])                       # the low amounts are kept
+    np.testing.assert_array_equal(editor.low, [0.0, 1.5, 0.0])
+    expected = by_hand(m, test[0], train_meshes, low=(0, 1.5, 0), high=(-2, 0, 0.5))
+    np.testing.assert_allclose(editor.positions(), expected, atol=1e-10)
+    distance = np.linalg.norm(expected - m.reconstruct(test[:1])[0], axis=1)
+    np.testing.assert_allclose(editor.change(), distance, atol=1e-10)
+    np.testing.assert_allclose(editor.change(raw=True), distance / m.alignment.scale, atol=1e-8)
+    np.testing.assert_allclose(editor.directions("high").std, band_directions(m, train_meshes, "high", 3).std)
+
+
+@pytest.mark.slow
+def test_face_editor_reset_restores_the_reconstruction(editor):
+    rec = editor.reconstruction()
+    editor.set_amounts(low=[1.0, -1.0, 2.0], high=[0.5, 0.5, 0.5])
+    assert editor.change().max() > 0
+    editor.reset()
+    np.testing.assert_array_equal(editor.low, np.zeros(3))
+    np.testing.assert_array_equal(editor.high, np.zeros(3))
+    np.testing.assert_array_equal(editor.positions(), rec)
+    assert not editor.change().any()
+
+
+@pytest.mark.slow
+def test_face_editor_select_switches_model_and_face_and_keeps_the_amounts(model, partial_model, editor, test_meshes):
+    m, _ = model
+    train_meshes, test = test_meshes
+    editor.set_amounts(low=[1.0, 0.0, 0.0], high=[0.0, 0.0, -1.0])
+    editor.select(model="partial")
+    assert editor.model_name == "partial" and editor.model is partial_model and editor.face_index == 0
+    np.testing.assert_array_equal(editor.low, [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(editor.high, [0.0, 0.0, -1.0])
+    np.testing.assert_allclose(editor.positions(), by_hand(partial_model, test[0], train_meshes, (1, 0, 0), (0, 0, -1)),
+                               atol=1e-10)
+    np.testing.assert_allclose(editor.reconstruction(), partial_model.reconstruct(test[:1])[0], atol=1e-10)
+    editor.select(face=2)
+    assert editor.model_name == "partial" and editor.face_index == 2
+    np.testing.assert_array_equal(editor.start(), test[2])
+    np.testing.assert_allclose(editor.positions(), by_hand(partial_model, test[2], train_meshes, (1, 0, 0), (0, 0, -1)),
+                               atol=1e-10)
+    editor.select(model="full", face=np.int64(1))
+    np.testing.assert_allclose(editor.positions(), by_hand(m, test[1], train_meshes, (1, 0, 0), (0, 0, -1)), atol=1e-10)
+
+
+@pytest.mark.slow
+def test_face_editor_decodes_once_per_change_and_caches_the_reconstructions(model, editor, monkeypatch):
+    m, _ = model
+    decodes = []
+    original = m.decode
+    monkeypatch.setattr(m, "decode", lambda *args, **kwargs: decodes.append(1) or original(*args, **kwargs))
+    editor.set_amounts(low=[0.5, 0.0, 0.0])
+    first = editor.positions()
+    editor.change()
+    np.testing.assert_array_equal(editor.positions(), first)
+    assert len(decodes) == 1, "positions() and change() of one state share one decode"
+    first[:] = 0.0                                          # a copy: the editor's state is untouched
+    assert editor.positions().any()
+    editor.reset()
+    editor.positions()
+    editor.select(model="partial")                          # another model: its own decodes
+    editor.select(model="full")
+    editor.positions()
+    assert len(decodes) == 1, "the reconstruction at zero amounts is cached per (model, face)"
+
+
+@pytest.mark.slow
+def test_face_editor_refuses_bad_input_by_name(model, partial_model, editor, test_meshes):
+    import copy
+    from dsm_lite.editing import FaceEditor
+    m, _ = model
+    train_meshes, test = test_meshes
+
+    def with_faces(F):
+        other = copy.copy(m)
+        other.pipeline = copy.copy(m.pipeline)
+        other.pipeline.faces = F
+        return other
+
+    flipped = m.faces.copy()
+    flipped[0] = flipped[0, ::-1]
+    n, n_faces = len(m.mean), len(m.faces)
+    cases = [
+        (dict(models={"a": m, "b": with_faces(flipped)}),
+         r"models must share one connectivity .* but 'a' and 'b' differ: the same counts but different triangles"),
+        (dict(models={"a": m, "b": partial_model, "c": with_faces(m.faces[:-1])}),
+         rf"'a' and 'c' differ: {n} vertices and {n_faces} triangles against {n} and {n_faces - 1}"),
+        (dict(models={}), r"models must be a non-empty dict"),
+        (dict(models={"a": m, "b": "dsm-gamma1.0"}), r"models\['b'\] must be a MeshModel, got str"),
+        (dict(faces=test[0]),
+         rf"faces must be a stack of at least 1 aligned meshes \(B, {n}, 3\) .* got shape \({n}, 3\)"),
+        (dict(faces=test[:, :-5]), rf"faces must be a stack .* got shape \(4, {n - 5}, 3\)"),
+        (dict(training_faces=train_meshes[:1]), r"training_faces must be a stack of at least 2"),
+        (dict(n_directions=0), r"n_directions must be an integer in \[1, 15\], got 0"),
+        (dict(n_directions=16), r"n_directions must be an integer in \[1, 15\], got 16"),
+        (dict(refine=-1), r"refine must be an integer >= 0, got -1"),
+        (dict(face_names=["a", "b"]), r"face_names must hold one name per face \(4\)"),
+    ]
+    for change, message in cases:
+        with pytest.raises(ValueError, match=message):
+            FaceEditor(**{"models": {"a": m}, "faces": test, "training_faces": train_meshes, **change})
+
+    editor.set_amounts(low=[1.0, 0.0, 0.0])
+    before = editor.positions()
+    with pytest.raises(ValueError, match=r"model must be one of \('full', 'partial'\), got 'dsm'"):
+        editor.select(model="dsm")
+    with pytest.raises(ValueError, match=r"face must be an integer in \[0, 3\], got 4"):
+        editor.select(model="partial", face=4)
+    assert editor.model_name == "full" and editor.face_index == 0, "a refused selection changes nothing"
+    with pytest.raises(ValueError, match=r"low must hold one amount per direction, shape \(3,\), got \(2,\)"):
+        editor.set_amounts(low=[1.0, 2.0])
+    with pytest.raises(ValueError, match=r"high amounts must be finite"):
+        editor.set_amounts(low=[0.0, 0.0, 0.0], high=[0.0, np.nan, 0.0])
+    with pytest.raises(ValueError, match="band must be one of"):
+        editor.directions("middle")
+    np.testing.assert_array_equal(editor.low, [1.0, 0.0, 0.0])      # a refused change keeps both bands
+    np.testing.assert_array_equal(editor.positions(), before)

@@ -407,3 +407,248 @@ def test_only_the_viewer_imports_widget_libraries():
     imports_widgets = re.compile(r"^\s*(from|import)\s+(ipywidgets|pythreejs)\b", re.M)
     others = [path for path in package.rglob("*.py") if path.name != "viewer.py"]
     assert [path.name for path in others if imports_widgets.search(path.read_text())] == []
+
+
+# ------------------------------------------------------------------------------------------------
+# rows and columns of meshes
+
+
+def test_meshes_in_rows_of_columns_fill_left_to_right_then_downwards(sphere):
+    V, F = sphere
+    stack = np.stack([V * (1.0 + 0.1 * b) for b in range(5)])
+    v = MeshViewer(stack, F, columns=2)
+    assert v.columns == 2 and v.width == 640
+    placed = stack + v.offsets[:, None, :]
+    centres = 0.5 * (placed.min(axis=1) + placed.max(axis=1))
+    np.testing.assert_allclose(centres[[0, 2, 4], 0], centres[0, 0])       # the first column
+    np.testing.assert_allclose(centres[[1, 3], 0], centres[1, 0])
+    assert centres[1, 0] > centres[0, 0]
+    assert centres[0, 1] > centres[2, 1] > centres[4, 1], "rows go down the screen"
+    np.testing.assert_allclose(np.diff(v.offsets[[0, 2, 4], 1]), -1.15 * 2.8)  # the tallest mesh is 2.8 tall
+    with pytest.raises(ValueError, match=r"titles label one row of meshes, got 3 rows of 2"):
+        MeshViewer(stack, F, columns=2, titles=list("abcde"))
+    with pytest.raises(ValueError, match=r"columns must be an integer in \[1, 5\], got 6"):
+        MeshViewer(stack, F, columns=6)
+
+
+def panels_drawn(pixels, rows, cols):
+    """(rows, cols) bool array: whether each cell of the picture has drawn pixels."""
+    mask = drawn_mask(pixels)
+    h, w = mask.shape
+    return np.array([[mask[r * h // rows:(r + 1) * h // rows, c * w // cols:(c + 1) * w // cols].sum() > 200
+                      for c in range(cols)] for r in range(rows)])
+
+
+def test_the_static_picture_of_rows_follows_the_layout(sphere):
+    V, F = sphere
+    v = MeshViewer(np.stack([V, V, V]), F, columns=2, width=300, height=300)
+    assert (panels_drawn(png_pixels(v.snapshot()), 2, 2) == [[True, True], [True, False]]).all()
+
+
+def test_mesh_grid_places_rows_and_columns_and_labels_them(sphere):
+    from dsm_lite.viewer import MeshGrid, mesh_grid
+    V, F = sphere
+    meshes = np.stack([np.stack([V * [1.0 + 0.2 * c, 1.0 - 0.1 * r, 1.0] for c in range(3)]) for r in range(2)])
+    grid = mesh_grid(meshes, F, row_titles=["β = 0", "β = 1"], col_titles=["α = 0", "α = 0.5", "α = 1"],
+                     scalars=meshes[..., 2])
+    assert isinstance(grid, MeshGrid) and grid.shape == (2, 3) and grid.viewer.columns == 3
+    for r in range(2):
+        for c in range(3):
+            np.testing.assert_array_equal(attributes(grid.viewer, 3 * r + c)["position"].array,
+                                          meshes[r, c].astype(np.float32))
+    placed = meshes.reshape(6, *V.shape) + grid.viewer.offsets[:, None, :]
+    lo, hi = placed.min(axis=1), placed.max(axis=1)
+    overlap = ((lo[:, None, :2] < hi[None, :, :2]) & (lo[None, :, :2] < hi[:, None, :2])).all(axis=-1)
+    np.testing.assert_array_equal(overlap, np.eye(6, dtype=bool))          # six distinct places
+    assert len({tuple(o) for o in grid.viewer.offsets}) == 6
+    assert lo[:3, 1].min() > hi[3:, 1].max(), "row 0 above row 1"
+    assert (np.diff(0.5 * (lo + hi)[:3, 0]) > 0).all(), "columns left to right"
+    texts = [re.sub("<[^>]+>", "", w.value) for w in grid.widget.children[0].children[0].children]
+    assert texts[1:] == ["β = 0", "β = 1"]
+    columns = grid.widget.children[0].children[1].children[0].children
+    assert [re.sub("<[^>]+>", "", w.value) for w in columns] == ["α = 0", "α = 0.5", "α = 1"]
+    assert grid.viewer.renderer in grid.widget.children[0].children[1].children
+    assert grid.viewer.clim == (meshes[..., 2].min(), meshes[..., 2].max())
+
+    pixels = png_pixels(grid.snapshot())
+    assert pixels.shape[1] == pytest.approx(grid.viewer.width, abs=2)
+    assert panels_drawn(pixels, 2, 3).all()
+    colourful = np.ptp(pixels[drawn_mask(pixels)], axis=1)
+    assert np.median(colourful) > 60, "the panels carry the colour map, not grey clay"
+
+
+def test_mesh_grid_display_and_bad_input(sphere, monkeypatch):
+    from dsm_lite.viewer import mesh_grid
+    V, F = sphere
+    meshes = np.stack([np.stack([V, V])])
+    shown = []
+    monkeypatch.setattr(viewer_module, "display", shown.append)
+    grid = mesh_grid(meshes, F)
+    grid._ipython_display_()
+    assert shown[0] is grid.widget and "image/png" in DisplayFormatter().format(shown[1])[0]
+    assert panels_drawn(png_pixels(shown[1]), 1, 2).all()
+    with pytest.raises(ValueError, match=r"meshes must have shape \(R, C, n, 3\)"):
+        mesh_grid(np.stack([V, V]), F)
+    with pytest.raises(ValueError, match=r"row_titles must have one entry per row \(1\)"):
+        mesh_grid(meshes, F, row_titles=["a", "b"])
+    with pytest.raises(ValueError, match=r"col_titles must have one entry per col \(2\)"):
+        mesh_grid(meshes, F, col_titles="ab")
+    with pytest.raises(ValueError, match=r"scalars must have shape \(R, C, n\) = \(1, 2, 162\)"):
+        mesh_grid(meshes, F, scalars=V[:, 0])
+
+
+# ------------------------------------------------------------------------------------------------
+# the multi-frequency face editor
+
+
+@pytest.fixture(scope="module")
+def editing_models(tmp_path_factory):
+    """A tiny trained DSM model, a copy with its weights scaled (another model on the same
+    connectivity), and aligned training and test faces."""
+    import copy
+
+    import torch
+
+    from dsm_lite.editing import load_pretrained
+    from dsm_lite.train import TrainConfig, prepare_data, train
+
+    cfg = TrainConfig(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
+                      channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1)
+    out = tmp_path_factory.mktemp("run")
+    train(cfg, out, progress=False)
+    m = load_pretrained(str(out))
+    other = copy.deepcopy(m)
+    with torch.no_grad():
+        for p in other.net.parameters():
+            p.mul_(1.1)
+    data = prepare_data(cfg, m.pipeline, m.representation, features=False)
+    return {"one": m, "other": other}, data.meshes["train"], data.meshes["test"]
+
+
+@pytest.fixture
+def demo(editing_models):
+    from dsm_lite.editing import FaceEditor
+    from dsm_lite.viewer import band_editor
+    models, train_meshes, test = editing_models
+    editor = FaceEditor(models, test, train_meshes, n_directions=2, face_names=["ann", "bob", "cy", "di"])
+    return band_editor(editor, amount_range=2.0, step=0.25)
+
+
+def counting(monkeypatch, obj, name):
+    """Count the calls of ``obj.name`` (still calling it)."""
+    calls = []
+    original = getattr(obj, name)
+    monkeypatch.setattr(obj, name, lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs))
+    return calls
+
+
+def change_colours(demo):
+    lo, hi = demo.viewer.clim
+    return demo.viewer.cmap(np.clip((demo.editor.change(raw=True) - lo) / (hi - lo), 0, 1))[:, :3]
+
+
+@pytest.mark.slow
+def test_band_editor_shows_the_edit_beside_the_reconstruction(demo):
+    from dsm_lite.viewer import CHANGE_CLIM, BandEditor
+    editor = demo.editor
+    assert isinstance(demo, BandEditor) and demo.viewer.n_meshes == 2
+    assert list(demo.sliders) == ["low 1", "low 2", "high 1", "high 2"]
+    assert all((s.min, s.max, s.step, s.value) == (-2.0, 2.0, 0.25, 0.0) for s in demo.sliders.values())
+    assert demo.sliders["high 2"].description == "high 2"
+    assert [label for label, _ in demo.face_menu.options] == ["ann", "bob", "cy", "di"]
+    assert demo.model_buttons.options == ("one", "other") and demo.model_buttons.value == "one"
+    assert demo.viewer.clim == CHANGE_CLIM and demo.viewer.titles == ["edited", "reconstruction"]
+    np.testing.assert_allclose(demo.viewer.vertices, np.stack([editor.positions(), editor.reconstruction()]))
+    np.testing.assert_allclose(demo.viewer.colors[1], np.tile(CLAY, (len(editor.start()), 1)), atol=1e-7)
+    assert demo.viewer.widget in demo.widget.children and demo.log in demo.widget.children
+
+
+@pytest.mark.slow
+def test_a_slider_moves_the_edited_face_in_place(demo, monkeypatch):
+    editor = demo.editor
+    position, reconstruction = attributes(demo.viewer, 0)["position"], attributes(demo.viewer, 1)["position"]
+    before = reconstruction.array.copy()
+    decodes = counting(monkeypatch, editor.model, "decode")
+    demo.sliders["low 2"].value = 1.5
+    np.testing.assert_array_equal(editor.low, [0.0, 1.5])
+    assert len(decodes) == 1
+    assert attributes(demo.viewer, 0)["position"] is position
+    np.testing.assert_allclose(position.array, editor.positions().astype(np.float32))
+    assert np.abs(position.array - before).max() > 1e-5, "the face moved"
+    np.testing.assert_array_equal(reconstruction.array, before)
+    np.testing.assert_allclose(demo.viewer.colors[0], change_colours(demo), atol=1e-6)
+    demo.sliders["high 1"].value = -0.75
+    np.testing.assert_array_equal(editor.high, [-0.75, 0.0])
+    np.testing.assert_allclose(position.array, editor.positions().astype(np.float32))
+    assert len(decodes) == 2
+
+
+@pytest.mark.slow
+def test_reset_zeroes_every_slider_with_one_update(demo, monkeypatch):
+    editor = demo.editor
+    for name, value in (("low 1", 1.0), ("low 2", -0.5), ("high 2", 2.0)):
+        demo.sliders[name].value = value
+    positions = counting(monkeypatch, editor, "positions")
+    decodes = counting(monkeypatch, editor.model, "decode")
+    demo.reset_button.click()
+    assert [s.value for s in demo.sliders.values()] == [0.0] * 4
+    assert not editor.low.any() and not editor.high.any()
+    assert len(positions) == 1, "one update for the reset, none per slider"
+    assert decodes == [], "the reconstruction at zero amounts is cached"
+    np.testing.assert_allclose(demo.viewer.vertices[0], editor.reconstruction())
+    np.testing.assert_allclose(demo.viewer.colors[0], change_colours(demo), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_switching_face_or_model_redraws_both_meshes_and_keeps_the_amounts(demo, monkeypatch):
+    editor = demo.editor
+    demo.sliders["low 1"].value = 1.0
+    attrs = [attributes(demo.viewer, b)["position"] for b in range(2)]
+    positions = counting(monkeypatch, editor, "positions")
+    for widget, value in ((demo.face_menu, 2), (demo.model_buttons, "other"), (demo.face_menu, 0)):
+        previous, updates = demo.viewer.vertices, len(positions)
+        widget.value = value
+        assert len(positions) == updates + 1, "one update per switch"
+        assert (editor.face_index if widget is demo.face_menu else editor.model_name) == value
+        np.testing.assert_array_equal(editor.low, [1.0, 0.0])
+        assert demo.sliders["low 1"].value == 1.0
+        assert [attributes(demo.viewer, b)["position"] for b in range(2)] == attrs
+        np.testing.assert_allclose(attrs[0].array, editor.positions().astype(np.float32))
+        np.testing.assert_allclose(attrs[1].array, editor.reconstruction().astype(np.float32))
+        assert np.abs(demo.viewer.vertices - previous).max(axis=(1, 2)).min() > 1e-5, "both meshes changed"
+    np.testing.assert_array_equal(editor.start(), editor.faces[0])
+
+
+@pytest.mark.slow
+def test_a_failed_switch_puts_the_menu_back_and_reports(demo, monkeypatch):
+    def refuse(**choice):
+        raise RuntimeError("no such face today")
+
+    monkeypatch.setattr(demo.editor, "select", refuse)
+    before = demo.viewer.vertices
+    with pytest.raises(RuntimeError, match="no such face today"):
+        demo.face_menu.value = 3
+    assert demo.face_menu.value == 0 and demo.editor.face_index == 0
+    np.testing.assert_array_equal(demo.viewer.vertices, before)
+
+
+@pytest.mark.slow
+def test_displaying_the_editor_outputs_the_widget_then_a_png(demo, monkeypatch):
+    shown = []
+    monkeypatch.setattr(viewer_module, "display", shown.append)
+    demo._ipython_display_()
+    assert len(shown) == 2 and shown[0] is demo.widget
+    assert "image/png" in DisplayFormatter().format(shown[1])[0]
+    assert png_pixels(shown[1]).shape == (demo.viewer.height, demo.viewer.width, 3)
+    assert panels_drawn(png_pixels(shown[1]), 1, 2).all()
+
+
+@pytest.mark.slow
+def test_band_editor_refuses_bad_arguments(demo):
+    from dsm_lite.viewer import band_editor
+    with pytest.raises(ValueError, match=r"editor must be a dsm_lite.editing.FaceEditor, got dict"):
+        band_editor({"one": demo.editor.model})
+    with pytest.raises(ValueError, match=r"amount_range must be a positive number \(standard deviations\), got 0"):
+        band_editor(demo.editor, amount_range=0)
+    with pytest.raises(ValueError, match=r"step must be a positive number"):
+        band_editor(demo.editor, step=-0.1)
