@@ -7,7 +7,7 @@ code along a direction while keeping the other (:func:`edit_band` with :func:`ba
 :func:`latent_unit`), and interpolate two faces with separate weights for the bands
 (:func:`interpolation_grid`, against :func:`vertex_interpolation`).
 
-Used in: notebooks/04_vgae_training.ipynb
+Used in: notebooks/04_vgae_training.ipynb, 05_multifrequency_editing.ipynb, 07_interpolation_and_conditioning.ipynb
 """
 
 from __future__ import annotations
@@ -267,14 +267,15 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     z_low, z_high : (B, n_latent, c) float arrays
     band : {"low", "high"}
         The band whose code is edited.
-    delta : (n_latent, c) float array
-        The edit (as for :func:`edit_band`).
+    delta : (n_latent, c) or (K, n_latent, c) float array
+        The edit (as for :func:`edit_band`), or K edits, each applied to every code; the codes
+        before the edits are decoded once and all edits in one batch.
     refine : int, optional
         DR refinement steps of the decoder.
 
     Returns
     -------
-    ratio : (B,) float64 array
+    ratio : (B,) or (K, B) float64 array
 
     Notes
     -----
@@ -283,14 +284,22 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     edited code. With γ = 0 it reads none and the ratio is 0 (to rounding).
     """
     k = _band(band)
-    before = decode(model, z_low, z_high, refine=refine)
-    after = decode(model, *edit_band(z_low, z_high, band, delta), refine=refine)
+    z_low, z_high = np.asarray(z_low, dtype=np.float64), np.asarray(z_high, dtype=np.float64)
+    delta = np.asarray(delta, dtype=np.float64)
+    single = delta.ndim == 2
+    deltas = delta[None] if single else delta
+    edits = [edit_band(z_low, z_high, band, d) for d in deltas]
+    B = len(z_low)
+    decoded = decode(model, np.concatenate([z_low] + [e[0] for e in edits]),
+                     np.concatenate([z_high] + [e[1] for e in edits]), refine=refine)
+    before, after = decoded[:B], decoded[B:].reshape((len(deltas),) + decoded[:B].shape)
     parts = model.basis.split(after - before)                 # (low, high) of the change
-    norm = lambda D: np.sqrt(np.einsum("bnc,n,bnc->b", D, model.basis.mass, D))
+    norm = lambda D: np.sqrt(np.einsum("...nc,n,...nc->...", D, model.basis.mass, D))
     edited, other = norm(parts[k]), norm(parts[1 - k])
     if np.any(edited == 0):
         raise ValueError("the edit does not move the band it edits (a zero delta?)")
-    return other / edited
+    ratio = other / edited
+    return ratio[0] if single else ratio
 
 
 # --------------------------------------------------------------------------------------------

@@ -181,6 +181,11 @@ def test_band_leakage_is_zero_without_conditioning_and_not_with_it(tmp_path, gam
             assert ratio.max() < 1e-9          # the other decoder never reads the edited code
         else:
             assert ratio.min() > 1e-4          # it does, and the other band moves
+    deltas = np.stack([2.0 * latent_unit(z_low, 1, 2), -1.5 * latent_unit(z_low, 3, 0)])
+    stacked = band_leakage(m, z_low, z_high, "high", deltas)        # two edits in one batch
+    assert stacked.shape == (2, len(P))
+    for delta, row in zip(deltas, stacked):
+        np.testing.assert_allclose(row, band_leakage(m, z_low, z_high, "high", delta), rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match="does not move"):
         band_leakage(m, z_low, z_high, "low", np.zeros(z_low.shape[1:]))
 
