@@ -23,7 +23,7 @@ from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
 from dsm_lite.train import load_model
 
-__all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode", "reconstruction_frame",
+__all__ = ["PRETRAINED", "PRETRAINED_DIR", "EDITOR_REFINE", "load_pretrained", "encode", "decode", "reconstruction_frame",
            "BANDS", "BandDirections", "band_directions", "latent_unit", "edit_band", "interpolate_codes",
            "interpolation_grid", "vertex_interpolation", "band_leakage", "FaceEditor"]
 
@@ -31,6 +31,10 @@ __all__ = ["PRETRAINED", "PRETRAINED_DIR", "load_pretrained", "encode", "decode"
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: The shipped models: DSM with full and partial conditioning, and the standardised-Euclidean baseline.
 PRETRAINED = ("dsm-gamma1.0", "dsm-gamma0.4", "baseline-euclidean-std")
+#: DR refinement steps the live editor decodes with (notebook 05): fewer than the pipeline's
+#: ``DEFAULT_REFINE`` so that a slider move stays within 30 ms at 3,500 vertices;
+#: ``benchmarks/bench_editing.py`` times it and reports its high-band error.
+EDITOR_REFINE = 3
 
 
 def load_pretrained(name: str) -> MeshModel:

@@ -346,3 +346,79 @@ def check_vcconv(fn, seed: int = 0) -> bool:
                 " (padded slots, index n_in, must contribute nothing)")
             errors.append(f"case {case}: differs from the reference by {np.abs(got - ref).max():.2g}{hint}")
     return _report("check_vcconv", errors)
+
+
+def check_band_share(fn, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(basis, D) -> float``: the high band's share of a change ``D``.
+
+    ``basis`` is a :class:`SpectralBasis`, ``D`` an (n, 3) change of a mesh; the answer is
+    :math:`\\lVert D_\\text{high}\\rVert_M / \\lVert D_\\text{low}\\rVert_M` with
+    :math:`D_\\text{low} = U U^\\top M D`, :math:`D_\\text{high} = D - D_\\text{low}` and
+    :math:`\\lVert X\\rVert_M^2 = \\sum_i m_i \\lVert x_i\\rVert^2` (what
+    :func:`dsm_lite.editing.band_leakage` returns for a low-band edit). Hints for an unweighted
+    norm and for the ratio upside down.
+
+    Used in: ``05_multifrequency_editing.ipynb``.
+    """
+    rng = np.random.default_rng(seed)
+    template = SyntheticFaceModel(n_vertices=400).template
+    basis = SpectralBasis.from_mesh(template, SyntheticFaceModel(n_vertices=400).faces, 16)
+    errors = []
+    for case in range(4):
+        smooth = basis.eigenvectors @ rng.normal(size=(16, 3))
+        D = smooth + 10.0 ** -case * rng.normal(size=smooth.shape) * np.abs(smooth).mean()
+        low, high = basis.split(D)
+        norm = lambda X, w: float(np.sqrt(np.sum(w[:, None] * X ** 2)))
+        ref = norm(high, basis.mass) / norm(low, basis.mass)
+        try:
+            got = float(fn(basis, D.copy()))
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if abs(got - ref) <= 1e-8 * max(ref, 1e-12):
+            continue
+        ones = np.ones_like(basis.mass)
+        if abs(got - norm(high, ones) / norm(low, ones)) <= 1e-8 * ref:
+            hint = " (unweighted norms: weight each vertex by basis.mass)"
+        elif got > 0 and abs(1.0 / got - ref) <= 1e-8 * ref:
+            hint = " (upside down: the high band over the low band)"
+        elif got == 0:
+            hint = " (0: still the placeholder?)"
+        else:
+            hint = ""
+        errors.append(f"case {case}: got {got:.6g}, expected {ref:.6g}{hint}")
+    return _report("check_band_share", errors)
+
+
+def check_interpolate_codes(fn, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(codes_1, codes_2, alpha, beta) -> (z_low, z_high)``: Z(α, β).
+
+    The low band's code is :math:`(1 - \\beta) Z_1^\\text{low} + \\beta Z_2^\\text{low}` and the
+    high band's :math:`(1 - \\alpha) Z_1^\\text{high} + \\alpha Z_2^\\text{high}`
+    (:func:`dsm_lite.editing.interpolate_codes`). Hints for the two weights swapped and for the
+    faces swapped.
+
+    Used in: ``07_interpolation_and_conditioning.ipynb``.
+    """
+    from dsm_lite.editing import interpolate_codes
+    rng = np.random.default_rng(seed)
+    errors = []
+    for case, (alpha, beta) in enumerate([(0.25, 0.5), (0.0, 1.0), (0.3, 0.9), (0.6, 0.6), (1.5, -0.2)]):
+        c1, c2 = tuple(rng.normal(size=(8, 4)) for _ in range(2)), tuple(rng.normal(size=(8, 4)) for _ in range(2))
+        ref = interpolate_codes(c1, c2, alpha, beta)
+        try:
+            got = tuple(np.asarray(z, dtype=np.float64) for z in fn(c1, c2, alpha, beta))
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if len(got) == 2 and all(g.shape == r.shape and np.allclose(g, r, atol=1e-12) for g, r in zip(got, ref)):
+            continue
+        close = lambda a, b: len(a) == 2 and all(x.shape == y.shape and np.allclose(x, y) for x, y in zip(a, b))
+        if close(got, interpolate_codes(c1, c2, beta, alpha)):
+            hint = " (alpha and beta swapped: beta weighs the low band, alpha the high band)"
+        elif close(got, interpolate_codes(c2, c1, alpha, beta)):
+            hint = " (the faces swapped: weight 0 gives face 1)"
+        else:
+            hint = ""
+        errors.append(f"case {case} (alpha={alpha}, beta={beta}): wrong codes{hint}")
+    return _report("check_interpolate_codes", errors)

@@ -180,3 +180,34 @@ def test_check_vcconv_grades_a_loop_and_catches_padding(capsys):
     assert not check_vcconv(lambda *a: loop(*a, skip_padding=False))
     assert "padded slots" in capsys.readouterr().out
     assert not check_vcconv(lambda x, nbr, c, W, b: np.zeros((nbr.shape[0], W.shape[2])))
+
+
+def test_check_band_share_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.exercises import check_band_share
+
+    def right(basis, D):
+        low, high = basis.split(D)
+        return np.sqrt(np.sum(basis.mass[:, None] * high ** 2) / np.sum(basis.mass[:, None] * low ** 2))
+
+    assert check_band_share(right)
+    assert "correct" in capsys.readouterr().out
+    assert not check_band_share(lambda basis, D: np.linalg.norm(basis.split(D)[1]) / np.linalg.norm(basis.split(D)[0]))
+    assert "unweighted" in capsys.readouterr().out
+    assert not check_band_share(lambda basis, D: 1.0 / right(basis, D))
+    assert "upside down" in capsys.readouterr().out
+    assert not check_band_share(lambda basis, D: 0.0)
+    assert "placeholder" in capsys.readouterr().out
+
+
+def test_check_interpolate_codes_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.exercises import check_interpolate_codes
+
+    def right(c1, c2, alpha, beta):
+        return (1 - beta) * c1[0] + beta * c2[0], (1 - alpha) * c1[1] + alpha * c2[1]
+
+    assert check_interpolate_codes(right)
+    assert not check_interpolate_codes(lambda c1, c2, a, b: right(c1, c2, b, a))
+    assert "alpha and beta swapped" in capsys.readouterr().out
+    assert not check_interpolate_codes(lambda c1, c2, a, b: right(c2, c1, a, b))
+    assert "the faces swapped" in capsys.readouterr().out
+    assert not check_interpolate_codes(lambda c1, c2, a, b: (c1[0], c1[1]))
