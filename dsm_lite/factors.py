@@ -214,7 +214,7 @@ class FactorProbes:
 
 
 def fit_probes(basis: SpectralBasis, mean, P, targets: dict, detail_names=None,
-               n_smooth: int | None = None) -> FactorProbes:
+               n_smooth: int | None = None, penalty: float = RIDGE_PENALTY) -> FactorProbes:
     """One :class:`FactorProbe` per target, fitted on aligned meshes ``P`` (the training split).
 
     Parameters
@@ -230,8 +230,10 @@ def fit_probes(basis: SpectralBasis, mean, P, targets: dict, detail_names=None,
     detail_names : sequence of str, optional
         Targets read from the high band's detail map; the rest are read from the low band.
         Default: the synthetic generator's detail families.
-    n_smooth : int
+    n_smooth : int, optional
         See :func:`band_descriptors`.
+    penalty : float
+        Relative ridge penalty of every probe (:meth:`FactorProbe.fit`).
 
     Returns
     -------
@@ -241,7 +243,7 @@ def fit_probes(basis: SpectralBasis, mean, P, targets: dict, detail_names=None,
     detail_names = set(DETAIL_FACTORS if detail_names is None else detail_names)
     low, detail = band_descriptors(basis, mean, P, n_smooth)
     probes = {name: FactorProbe.fit(name, "high" if name in detail_names else "low",
-                                    detail if name in detail_names else low, y)
+                                    detail if name in detail_names else low, y, penalty)
               for name, y in targets.items()}
     return FactorProbes(basis, mean, probes, n_smooth)
 
