@@ -6,15 +6,22 @@ band) and the final assembly. Timed at 3,500 vertices on the shipped ``dsm-gamma
 11,500 on an untrained network of the same configuration with a pipeline fitted on 20 faces (the
 time does not depend on the weights), each with refine = 0, 1 and ``DEFAULT_REFINE``, and the
 default against the same refinement steps taken literally (every step re-encodes to DR features and
-decodes them: the baseline, measured in the same run). The network's share is timed separately.
-Beside each refinement count, the DR round trip's error on the high band of held-out faces (10 test
-faces at 3,500, 5 at 11,500), relative to the band's deviation from the mean: what refinement buys.
-Targets: 30 ms at 3,500 and 100 ms at 11,500 vertices per move.
+decodes them: the baseline, measured in the same run). Then the refinement Anderson-accelerated
+(``DeformationRepresentation.decode(..., anderson=ANDERSON)``) at 2, 3, 4 and ``DEFAULT_REFINE``
+steps: ``editing.decode`` does not take that option, so for these rows the pipeline's DR object
+decodes with it, swapped in for the run as the literal baseline swaps the re-encoding. The
+network's share is timed beside them; within every move the settings run in turn, so that a change
+in the machine's load reaches them all alike. Beside each row, the DR round trip's error on the high
+band of held-out faces (10 test faces at 3,500, 5 at 11,500), relative to the band's deviation from
+the mean: what refinement buys. Targets: 30 ms at 3,500 and 100 ms at 11,500 vertices per move; the
+last lines name, per size, the row with the lowest error among those that meet the target.
 
 Usage: ``python benchmarks/bench_editing.py [--sizes 3500 11500] [--moves 15] [--threads 1]``
 """
 
 import argparse
+import contextlib
+import functools
 import os
 import platform
 import time
@@ -28,6 +35,9 @@ from dsm_lite.editing import decode, edit_band, encode, latent_unit, load_pretra
 from dsm_lite.model import MeshModel
 from dsm_lite.train import TrainConfig, build_net, prepare_data
 
+#: Anderson memory of the accelerated rows: on the 3,500-vertex faces' high band memory 3 and 2
+#: give the same error up to 3 steps, and memory 3 about a tenth less at 4 steps.
+ANDERSON = 3
 
 def model_at(n_vertices):
     if n_vertices == 3500:
@@ -41,21 +51,34 @@ def model_at(n_vertices):
     return model, data.meshes["test"], "untrained, same configuration"
 
 
-def median_ms(fn, moves):
-    times = []
+def median_ms(fns, moves):
+    """Median ms per call of each ``fn(i)``, the settings taken in turn within every move so that a
+    change in the machine's load reaches all of them alike."""
+    times = np.empty((moves, len(fns)))
     for i in range(moves):
-        t = time.perf_counter()
-        fn(i)
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+        for j, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn(i)
+            times[i, j] = time.perf_counter() - t
+    return 1e3 * np.median(times, axis=0)
 
 
-def high_band_error(model, faces, refine):
+def high_band_error(model, faces, refine, anderson=0):
     pipeline = model.pipeline
     _, high = pipeline.basis.split(faces - pipeline.mean)
     high = high + pipeline.mean
-    rec = pipeline.dr.round_trip(high, refine=refine)
+    rec = pipeline.dr.round_trip(high, refine=refine, anderson=anderson)
     return float(np.linalg.norm(rec - high) / np.linalg.norm(high - pipeline.mean))
+
+
+@contextlib.contextmanager
+def accelerated(dr, anderson):
+    """Within the block, ``dr.decode`` runs Anderson-accelerated refinement (only this object)."""
+    dr.decode = functools.partial(type(dr).decode, dr, anderson=anderson)
+    try:
+        yield
+    finally:
+        del dr.decode
 
 
 def main():
@@ -75,19 +98,31 @@ def main():
         def move(i, refine):
             decode(model, *edit_band(z_low, z_high, "low", 0.05 * (i % 7) * unit), refine=refine)
 
+        def accelerated_move(i, refine):
+            with accelerated(model.pipeline.high_rep.dr, ANDERSON):
+                move(i, refine)
+
         tl, th = torch.tensor(z_low, dtype=torch.float32), torch.tensor(z_high, dtype=torch.float32)
-        with torch.no_grad():
-            net_ms = median_ms(lambda i: model.net.decode(tl, th), args.moves)
-        for refine in (0, 1, DEFAULT_REFINE):
-            ms = median_ms(lambda i: move(i, refine), args.moves)
-            rows.append((n, what, refine, "dsm_lite", ms, net_ms, high_band_error(model, faces, refine)))
+
+        def net(i):
+            with torch.no_grad():
+                model.net.decode(tl, th)
+
+        plain, fast_steps = (0, 1, DEFAULT_REFINE), (2, 3, 4, DEFAULT_REFINE)
+        net_ms, *ms = median_ms([net] + [functools.partial(move, refine=r) for r in plain]
+                                + [functools.partial(accelerated_move, refine=r) for r in fast_steps], args.moves)
+        for refine, t in zip(plain, ms):
+            rows.append((n, what, refine, "dsm_lite", t, net_ms, high_band_error(model, faces, refine)))
         fast = dr_module._re_encoded_gradients
         dr_module._re_encoded_gradients = dr_module._feature_round_trip   # every step, every vertex
         try:
-            literal = median_ms(lambda i: move(i, DEFAULT_REFINE), max(3, args.moves // 3))
+            literal, = median_ms([lambda i: move(i, DEFAULT_REFINE)], max(3, args.moves // 3))
         finally:
             dr_module._re_encoded_gradients = fast
         rows.append((n, what, DEFAULT_REFINE, "literal steps (baseline)", literal, net_ms, rows[-1][-1]))
+        for refine, t in zip(fast_steps, ms[len(plain):]):
+            rows.append((n, what, refine, f"Anderson, memory {ANDERSON}", t, net_ms,
+                         high_band_error(model, faces, refine, ANDERSON)))
     load_end = os.getloadavg()
     print(f"# bench_editing: slider move -> vertex positions (edit_band + decode), {args.threads} thread(s)\n")
     print(f"machine: {os.cpu_count()} CPUs, load average {load_start[0]:.1f} at start and {load_end[0]:.1f} at "
@@ -101,8 +136,18 @@ def main():
               f"{target} ms: {verdict} |")
     for n in args.sizes:
         fast_ms = [r[4] for r in rows if r[0] == n and r[2] == DEFAULT_REFINE and r[3] == "dsm_lite"][0]
-        literal_ms = [r[4] for r in rows if r[0] == n and r[3] != "dsm_lite"][0]
+        literal_ms = [r[4] for r in rows if r[0] == n and r[3].startswith("literal")][0]
         print(f"\n{n:,} vertices: the refined move is {literal_ms / fast_ms:.1f}x faster than with literal steps.", end="")
+    print()
+    for n in args.sizes:
+        target = 30 if n <= 3500 else 100
+        met = [r for r in rows if r[0] == n and r[4] <= target and not r[3].startswith("literal")]
+        if met:
+            best = min(met, key=lambda r: r[-1])
+            print(f"\n{n:,} vertices: lowest high-band error within {target} ms: refine {best[2]}, {best[3]} "
+                  f"({best[4]:.1f} ms, {100 * best[-1]:.1f} %).", end="")
+        else:
+            print(f"\n{n:,} vertices: no setting met {target} ms.", end="")
     print()
 
 

@@ -75,8 +75,13 @@ STRETCH_FLOOR = 1e-2
 #: 2 % by the fifth step, and each later step buys less than half a point for another encode and
 #: decode (section 5 times them). Features that carry noise, as a network's outputs do, decode
 #: better with fewer steps (section 6.3); a live view that must redraw quickly can pass
-#: ``refine=0``.
+#: ``refine=0``, or take fewer steps Anderson-accelerated (``decode``'s ``anderson``).
 DEFAULT_REFINE = 5
+
+# Tikhonov weight of the Anderson least-squares solve, relative to the trace of its Gram matrix:
+# it bounds the solve's condition number near 1e10 when the residual differences become nearly
+# parallel, as they do once the iteration has converged along all but a few modes.
+_ANDERSON_REGULARISATION = 1e-10
 
 _UPPER = np.triu_indices(3)
 # Batches are encoded and decoded this many vertices (meshes × n) at a time, bounding the
@@ -416,7 +421,8 @@ class DeformationRepresentation:
     ``decode(f, refine=r)`` runs the fixed-point iteration
     :math:`x \\leftarrow x + \\mathrm{dec}(f) - \\mathrm{dec}(\\mathrm{enc}(x))` from
     :math:`x = \\mathrm{dec}(f)`, which restores most of what the round trip damps; it runs
-    ``DEFAULT_REFINE`` steps unless told otherwise.
+    ``DEFAULT_REFINE`` steps unless told otherwise, and ``anderson=m`` accelerates them
+    (:meth:`decode`).
 
     Used in: notebooks/03_dr_features.ipynb
     """
@@ -630,7 +636,7 @@ class DeformationRepresentation:
             raise ValueError(f"centroid must be finite, got {c}")
         return c
 
-    def decode(self, features, refine=DEFAULT_REFINE, centroid=None):
+    def decode(self, features, refine=DEFAULT_REFINE, centroid=None, *, anderson=0):
         """Meshes from DR features.
 
         Parameters
@@ -643,6 +649,11 @@ class DeformationRepresentation:
         centroid : (3,) or (..., 3) float array, optional
             Vertex centroid of the decoded meshes; the reference's by default (features carry
             no translation).
+        anderson : int
+            Memory :math:`m` of Anderson acceleration of the refinement: each step after the first
+            mixes the last :math:`m + 1` iterates (see Notes). 0 (the default) runs the plain
+            fixed-point iteration; ``refine`` counts steps, each one gradient fit and one solve,
+            either way.
 
         Returns
         -------
@@ -652,7 +663,7 @@ class DeformationRepresentation:
         ------
         ValueError
             If ``features`` is not (..., n, 9) with the reference's ``n``, holds NaN or
-            infinities, or ``refine`` is not a non-negative integer.
+            infinities, or ``refine`` or ``anderson`` is not a non-negative integer.
 
         Notes
         -----
@@ -676,6 +687,31 @@ class DeformationRepresentation:
         chosen.
         ``tests/test_dr.py`` holds both errors to bounds.
 
+        **Anderson acceleration** (``anderson = m > 0``, type II). Write the step as
+        :math:`x_{k+1} = G(x_k) = x_k + r_k` with the residual
+        :math:`r_k = \\mathrm{dec}(f) - \\mathrm{dec}(\\mathrm{enc}(x_k))`. With
+        :math:`m_k = \\min(m, k)` and the differences of the last :math:`m_k + 1` residuals and
+        steps, :math:`\\Delta R_k = [r_{k-m_k+1} - r_{k-m_k}, \\dots, r_k - r_{k-1}]` and
+        :math:`\\Delta G_k` likewise of :math:`G(x_j)`, as columns of length :math:`3n` (a whole
+        mesh, flattened; each mesh of a batch on its own),
+
+        .. math::
+            \\gamma_k = \\arg\\min_\\gamma \\lVert r_k - \\Delta R_k \\gamma \\rVert^2
+                          + \\lambda_k \\lVert \\gamma \\rVert^2, \\qquad
+            x_{k+1} = G(x_k) - \\Delta G_k \\gamma_k,
+
+        with :math:`\\lambda_k = 10^{-10} \\operatorname{tr}(\\Delta R_k^\\top \\Delta R_k)`, solved
+        through the :math:`m_k \\times m_k` normal equations. The first step has no history and
+        is the plain one (so ``refine = 1`` decodes the same either way). For a linear map and a
+        memory of at least ``refine - 1``, each iterate is one plain step from GMRES's iterate
+        on the same residuals (Walker and Ni, 2011); a smaller memory windows that history.
+        Instead of shrinking every mode by its own :math:`1 - g`, a step takes the combination
+        of recent steps that cancels the residual best, which is what the slow modes
+        (:math:`g \\ll 1`) need. The mixing costs a few vector products per step, a few per cent
+        of the step's fit and solve. On the bundled faces' high band
+        (``benchmarks/bench_editing.py``) memory 2 or 3 takes the error of 3 steps to about that
+        of 5 plain ones.
+
         **Stretches that are not positive definite.** :math:`T_i = \\exp(r_i) S_i` keeps the
         orientation of the ring only when :math:`S_i` is positive definite, as :meth:`encode`
         gives it wherever the deformed ring is not mirrored. A network's output, or :meth:`encode`
@@ -693,20 +729,28 @@ class DeformationRepresentation:
         Used in: notebooks/03_dr_features.ipynb
         """
         refine = check_int(refine, "refine", 0)
+        anderson = check_int(anderson, "anderson", 0)
         features = self._checked(features, N_FEATURES, "features")
         centre = self._centre(centroid, features.shape[:-2])
 
         def run(f, c):
             target = self._decode(f, c)
+
+            def residual(x):    # dec(enc(x)) without the feature round trip's identity work
+                return target - self._integrate(_re_encoded_gradients(self._gradients(x)), c)
+
+            if anderson:
+                return _anderson(residual, target, refine, anderson)
             x = target
-            for _ in range(int(refine)):    # dec(enc(x)) without the feature round trip's identity work
-                x = x + (target - self._integrate(_re_encoded_gradients(self._gradients(x)), c))
+            for _ in range(refine):
+                x = x + residual(x)
             return x
 
         return self._batched(features, run, 3, centre)
 
-    def round_trip(self, P, refine=DEFAULT_REFINE):
-        """``decode(encode(P), refine)`` placed at ``P``'s own centroid, for measuring DR's loss.
+    def round_trip(self, P, refine=DEFAULT_REFINE, *, anderson=0):
+        """``decode(encode(P), refine, anderson=anderson)`` placed at ``P``'s own centroid, for
+        measuring DR's loss.
 
         Parameters
         ----------
@@ -714,6 +758,8 @@ class DeformationRepresentation:
         refine : int
             Refinement steps of :meth:`decode` (default: ``DEFAULT_REFINE``; 0 measures the
             plain inverse).
+        anderson : int
+            Anderson memory of the refinement (:meth:`decode`); 0, the default, runs it plain.
 
         Returns
         -------
@@ -724,4 +770,52 @@ class DeformationRepresentation:
         Used in: notebooks/03_dr_features.ipynb
         """
         P = self._checked(P, 3, "P")
-        return self.decode(self.encode(P), refine=refine, centroid=P.mean(axis=-2))
+        return self.decode(self.encode(P), refine=refine, centroid=P.mean(axis=-2), anderson=anderson)
+
+
+def _anderson(residual, x, steps, memory):
+    """``steps`` Anderson-accelerated steps of ``x <- x + residual(x)`` (type II, ``memory``
+    residual differences), each mesh of the batch solved on its own.
+
+    Parameters
+    ----------
+    residual : callable, (b, n, 3) float64 array -> (b, n, 3) float64 array
+        One evaluation per step.
+    x : (b, n, 3) float64 array
+        Starting point.
+    steps, memory : int
+        ``steps >= 0``, ``memory >= 1``.
+
+    Returns
+    -------
+    x : (b, n, 3) float64 array
+        The iterate after ``steps`` evaluations of ``residual``;
+        :meth:`DeformationRepresentation.decode` (Notes) gives the update.
+    """
+    b = len(x)
+    slots = max(1, min(memory, steps - 1))
+    dR = np.empty((b, slots, x[0].size))      # rows: differences of residuals, a ring buffer
+    dG = np.empty_like(dR)                    # and of the plain steps' results x + r
+    previous = None
+    for k in range(steps):
+        r = residual(x)
+        g = x + r
+        if previous is not None:
+            dR[:, (k - 1) % slots] = (r - previous[0]).reshape(b, -1)
+            dG[:, (k - 1) % slots] = (g - previous[1]).reshape(b, -1)
+        previous = r, g
+        used = min(k, slots)
+        if not used:
+            x = g
+            continue
+        R, Gd = dR[:, :used], dG[:, :used]
+        # einsum, not matmul: BLAS would wake its thread pool for products this thin, which
+        # costs more than the products (milliseconds on a loaded machine).
+        gram = np.einsum("bkn,bln->bkl", R, R)
+        trace = np.einsum("bkk->b", gram)
+        # A mesh whose residuals stopped changing (already at the fixed point) gets gamma = 0.
+        lam = np.where(trace > 0, _ANDERSON_REGULARISATION * trace, 1.0)
+        rhs = np.einsum("bkn,bn->bk", R, r.reshape(b, -1))
+        gamma = np.linalg.solve(gram + lam[:, None, None] * np.eye(used), rhs[..., None])[..., 0]
+        x = g - np.einsum("bkn,bk->bn", Gd, gamma).reshape(x.shape)
+    return x

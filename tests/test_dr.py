@@ -1,7 +1,7 @@
 """Deformation representation: exactness for similarities, rotations and scales, the polar rule for
 reflections and half turns, agreement with a per-vertex loop and a least-squares oracle, the
-low-pass behaviour and its refinement, the projection of improper stretches, and refusal of bad
-input (inconsistent winding included)."""
+low-pass behaviour and its refinement (plain and Anderson-accelerated), the projection of improper
+stretches, and refusal of bad input (inconsistent winding included)."""
 
 import importlib.util
 from pathlib import Path
@@ -533,6 +533,104 @@ def test_refinement_equals_the_fixed_point_iteration_written_out(face):
 
 
 # --------------------------------------------------------------------------------------------
+# Anderson-accelerated refinement
+
+
+def anderson_written_out(dr, f, refine, memory):
+    """Type-II Anderson on x <- x + dec(f) - dec(enc(x)), the long way: one mesh at a time, full
+    feature round trips, the whole history kept and the least squares solved by lstsq."""
+    out = []
+    for g in f:
+        target = dr.decode(g, refine=0)
+        x, R, G = target, [], []
+        for k in range(refine):
+            r = target - dr.decode(dr.encode(x), refine=0)
+            R.append(r.ravel())
+            G.append((x + r).ravel())
+            if k == 0:
+                x = x + r
+                continue
+            dR = np.diff(np.array(R[-memory - 1:]), axis=0).T       # (3n, min(k, memory))
+            dG = np.diff(np.array(G[-memory - 1:]), axis=0).T
+            gamma = np.linalg.lstsq(dR, R[-1], rcond=None)[0]
+            x = (G[-1] - dG @ gamma).reshape(x.shape)
+        out.append(x)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("memory", [1, 2, 3])
+def test_anderson_equals_the_iteration_written_out(face, memory):
+    _, mean, _, high, dr = face
+    rng = np.random.default_rng(16)
+    f = dr.encode(high[:2]) + rng.standard_normal((2, len(mean), 9))   # wild, as an untrained network's
+    x = dr.decode(f, refine=4, anderson=memory)
+    assert relative(x, anderson_written_out(dr, f, 4, memory)) < 1e-10      # measured 1e-11 to 2e-11
+    T = dr.deformation_gradients(x)
+    assert (~np.isclose(full_re_encoding(T), T, rtol=0, atol=1e-9).all(axis=(-1, -2))).sum() > 100   # mirrored fits
+
+
+def test_anderson_converges_to_the_plain_iterations_fixed_point():
+    """Features with no exact preimage (noisy, as a network's are): the plain iteration needs
+    hundreds of steps on a jittered grid, the accelerated one reaches the same point in 40."""
+    V, F = grid_patch(n_side=8)
+    dr = DeformationRepresentation(V, F)
+    rng = np.random.default_rng(3)
+    f = dr.encode(V + 0.2 * np.sin(2 * V[:, [1, 2, 0]])) + 0.05 * rng.standard_normal((len(V), 9))
+    fixed = dr.decode(f, refine=1000)
+    assert relative(dr.decode(f, refine=500), fixed) < 1e-10        # converged
+    # measured: plain 1.2e-3 after 40 steps; memory 1, 2, 3: 2e-5, 2.5e-6, 4e-7; 1e-10 at memory 3, 80 steps
+    assert relative(dr.decode(f, refine=40), fixed) > 5e-4
+    for memory in (1, 2, 3):
+        assert relative(dr.decode(f, refine=40, anderson=memory), fixed) < 1e-4
+    assert relative(dr.decode(f, refine=40, anderson=3), fixed) < 1e-6
+    assert relative(dr.decode(f, refine=80, anderson=3), fixed) < 1e-8
+
+
+def test_anderson_lowers_the_high_band_error_at_equal_steps(face):
+    _, mean, _, high, dr = face
+    f = dr.encode(high)
+    centroid = high.mean(axis=1)
+
+    def error(refine, anderson):
+        return np.linalg.norm(dr.decode(f, refine=refine, centroid=centroid, anderson=anderson) - high) / \
+            np.linalg.norm(high - mean)
+
+    plain = np.array([error(r, 0) for r in (2, 3, 5)])
+    # measured on these 8 faces: plain 4.6 %, 3.0 %, 1.7 %; memory 2 3.6 %, 2.0 %, 1.1 %
+    for memory in (2, 3):
+        accelerated = np.array([error(r, memory) for r in (2, 3, 5)])
+        assert np.all(accelerated < 0.85 * plain)
+        assert accelerated[-1] < 0.75 * plain[-1]
+        assert accelerated[1] < 0.7 * plain[1] and accelerated[-1] < 0.013
+
+
+def test_anderson_leaves_refine_0_and_1_and_the_default_unchanged(patch_dr):
+    V, _, dr = patch_dr
+    P = V + 0.2 * np.sin(2 * V[:, [1, 2, 0]])
+    f = dr.encode(P)
+    for refine in (0, 1):          # no history yet: the plain step
+        assert np.array_equal(dr.decode(f, refine=refine, anderson=3), dr.decode(f, refine=refine))
+    assert np.array_equal(dr.decode(f, anderson=0), dr.decode(f))
+    assert np.array_equal(dr.round_trip(P, anderson=0), dr.round_trip(P))
+    assert not np.allclose(dr.decode(f, anderson=2), dr.decode(f), rtol=0, atol=1e-9)
+    assert np.array_equal(dr.round_trip(P, refine=3, anderson=2),
+                          dr.decode(f, refine=3, centroid=P.mean(axis=0), anderson=2))
+
+
+def test_anderson_decodes_each_mesh_of_a_batch_on_its_own(patch_dr, monkeypatch):
+    rng = np.random.default_rng(9)
+    V, _, dr = patch_dr
+    P = V + 0.05 * rng.standard_normal((2, 3) + V.shape)
+    P[1, 1] = V                                     # already the fixed point: zero residuals
+    f = dr.encode(P)
+    rec = dr.decode(f, refine=4, anderson=2)
+    assert np.abs(rec[0, 2] - dr.decode(f[0, 2], refine=4, anderson=2)).max() < 1e-13
+    assert np.abs(rec[1, 1] - V).max() < 1e-13
+    monkeypatch.setattr(dr_module, "_CHUNK_VERTICES", 2 * len(V))   # two meshes per chunk
+    assert np.abs(dr.decode(f, refine=4, anderson=2) - rec).max() < 1e-14
+
+
+# --------------------------------------------------------------------------------------------
 # bad input
 
 
@@ -558,6 +656,11 @@ def test_bad_inputs_are_refused_with_clear_messages(patch_dr):
     for refine in (-1, 1.5, True):
         with pytest.raises(ValueError, match="refine must be an integer >= 0"):
             dr.decode(np.zeros((n, 9)), refine=refine)
+    for anderson in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=f"anderson must be an integer >= 0, got {anderson!r}"):
+            dr.decode(np.zeros((n, 9)), anderson=anderson)
+    with pytest.raises(ValueError, match="anderson must be an integer >= 0, got -2"):
+        dr.round_trip(V, anderson=-2)
     with pytest.raises(ValueError, match="centroid must have shape"):
         dr.decode(np.zeros((2, n, 9)), centroid=np.zeros((3, 3)))
     with pytest.raises(ValueError, match=r"T must have shape \(\.\.\., 3, 3\)"):
