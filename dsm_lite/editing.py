@@ -23,18 +23,19 @@ from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
 from dsm_lite.train import load_model
 
-__all__ = ["PRETRAINED", "PRETRAINED_DIR", "EDITOR_REFINE", "load_pretrained", "encode", "decode", "reconstruction_frame",
-           "BANDS", "BandDirections", "band_directions", "latent_unit", "edit_band", "interpolate_codes",
+__all__ = ["PRETRAINED", "PRETRAINED_DIR", "EDITOR_REFINE", "EDITOR_ANDERSON", "load_pretrained", "encode", "decode", "reconstruction_frame",
+           "BANDS", "BandDirections", "band_directions", "code_directions", "latent_unit", "edit_band", "interpolate_codes",
            "interpolation_grid", "vertex_interpolation", "band_leakage", "FaceEditor"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: The shipped models: DSM with full and partial conditioning, and the standardised-Euclidean baseline.
 PRETRAINED = ("dsm-gamma1.0", "dsm-gamma0.4", "baseline-euclidean-std")
-#: DR refinement steps the live editor decodes with (notebook 05): fewer than the pipeline's
-#: ``DEFAULT_REFINE`` so that a slider move stays within 30 ms at 3,500 vertices;
-#: ``benchmarks/bench_editing.py`` times it and reports its high-band error.
-EDITOR_REFINE = 3
+#: DR refinement of the live editor (notebooks 05 and 07): 3 steps with Anderson mixing of memory 3
+#: (``DeformationRepresentation.decode``'s ``anderson``) instead of the pipeline's 5 plain steps.
+#: On the test faces' high band it leaves 2.15 % error against 1.98 % for 5 plain steps (and
+#: 3.50 % for 3 plain ones) and costs two steps less; ``benchmarks/bench_editing.py`` times it.
+EDITOR_REFINE, EDITOR_ANDERSON = 3, 3
 
 
 def load_pretrained(name: str) -> MeshModel:
@@ -83,11 +84,16 @@ def encode(model: MeshModel, P, aligned: bool = True):
     return (z_low[0], z_high[0]) if single else (z_low, z_high)
 
 
-def decode(model: MeshModel, z_low, z_high, refine=None):
-    """Meshes (B, n, 3) in the aligned frame from codes (B, n_latent, c): decoders, DR inverse, assembly."""
+def decode(model: MeshModel, z_low, z_high, refine=None, anderson=0):
+    """Meshes (B, n, 3) in the aligned frame from codes (B, n_latent, c): decoders, DR inverse, assembly.
+
+    ``refine`` (the pipeline's steps by default) and ``anderson`` (0: plain steps) set the DR
+    inverse's refinement; the editor uses :data:`EDITOR_REFINE` and :data:`EDITOR_ANDERSON`.
+    """
     z_low, z_high = np.asarray(z_low), np.asarray(z_high)
     single = z_low.ndim == 2
-    P = model.decode(z_low[None] if single else z_low, z_high[None] if single else z_high, refine=refine)
+    P = model.decode(z_low[None] if single else z_low, z_high[None] if single else z_high, refine=refine,
+                     anderson=anderson)
     return P[0] if single else P
 
 
@@ -176,12 +182,25 @@ def band_directions(model: MeshModel, P, band: str, n_directions: int | None = N
     Returns
     -------
     BandDirections
+
+    See Also
+    --------
+    code_directions : both bands from one encoding of ``P``.
     """
-    from dsm_lite.difficulty import pca_fit
-    k = _band(band)
-    codes = encode(model, np.asarray(P, dtype=np.float64))[k]
-    if codes.ndim != 3 or len(codes) < 2:
+    _band(band)
+    return code_directions(model, P, n_directions)[band]
+
+
+def code_directions(model: MeshModel, P, n_directions: int | None = None) -> dict:
+    """:func:`band_directions` for both bands, encoding ``P`` once: dict band -> BandDirections."""
+    codes = encode(model, np.asarray(P, dtype=np.float64))
+    if codes[0].ndim != 3 or len(codes[0]) < 2:
         raise ValueError(f"P must hold at least 2 meshes (B, n, 3), got shape {np.shape(P)}")
+    return {band: _principal_directions(band, z, n_directions) for band, z in zip(BANDS, codes)}
+
+
+def _principal_directions(band, codes, n_directions):
+    from dsm_lite.difficulty import pca_fit
     X = codes.reshape(len(codes), -1)
     most = min(len(X) - 1, X.shape[1])
     n_directions = most if n_directions is None else check_int(n_directions, "n_directions", 1, most)
@@ -230,7 +249,7 @@ def interpolate_codes(codes_1, codes_2, alpha, beta):
     return (1 - beta) * np.asarray(l1) + beta * np.asarray(l2), (1 - alpha) * np.asarray(h1) + alpha * np.asarray(h2)
 
 
-def interpolation_grid(model: MeshModel, P_1, P_2, alphas, betas, refine=None):
+def interpolation_grid(model: MeshModel, P_1, P_2, alphas, betas, refine=None, anderson=0):
     """Decoded meshes of ``Z(α, β)`` between two faces, one row per ``β`` (shape), one column per ``α`` (detail).
 
     Returns a (len(betas), len(alphas), n, 3) array in the aligned frame; the whole grid is
@@ -242,7 +261,7 @@ def interpolation_grid(model: MeshModel, P_1, P_2, alphas, betas, refine=None):
     alphas, betas = np.atleast_1d(np.asarray(alphas, dtype=np.float64)), np.atleast_1d(np.asarray(betas, dtype=np.float64))
     grid = [interpolate_codes(codes_1, codes_2, a, b) for b in betas for a in alphas]
     z_low, z_high = np.stack([g[0] for g in grid]), np.stack([g[1] for g in grid])
-    P = decode(model, z_low, z_high, refine=refine)
+    P = decode(model, z_low, z_high, refine=refine, anderson=anderson)
     return P.reshape(len(betas), len(alphas), *P.shape[1:])
 
 
@@ -334,6 +353,9 @@ class FaceEditor:
         DR refinement steps of every decode; default: each model's own.
     face_names : list of B str, optional
         Names of the starting faces (default "face 0", "face 1", ...).
+    anderson : int
+        Anderson memory of that refinement (0: plain steps; :data:`EDITOR_ANDERSON` with
+        ``refine=EDITOR_REFINE`` is what the notebooks' editor uses).
 
     Attributes
     ----------
@@ -342,6 +364,7 @@ class FaceEditor:
     training_faces : (T, n, 3) float64 array
     n_directions : int
     refine : int or None
+    anderson : int
     face_names : list of B str
 
     Notes
@@ -362,7 +385,7 @@ class FaceEditor:
     Used in: notebooks/05_multifrequency_editing.ipynb
     """
 
-    def __init__(self, models, faces, training_faces, n_directions=3, refine=None, face_names=None):
+    def __init__(self, models, faces, training_faces, n_directions=3, refine=None, face_names=None, anderson=0):
         if not isinstance(models, dict) or not models:
             raise ValueError(f"models must be a non-empty dict name -> MeshModel, got {models!r}")
         for name, model in models.items():
@@ -384,6 +407,7 @@ class FaceEditor:
         self.training_faces = self._meshes(training_faces, "training_faces", n, 2)
         self.n_directions = check_int(n_directions, "n_directions", 1, len(self.training_faces) - 1)
         self.refine = None if refine is None else check_int(refine, "refine", 0)
+        self.anderson = check_int(anderson, "anderson", 0)
         if face_names is None:
             face_names = [f"face {i}" for i in range(len(self.faces))]
         elif isinstance(face_names, str) or len(face_names) != len(self.faces):
@@ -459,12 +483,13 @@ class FaceEditor:
             raise ValueError(f"model must be one of {self.model_names}, got {model!r}")
         index = self._face_index if face is None else check_int(face, "face", 0, len(self.faces) - 1)
         chosen = self.models[name]
-        for band in BANDS:
-            if (name, band) not in self._directions:
-                self._directions[(name, band)] = band_directions(chosen, self.training_faces, band, self.n_directions)
+        if (name, BANDS[0]) not in self._directions:
+            both = code_directions(chosen, self.training_faces, self.n_directions)
+            self._directions.update({(name, band): d for band, d in both.items()})
         if (name, index) not in self._start:
             z_low, z_high = encode(chosen, self.faces[index])
-            self._start[(name, index)] = (z_low, z_high, decode(chosen, z_low, z_high, refine=self.refine))
+            self._start[(name, index)] = (z_low, z_high, decode(chosen, z_low, z_high, refine=self.refine,
+                                                                  anderson=self.anderson))
         self._model_name, self._face_index, self._edited = name, index, None
 
     def set_amounts(self, low=None, high=None):
@@ -512,7 +537,7 @@ class FaceEditor:
                 low, high = self.directions("low"), self.directions("high")
                 z = edit_band(z_low, z_high, "low", np.tensordot(self._low * low.std, low.directions, axes=1))
                 z = edit_band(*z, "high", np.tensordot(self._high * high.std, high.directions, axes=1))
-                self._edited = decode(self.model, *z, refine=self.refine)
+                self._edited = decode(self.model, *z, refine=self.refine, anderson=self.anderson)
         return self._edited
 
     def positions(self) -> np.ndarray:

@@ -77,7 +77,7 @@ def band_descriptors(basis: SpectralBasis, mean, P, n_smooth: int | None = None)
     m = min(DETAIL_SMOOTHING, basis.k) if n_smooth is None else check_int(n_smooth, "n_smooth", 1, basis.k)
     D = P - mean
     low = basis.coefficients(D)
-    high = D - np.einsum("nk,bkc->bnc", basis.eigenvectors, low)
+    high = D - basis.eigenvectors @ low
     amplitude = np.linalg.norm(high, axis=-1)
     detail = amplitude @ (basis.mass[:, None] * basis.eigenvectors[:, :m])
     low = low[:, 1:].reshape(len(P), -1)

@@ -347,7 +347,7 @@ class DRFeatures(Representation):
         """DR features (..., n, 9) of meshes ``P`` (..., n, 3)."""
         return self.dr.encode(self._meshes(P))
 
-    def inverse(self, features, refine=None):
+    def inverse(self, features, refine=None, anderson=0):
         """Meshes (..., n, 3) from DR ``features`` (..., n, 9).
 
         Parameters
@@ -355,17 +355,20 @@ class DRFeatures(Representation):
         features : (..., n, 9) float array
         refine : int, optional
             Refinement steps for this call; ``self.refine`` by default.
+        anderson : int
+            Anderson memory of the refinement (``DeformationRepresentation.decode``); 0, the
+            default, runs the plain fixed-point steps.
 
         Returns
         -------
         P : (..., n, 3) float64 array
             Placed so that its ``weights``-centroid is the reference's.
         """
-        return self._decode(self._features(features), refine)
+        return self._decode(self._features(features), refine, anderson)
 
-    def _decode(self, raw, refine):
+    def _decode(self, raw, refine, anderson=0):
         steps = self.refine if refine is None else _check_refine(refine)
-        P = self.dr.decode(raw, refine=steps)
+        P = self.dr.decode(raw, refine=steps, anderson=anderson)
         return P + (self._centroid - np.einsum("n,...nc->...c", self.weights, P))[..., None, :]
 
     def load_state_dict(self, state):
@@ -438,9 +441,9 @@ class NormalisedDR(DRFeatures):
         """Normalised DR features (..., n, 9) of meshes ``P`` (..., n, 3)."""
         return (super().forward(P) - self.centre) / self.half_range
 
-    def inverse(self, features, refine=None):
+    def inverse(self, features, refine=None, anderson=0):
         """Meshes (..., n, 3) from normalised DR ``features`` (..., n, 9), as :meth:`DRFeatures.inverse`."""
-        return self._decode(self.denormalise(features), refine)
+        return self._decode(self.denormalise(features), refine, anderson)
 
     def state_dict(self):
         return {**super().state_dict(), "minimum": self.minimum, "maximum": self.maximum}
@@ -733,7 +736,7 @@ class BandPipeline:
         """Low-band meshes :math:`P'_\\text{low}` (..., n, 3) from features ``F_low`` (..., n, 3)."""
         return self.low_rep.inverse(_check_stack(F_low, self.n_vertices, 3, "F_low"))
 
-    def decode_high(self, F_high, refine=None):
+    def decode_high(self, F_high, refine=None, anderson=0):
         """High-band meshes :math:`P'_\\text{high}` (..., n, 3) from features ``F_high`` (..., n, c).
 
         Parameters
@@ -743,6 +746,9 @@ class BandPipeline:
         refine : int, optional
             DR refinement steps for this call; ``self.refine`` by default (ignored by a Euclidean
             high-band representation, which inverts exactly).
+        anderson : int
+            Anderson memory of the refinement (``DeformationRepresentation.decode``); 0 (plain
+            steps) by default; ignored like ``refine``.
 
         Returns
         -------
@@ -751,7 +757,8 @@ class BandPipeline:
         """
         F_high = _check_stack(F_high, self.n_vertices, self.high_rep.n_channels, "F_high")
         if isinstance(self.high_rep, DRFeatures):
-            return self.high_rep.inverse(F_high, refine=self.refine if refine is None else refine)
+            return self.high_rep.inverse(F_high, refine=self.refine if refine is None else refine,
+                                         anderson=anderson)
         return self.high_rep.inverse(F_high)
 
     def assemble(self, P_low, P_high):
@@ -777,7 +784,7 @@ class BandPipeline:
                              f"{P_high.shape}")
         return P_high + self.basis.project(P_low - P_high)
 
-    def decode(self, F_low, F_high, refine=None):
+    def decode(self, F_low, F_high, refine=None, anderson=0):
         """Meshes from per-band features: both inverses and the final assembly.
 
         Parameters
@@ -787,6 +794,8 @@ class BandPipeline:
             Same leading shape as ``F_low``; ``c = high_rep.n_channels``.
         refine : int, optional
             DR refinement steps; ``self.refine`` by default.
+        anderson : int
+            Anderson memory of the refinement; 0 (plain steps) by default.
 
         Returns
         -------
@@ -804,7 +813,7 @@ class BandPipeline:
         if F_low.shape[:-1] != F_high.shape[:-1]:
             raise ValueError(f"F_low and F_high must describe the same meshes, got shapes "
                              f"{F_low.shape} and {F_high.shape}")
-        return self.assemble(self.decode_low(F_low), self.decode_high(F_high, refine))
+        return self.assemble(self.decode_low(F_low), self.decode_high(F_high, refine, anderson))
 
     # ---- persistence ---------------------------------------------------------------------
 

@@ -261,14 +261,16 @@ class MeshModel:
         """Network inputs of aligned meshes (B, n, 3), as float32 tensors (a tuple)."""
         return network_inputs(self.kind, self.pipeline, self.representation, P)
 
-    def meshes(self, outputs, refine=None):
-        """Meshes (B, n, 3) from the network's normalised feature outputs (a tuple of tensors)."""
+    def meshes(self, outputs, refine=None, anderson=0):
+        """Meshes (B, n, 3) from the network's normalised feature outputs (a tuple of tensors);
+        ``refine`` and ``anderson`` set the DR inverse's refinement (the pipeline's steps and plain
+        mixing by default)."""
         arrays = [o.detach().double().numpy() for o in outputs]
         if self.kind == "dsm":
-            return self.pipeline.decode(*arrays, refine=refine)
+            return self.pipeline.decode(*arrays, refine=refine, anderson=anderson)
         rep = self.representation
         if isinstance(rep, DRFeatures):
-            return rep.inverse(arrays[0], refine=self.pipeline.refine if refine is None else refine)
+            return rep.inverse(arrays[0], refine=self.pipeline.refine if refine is None else refine, anderson=anderson)
         return rep.inverse(arrays[0])
 
     @torch.no_grad()
@@ -279,11 +281,11 @@ class MeshModel:
         return tuple(m.numpy().astype(np.float64) for m in self.net.split_code(*mus))
 
     @torch.no_grad()
-    def decode(self, z_low, z_high, refine=None):
+    def decode(self, z_low, z_high, refine=None, anderson=0):
         """Meshes (B, n, 3) from codes (B, n_latent, channels[-1]) each."""
         out = self.net.decode(_to_tensor(z_low), _to_tensor(z_high))
-        return self.meshes(out if isinstance(out, tuple) else (out,), refine)
+        return self.meshes(out if isinstance(out, tuple) else (out,), refine, anderson)
 
-    def reconstruct(self, P, refine=None):
+    def reconstruct(self, P, refine=None, anderson=0):
         """Encode and decode aligned meshes (B, n, 3) through the codes' means."""
-        return self.decode(*self.encode(P), refine=refine)
+        return self.decode(*self.encode(P), refine=refine, anderson=anderson)

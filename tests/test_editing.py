@@ -359,3 +359,22 @@ def test_face_editor_refuses_bad_input_by_name(model, partial_model, editor, tes
         editor.directions("middle")
     np.testing.assert_array_equal(editor.low, [1.0, 0.0, 0.0])      # a refused change keeps both bands
     np.testing.assert_array_equal(editor.positions(), before)
+
+
+@pytest.mark.slow
+def test_anderson_mixing_reaches_the_dr_inverse(model):
+    import torch
+    m, cfg = model
+    P = prepare_data(cfg, m.pipeline, m.representation, features=False).meshes["test"][:3]
+    z = encode(m, P)
+    mixed = decode(m, *z, refine=3, anderson=3)
+    assert not np.allclose(mixed, decode(m, *z, refine=3))
+    with torch.no_grad():
+        F_low, F_high = (o.double().numpy() for o in m.net.decode(torch.tensor(z[0], dtype=torch.float32),
+                                                                 torch.tensor(z[1], dtype=torch.float32)))
+    pipe = m.pipeline
+    by_hand = pipe.assemble(pipe.decode_low(F_low), pipe.high_rep.inverse(F_high, refine=3, anderson=3))
+    np.testing.assert_allclose(mixed, by_hand, atol=1e-12)
+    np.testing.assert_array_equal(decode(m, *z), decode(m, *z, anderson=0))
+    with pytest.raises(ValueError, match="anderson must be an integer >= 0, got -1"):
+        decode(m, *z, refine=3, anderson=-1)
