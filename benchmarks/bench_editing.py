@@ -8,9 +8,8 @@ time does not depend on the weights), each with refine = 0, 1 and ``DEFAULT_REFI
 default against the same refinement steps taken literally (every step re-encodes to DR features and
 decodes them: the baseline, measured in the same run). Then the refinement Anderson-accelerated
 (``DeformationRepresentation.decode(..., anderson=ANDERSON)``) at 2, 3, 4 and ``DEFAULT_REFINE``
-steps: ``editing.decode`` does not take that option, so for these rows the pipeline's DR object
-decodes with it, swapped in for the run as the literal baseline swaps the re-encoding. The
-network's share is timed beside them; within every move the settings run in turn, so that a change
+steps, through ``editing.decode(..., anderson=ANDERSON)``; the editor's setting
+(``EDITOR_REFINE`` steps with ``EDITOR_ANDERSON``) is marked. The network's share is timed beside them; within every move the settings run in turn, so that a change
 in the machine's load reaches them all alike. Beside each row, the DR round trip's error on the high
 band of held-out faces (10 test faces at 3,500, 5 at 11,500), relative to the band's deviation from
 the mean: what refinement buys. Targets: 30 ms at 3,500 and 100 ms at 11,500 vertices per move; the
@@ -20,7 +19,6 @@ Usage: ``python benchmarks/bench_editing.py [--sizes 3500 11500] [--moves 15] [-
 """
 
 import argparse
-import contextlib
 import functools
 import os
 import platform
@@ -31,7 +29,7 @@ import torch
 
 import dsm_lite.dr as dr_module
 from dsm_lite.dr import DEFAULT_REFINE
-from dsm_lite.editing import decode, edit_band, encode, latent_unit, load_pretrained
+from dsm_lite.editing import EDITOR_ANDERSON, EDITOR_REFINE, decode, edit_band, encode, latent_unit, load_pretrained
 from dsm_lite.model import MeshModel
 from dsm_lite.train import TrainConfig, build_net, prepare_data
 
@@ -71,16 +69,6 @@ def high_band_error(model, faces, refine, anderson=0):
     return float(np.linalg.norm(rec - high) / np.linalg.norm(high - pipeline.mean))
 
 
-@contextlib.contextmanager
-def accelerated(dr, anderson):
-    """Within the block, ``dr.decode`` runs Anderson-accelerated refinement (only this object)."""
-    dr.decode = functools.partial(type(dr).decode, dr, anderson=anderson)
-    try:
-        yield
-    finally:
-        del dr.decode
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[3500, 11500])
@@ -95,12 +83,8 @@ def main():
         z_low, z_high = encode(model, faces[:1])
         unit = latent_unit(z_low, 2, 1)
 
-        def move(i, refine):
-            decode(model, *edit_band(z_low, z_high, "low", 0.05 * (i % 7) * unit), refine=refine)
-
-        def accelerated_move(i, refine):
-            with accelerated(model.pipeline.high_rep.dr, ANDERSON):
-                move(i, refine)
+        def move(i, refine, anderson=0):
+            decode(model, *edit_band(z_low, z_high, "low", 0.05 * (i % 7) * unit), refine=refine, anderson=anderson)
 
         tl, th = torch.tensor(z_low, dtype=torch.float32), torch.tensor(z_high, dtype=torch.float32)
 
@@ -110,7 +94,7 @@ def main():
 
         plain, fast_steps = (0, 1, DEFAULT_REFINE), (2, 3, 4, DEFAULT_REFINE)
         net_ms, *ms = median_ms([net] + [functools.partial(move, refine=r) for r in plain]
-                                + [functools.partial(accelerated_move, refine=r) for r in fast_steps], args.moves)
+                                + [functools.partial(move, refine=r, anderson=ANDERSON) for r in fast_steps], args.moves)
         for refine, t in zip(plain, ms):
             rows.append((n, what, refine, "dsm_lite", t, net_ms, high_band_error(model, faces, refine)))
         fast = dr_module._re_encoded_gradients
@@ -121,7 +105,8 @@ def main():
             dr_module._re_encoded_gradients = fast
         rows.append((n, what, DEFAULT_REFINE, "literal steps (baseline)", literal, net_ms, rows[-1][-1]))
         for refine, t in zip(fast_steps, ms[len(plain):]):
-            rows.append((n, what, refine, f"Anderson, memory {ANDERSON}", t, net_ms,
+            editor = " (the editor's)" if (refine, ANDERSON) == (EDITOR_REFINE, EDITOR_ANDERSON) else ""
+            rows.append((n, what, refine, f"Anderson, memory {ANDERSON}{editor}", t, net_ms,
                          high_band_error(model, faces, refine, ANDERSON)))
     load_end = os.getloadavg()
     print(f"# bench_editing: slider move -> vertex positions (edit_band + decode), {args.threads} thread(s)\n")
