@@ -387,8 +387,9 @@ def find_slider(page, label):
 
 
 def slider_readout(page, label) -> str:
-    """The value an ipywidgets slider shows next to its track."""
-    return find_slider(page, label).locator(".widget-readout").inner_text().strip()
+    """The value an ipywidgets slider shows next to its track (a negative one with an ASCII minus:
+    the readout's d3-format writes U+2212, which ``float`` refuses)."""
+    return find_slider(page, label).locator(".widget-readout").inner_text().strip().replace("\u2212", "-")
 
 
 def drag_slider(page, label, fraction):
@@ -413,3 +414,43 @@ def press_slider(page, label, key="ArrowRight", times=1):
     for _ in range(times):
         handle.press(key)
     return slider_readout(page, label)
+
+
+def _code_cell(page, index):
+    cells = page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .jp-CodeCell")
+    return cells.nth(index % cells.count())
+
+
+def cell_output_text(page, index=-1) -> str:
+    """The text of one code cell's outputs (``index`` among the code cells; negative from the end)."""
+    return _code_cell(page, index).locator(".jp-OutputArea").inner_text()
+
+
+def rerun_cell(page, index=-1, timeout=60.0) -> str:
+    """Run one code cell of the open notebook again as a reader does (click into it, Ctrl+Enter).
+
+    Parameters
+    ----------
+    page : playwright.sync_api.Page
+    index : int
+        Position among the notebook's code cells; negative counts from the end.
+    timeout : float
+        Seconds for the kernel to run it (after whatever widget messages are queued before it).
+
+    Returns
+    -------
+    text : str
+        The text of the cell's outputs once its prompt shows the new execution count.
+    """
+    cell = _code_cell(page, index)
+    prompt = cell.locator(".jp-InputPrompt")
+    before = prompt.inner_text().strip()
+    cell.locator(".jp-InputArea-editor").click()
+    page.keyboard.press("Control+Enter")  # run in place: no new cell below, the focus stays
+
+    def ran():
+        now = prompt.inner_text().strip()
+        return now != before and now[1:-2].isdigit() and kernel_status(page) == "idle"
+
+    poll(ran, timeout, f"code cell {index} to run again (its prompt was {before})", interval=0.25)
+    return cell_output_text(page, index)

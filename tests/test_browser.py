@@ -2,8 +2,9 @@
 
 A notebook written here is run from Lab's Run menu; the pythreejs canvases must show WebGL drawings,
 dragging a slider must reshape the mesh through a kernel round trip, and the saved notebook must
-keep a static ``image/png`` beside each live view.  Skipped when Chromium is missing, unless
-``DSM_REQUIRE_BROWSER=1``.
+keep a static ``image/png`` beside each live view.  For the editing notebooks (05, 07) a probe cell
+appended to the copy that Lab runs is run again after a slider move, to read from the kernel what the
+move did to the mesh's bands.  Skipped when Chromium is missing, unless ``DSM_REQUIRE_BROWSER=1``.
 """
 
 import json
@@ -15,8 +16,10 @@ from pathlib import Path
 import nbformat
 import numpy as np
 import pytest
+from PIL import Image
 from browser_util import (  # noqa: F401 -- browser, jupyter_lab and lab_page are fixtures
     browser,
+    cell_output_text,
     changed_fraction,
     drag_slider,
     drawn_fraction,
@@ -26,8 +29,10 @@ from browser_util import (  # noqa: F401 -- browser, jupyter_lab and lab_page ar
     lab_page,
     poll,
     press_slider,
+    rerun_cell,
     run_notebook_in_lab,
     screenshot_on_failure,
+    slider_readout,
     wait_for_change,
     wait_for_drawing,
     widget_canvases,
@@ -147,13 +152,20 @@ def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, la
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-def run_project_notebook(page, lab, name, n_views, timeout):
+def run_project_notebook(page, lab, name, n_views, timeout, extra_cells=()):
     """Copy ``notebooks/<name>`` into the server's root, run it in Lab, return its live views.
 
-    Each returned canvas has been scrolled into view and has drawn: element screenshots only see
-    what is scrolled into view, and a canvas may need a frame to draw after being shown.
+    ``extra_cells`` are code cells appended to the copy (probes the test runs again later; the
+    project's notebook itself is not touched). Each returned canvas has been scrolled into view
+    and has drawn: element screenshots only see what is scrolled into view, and a canvas may need
+    a frame to draw after being shown.
     """
-    shutil.copy(NOTEBOOKS / name, lab.root_dir)
+    if extra_cells:
+        nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+        nb.cells += [nbformat.v4.new_code_cell(source) for source in extra_cells]
+        nbformat.write(nb, lab.root_dir / name)
+    else:
+        shutil.copy(NOTEBOOKS / name, lab.root_dir)
     run_notebook_in_lab(page, lab.base_url, lab.token, name, timeout=timeout)
     canvases = widget_canvases(page, expected=n_views)
     assert canvases.count() == n_views, f"{name} should have {n_views} live views"
@@ -313,3 +325,147 @@ def test_notebook_04_face_slider_shows_another_reconstruction_in_jupyterlab(jupy
         readout = move_slider(page, "face", view, fraction=0.5)   # track 0 .. 99
         assert 30 <= readout <= 70, readout
         wait_for_change(view, before, min_fraction=0.02)
+
+
+#: A probe cell appended to a project notebook's copy: defines ``_band_probe(basis, change, **state)``,
+#: which prints one line "PROBE {json}" with the high band's share of ``change`` (n, 3) in
+#: mass-weighted norms, ||X_high||_M / ||X||_M with X_high from ``basis.split``, its norm and ``state``.
+BAND_PROBE = """\
+import json as _json
+import numpy as _np
+
+
+def _band_probe(basis, change, **state):
+    norm = lambda X: float(_np.sqrt(_np.einsum("nc,n,nc->", X, basis.mass, X)))
+    _, high = basis.split(change)
+    share = norm(high) / norm(change) if norm(change) > 0 else float("nan")
+    print("PROBE " + _json.dumps({"high_share": share, "change": norm(change), **state}))
+"""
+
+
+def read_probe(text):
+    """The state a :data:`BAND_PROBE` call printed, from the text of its cell's outputs."""
+    lines = [line for line in text.splitlines() if line.startswith("PROBE ")]
+    assert len(lines) == 1, f"expected one PROBE line in the probe cell's output, got:\n{text}"
+    return json.loads(lines[0][len("PROBE "):])
+
+
+def keep_picture(pixels, path):
+    """Save a canvas's pixels (h, w, 3) as a PNG beside the test's other files (its tmp_path)."""
+    Image.fromarray(pixels).save(path)
+
+
+def grey_spread(pixels):
+    """Standard deviation of the grey level over the drawn pixels: 0 for a flat silhouette."""
+    return float(drawn(pixels).mean(axis=1).std())
+
+
+def hue_spread(pixels):
+    """Spread of the drawn pixels' chromaticity rgb / (r + g + b): shading scales a colour and keeps
+    it, so a mesh in one colour has a small spread and one painted through a colour map a large one."""
+    rgb = drawn(pixels).astype(np.float64) + 1.0
+    return float(np.linalg.norm((rgb / rgb.sum(axis=1, keepdims=True)).std(axis=0)))
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_05_low_band_slider_moves_the_shape_not_the_detail_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    probe = BAND_PROBE + (
+        "\n\n_band_probe(editor.model.basis, editor.positions() - editor.reconstruction(),\n"
+        "            low=editor.low.tolist(), high=editor.high.tolist())"
+    )
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        # The one live view (section 6): [edited face coloured by its change in mm, reconstruction
+        # in clay], with the notebook's own edit of low 1 = +2 std already applied.
+        (view,) = run_project_notebook(
+            page, jupyter_lab, "05_multifrequency_editing.ipynb", 1, timeout=600, extra_cells=[probe]
+        )
+        before = element_pixels(view)
+        keep_picture(before, tmp_path / "05_low1_at_+2.png")
+        half = before.shape[1] // 2
+        edited, clay = before[:, :half], before[:, half:]
+        assert drawn_fraction(edited) > 0.05 and drawn_fraction(clay) > 0.05, "both faces are drawn"
+        print(f"05 before: grey spread of the clay face {grey_spread(clay):.1f}; hue spread of the "
+              f"edited face {hue_spread(edited):.3f}, of the clay face {hue_spread(clay):.3f}")
+        assert grey_spread(clay) > 8, "the reconstruction is shaded, not a flat silhouette"
+        assert hue_spread(edited) > 2 * hue_spread(clay), "the edited face is painted by its change, the other in clay"
+        assert float(slider_readout(page, "low 1")) == 2.0, "the slider shows the notebook's edit"
+        start = read_probe(cell_output_text(page, -1))
+        assert start["low"] == [2.0, 0.0, 0.0] and start["high"] == [0.0, 0.0, 0.0], start
+        assert start["high_share"] < 0.1, start
+
+        # Home: low 1 from +2 to -3 std, one move, one decode in the kernel.
+        assert move_slider(page, "low 1", view, key="Home") == -3.0
+        wait_for_change(view, before, min_fraction=0.02)
+        poll(
+            lambda: changed_fraction(clay, element_pixels(view)[:, half:]) < 0.005,
+            20,
+            "the reconstruction to stay as it was",
+        )
+
+        # The probe, run again after the move: the kernel's editor saw it, and the change from the
+        # reconstruction is almost all low band (notebook 05, section 3: about 1-2 % for 2 std).
+        state = read_probe(rerun_cell(page, -1, timeout=120))
+        print(f"05 probe: before the move {start}; after {state}")
+        assert state["low"] == [-3.0, 0.0, 0.0] and state["high"] == [0.0, 0.0, 0.0], state
+        assert state["change"] > 0
+        assert state["high_share"] < 0.1, f"the high band's share of a low-band edit: {state['high_share']:.3f}"
+        view.scroll_into_view_if_needed()
+        keep_picture(wait_for_drawing(view, min_fraction=0.2), tmp_path / "05_low1_at_-3.png")
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_07_beta_slider_mixes_the_shape_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    # The change is measured from the face shown at the end of the run (the probe's first call).
+    probe = BAND_PROBE + (
+        "\n\nif \"_shown_at_start\" not in globals():\n"
+        "    _shown_at_start = mixer.viewer.vertices[0]\n"
+        "_band_probe(basis, mixer.viewer.vertices[0] - _shown_at_start,\n"
+        "            beta=mixer.panel.values[\"beta (low band)\"], alpha=mixer.panel.values[\"alpha (high band)\"])"
+    )
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        # Two live views: section 1's 3 x 3 grid Z(alpha, beta) (rows beta, columns alpha) and the
+        # one face Z(alpha, beta) under its two sliders, left by the notebook at beta = 0.5, alpha = 0.
+        grid, view = run_project_notebook(
+            page, jupyter_lab, "07_interpolation_and_conditioning.ipynb", 2, timeout=900, extra_cells=[probe]
+        )
+        grid.scroll_into_view_if_needed()
+        grid_before = element_pixels(grid)
+        keep_picture(grid_before, tmp_path / "07_grid.png")
+        h, w = grid_before.shape[0] // 3, grid_before.shape[1] // 3
+        tiles = [[drawn_fraction(grid_before[r * h:(r + 1) * h, c * w:(c + 1) * w]) for c in range(3)]
+                 for r in range(3)]
+        print(f"07 grid: drawn fraction per tile {np.round(tiles, 2).tolist()}")
+        assert min(min(row) for row in tiles) > 0.05, f"all nine faces of the grid are drawn: {tiles}"
+        assert grey_spread(grid_before) > 8, "the grid's faces are shaded"
+
+        view.scroll_into_view_if_needed()
+        before = element_pixels(view)
+        keep_picture(before, tmp_path / "07_beta_0.5.png")
+        assert grey_spread(before) > 8, "the face is shaded, not a flat silhouette"
+        assert float(slider_readout(page, "beta (low band)")) == 0.5, "the slider shows the notebook's setting"
+        start = read_probe(cell_output_text(page, -1))
+        assert (start["beta"], start["alpha"]) == (0.5, 0.0), start
+
+        # Home: beta from 0.5 to 0, the low band's code back to face 1's, the high band's kept.
+        assert move_slider(page, "beta (low band)", view, key="Home") == 0.0
+        wait_for_change(view, before, min_fraction=0.02)
+        grid.scroll_into_view_if_needed()
+        poll(
+            lambda: changed_fraction(grid_before, element_pixels(grid)) < 0.005,
+            20,
+            "the grid to stay as it was",
+        )
+
+        # The probe again: the kernel's slider moved, and the change of the shown face is mostly
+        # low band (the high band moves only through the high decoder's conditioning on Z_low).
+        state = read_probe(rerun_cell(page, -1, timeout=120))
+        print(f"07 probe: before the move {start}; after {state}")
+        assert (state["beta"], state["alpha"]) == (0.0, 0.0), state
+        assert state["change"] > 0
+        assert state["high_share"] < 0.1, f"the high band's share of a low-band mix: {state['high_share']:.3f}"
+        view.scroll_into_view_if_needed()
+        keep_picture(wait_for_drawing(view, min_fraction=0.2), tmp_path / "07_beta_0.png")
