@@ -25,7 +25,7 @@ from dsm_lite.train import load_model
 
 __all__ = ["PRETRAINED", "PRETRAINED_DIR", "EDITOR_REFINE", "EDITOR_ANDERSON", "load_pretrained", "encode", "decode", "reconstruction_frame",
            "BANDS", "BandDirections", "band_directions", "code_directions", "latent_unit", "edit_band", "interpolate_codes",
-           "interpolation_grid", "vertex_interpolation", "band_leakage", "FaceEditor"]
+           "interpolation_grid", "vertex_interpolation", "band_leakage", "band_change_ratio", "FaceEditor"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -306,7 +306,7 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     the high band, so the other band moves only through conditioning: the other decoder reading the
     edited code. With γ = 0 it reads none and the ratio is 0 (to rounding).
     """
-    k = _band(band)
+    _band(band)
     z_low, z_high = np.asarray(z_low, dtype=np.float64), np.asarray(z_high, dtype=np.float64)
     delta = np.asarray(delta, dtype=np.float64)
     single = delta.ndim == 2
@@ -316,13 +316,35 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     decoded = decode(model, np.concatenate([z_low] + [e[0] for e in edits]),
                      np.concatenate([z_high] + [e[1] for e in edits]), refine=refine)
     before, after = decoded[:B], decoded[B:].reshape((len(deltas),) + decoded[:B].shape)
-    parts = model.basis.split(after - before)                 # (low, high) of the change
-    norm = lambda D: np.sqrt(np.einsum("...nc,n,...nc->...", D, model.basis.mass, D))
+    ratio = band_change_ratio(model.basis, before, after, band)
+    return ratio[0] if single else ratio
+
+
+def band_change_ratio(basis, before, after, band: str):
+    """The other band's share of a change of meshes: ``‖Δ_other‖_M / ‖Δ_band‖_M`` per mesh.
+
+    Parameters
+    ----------
+    basis : SpectralBasis
+        Splits the change ``after - before`` into its low and high band (``basis.split``).
+    before, after : (..., n, 3) float arrays
+        The meshes before and after an edit of ``band`` (broadcast against each other).
+    band : {"low", "high"}
+        The band the edit meant to move.
+
+    Returns
+    -------
+    ratio : (...) float64 array
+        :math:`\\lVert \\Delta_\\text{other}\\rVert_M / \\lVert \\Delta_\\text{band}\\rVert_M` with
+        :math:`\\lVert X\\rVert_M^2 = \\sum_i m_i \\lVert x_i\\rVert^2` (see :func:`band_leakage`).
+    """
+    k = _band(band)
+    parts = basis.split(np.asarray(after, dtype=np.float64) - np.asarray(before, dtype=np.float64))
+    norm = lambda D: np.sqrt(np.einsum("...nc,n,...nc->...", D, basis.mass, D))
     edited, other = norm(parts[k]), norm(parts[1 - k])
     if np.any(edited == 0):
         raise ValueError("the edit does not move the band it edits (a zero delta?)")
-    ratio = other / edited
-    return ratio[0] if single else ratio
+    return other / edited
 
 
 # --------------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from dsm_lite._checks import check_int
 from dsm_lite.spectral import SpectralBasis
 
 __all__ = ["DETAIL_SMOOTHING", "RIDGE_PENALTY", "band_descriptors", "factor_targets", "FactorProbe", "FactorProbes", "fit_probes",
-           "band_swap", "swap_response"]
+           "band_swap", "swap_response", "swap_leakage"]
 
 #: Eigenvectors the detail map is smoothed onto (the first ones of the model's basis).
 DETAIL_SMOOTHING = 48
@@ -257,7 +257,8 @@ def band_swap(model, P_own, P_other, refine=None) -> dict:
     P_own, P_other : (B, n, 3) float arrays
         Aligned meshes, paired: typically the same people before and after a change of one
         factor (:meth:`FaceDataset.with_factors`), so that ``P_other``'s low code is an edit of
-        ``P_own``'s along that factor, "an older low band".
+        ``P_own``'s along that factor, "an older low band". :func:`swap_response` and
+        :func:`swap_leakage` measure the result.
     refine : int, optional
         DR refinement steps of the decoder.
 
@@ -277,18 +278,37 @@ def band_swap(model, P_own, P_other, refine=None) -> dict:
     return dict(zip(("own", "low", "high"), np.split(decoded, 3)))
 
 
-def swap_response(model, probes: FactorProbes, P_own, P_other, refine=None) -> dict:
+def swap_response(probes: FactorProbes, meshes: dict) -> dict:
     """How the decoded faces' factors move when one band's code is taken from other faces.
+
+    Parameters
+    ----------
+    probes : FactorProbes
+    meshes : dict
+        :func:`band_swap`'s decodings (``"own"``, ``"low"``, ``"high"``).
 
     Returns
     -------
     response : dict
         ``response["low"][name]`` and ``response["high"][name]``: (B,) float64 arrays, the probe
-        ``name``'s reading of :func:`band_swap`'s ``"low"`` (or ``"high"``) faces minus its
-        reading of the ``"own"`` faces. Compare with ``probes.predict(P_other)`` minus
+        ``name``'s reading of the ``"low"`` (or ``"high"``) faces minus its reading of the
+        ``"own"`` faces. Compare with ``probes.predict(P_other)`` minus
         ``probes.predict(P_own)``: what the change does to the faces themselves.
     """
-    meshes = band_swap(model, P_own, P_other, refine=refine)
     own = probes.predict(meshes["own"])
     return {band: {name: value - own[name] for name, value in probes.predict(meshes[band]).items()}
             for band in ("low", "high")}
+
+
+def swap_leakage(basis: SpectralBasis, meshes: dict) -> dict:
+    """The other band's share of each swap's change in the decoded meshes.
+
+    Returns
+    -------
+    leakage : dict of {"low", "high"} -> (B,) float64 array
+        For the ``"low"`` swap, the mass-weighted norm of the change's high band over its low
+        band's; for the ``"high"`` swap, the reverse (:func:`dsm_lite.editing.band_change_ratio`,
+        as :func:`dsm_lite.editing.band_leakage` measures a direction's edit).
+    """
+    from dsm_lite.editing import band_change_ratio
+    return {band: band_change_ratio(basis, meshes["own"], meshes[band], band) for band in ("low", "high")}

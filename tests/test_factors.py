@@ -6,7 +6,7 @@ import pytest
 
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.factors import (FactorProbe, band_descriptors, band_swap, factor_targets, fit_probes,
-                              swap_response)
+                              swap_leakage, swap_response)
 from dsm_lite.mesh import align
 from dsm_lite.spectral import SpectralBasis
 
@@ -165,14 +165,25 @@ def test_band_swap_takes_one_code_from_the_other_faces(model):
 
 
 @pytest.mark.slow
-def test_swap_response_is_the_probes_change(model):
+def test_swap_response_and_leakage_measure_the_swapped_faces(model):
+    from dsm_lite.editing import band_change_ratio
     from dsm_lite.train import unseen_faces
     ds = unseen_faces(model, 4)
     P, Q = model.align(ds.vertices), model.align(ds.with_factors(brow_raise=1.0).vertices)
     probes = fit_probes(model.basis, model.pipeline.mean, P, {"a": np.arange(4.0), "forehead_lines": np.ones(4) + np.arange(4)})
-    response = swap_response(model, probes, P, Q)
     swapped = band_swap(model, P, Q)
+    response = swap_response(probes, swapped)
     for band in ("low", "high"):
         expected = probes.predict(swapped[band])["a"] - probes.predict(swapped["own"])["a"]
         np.testing.assert_allclose(response[band]["a"], expected)
     assert set(response["low"]) == {"a", "forehead_lines"}
+    leakage = swap_leakage(model.basis, swapped)
+    for band in ("low", "high"):             # a per-vertex loop over the change's two bands
+        D = swapped[band] - swapped["own"]
+        low, high = model.basis.split(D)
+        M = model.basis.mass
+        norm = lambda X: np.sqrt(np.array([sum(M[i] * X[b, i] @ X[b, i] for i in range(X.shape[1])) for b in range(len(X))]))
+        expected = norm(high) / norm(low) if band == "low" else norm(low) / norm(high)
+        np.testing.assert_allclose(leakage[band], expected, rtol=1e-10)
+    with pytest.raises(ValueError, match="does not move"):
+        band_change_ratio(model.basis, P, P, "low")
