@@ -348,8 +348,8 @@ def check_vcconv(fn, seed: int = 0) -> bool:
     return _report("check_vcconv", errors)
 
 
-def check_band_share(fn, seed: int = 0) -> bool:
-    """Grade a reader's ``fn(basis, D) -> float``: the high band's share of a change ``D``.
+def check_band_ratio(fn, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(basis, D) -> float``: the ratio of a change ``D``'s high band to its low band.
 
     ``basis`` is a :class:`SpectralBasis`, ``D`` an (n, 3) change of a mesh; the answer is
     :math:`\\lVert D_\\text{high}\\rVert_M / \\lVert D_\\text{low}\\rVert_M` with
@@ -387,7 +387,7 @@ def check_band_share(fn, seed: int = 0) -> bool:
         else:
             hint = ""
         errors.append(f"case {case}: got {got:.6g}, expected {ref:.6g}{hint}")
-    return _report("check_band_share", errors)
+    return _report("check_band_ratio", errors)
 
 
 def check_interpolate_codes(fn, seed: int = 0) -> bool:

@@ -40,7 +40,8 @@ DETAIL_SMOOTHING = 48
 #: 1e-6, which read the faces almost exactly (R² 0.99 and above for every low-band factor) but
 #: lean on directions a decoder does not reproduce: on the shipped gamma = 1 model's reconstructions
 #: of test faces the jaw width probe's R² is then -3.4. At 0.1 the probes still read the faces
-#: (low-band R² 0.98 and above) and read reconstructions nearly as well (notebook 07 prints both).
+#: (low-band R² 0.98 and above) and read reconstructions with R² above 0.9 for most low-band
+#: factors (age: about 0.5; notebook 07 prints a selection).
 RIDGE_PENALTY = 0.1
 
 

@@ -894,6 +894,6 @@ def mesh_grid(meshes, faces, row_titles=None, col_titles=None, scalars=None, **k
         ``grid.viewer`` (a :class:`MeshViewer` with ``columns=C``), ``grid.widget``; displaying it
         shows the widget and a static PNG.
 
-    Used in: ``05_multifrequency_editing.ipynb``.
+    Used in: ``07_interpolation_and_conditioning.ipynb``.
     """
     return MeshGrid(meshes, faces, row_titles=row_titles, col_titles=col_titles, scalars=scalars, **kwargs)

@@ -182,20 +182,20 @@ def test_check_vcconv_grades_a_loop_and_catches_padding(capsys):
     assert not check_vcconv(lambda x, nbr, c, W, b: np.zeros((nbr.shape[0], W.shape[2])))
 
 
-def test_check_band_share_grades_right_and_wrong_answers(capsys):
-    from dsm_lite.exercises import check_band_share
+def test_check_band_ratio_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.exercises import check_band_ratio
 
     def right(basis, D):
         low, high = basis.split(D)
         return np.sqrt(np.sum(basis.mass[:, None] * high ** 2) / np.sum(basis.mass[:, None] * low ** 2))
 
-    assert check_band_share(right)
+    assert check_band_ratio(right)
     assert "correct" in capsys.readouterr().out
-    assert not check_band_share(lambda basis, D: np.linalg.norm(basis.split(D)[1]) / np.linalg.norm(basis.split(D)[0]))
+    assert not check_band_ratio(lambda basis, D: np.linalg.norm(basis.split(D)[1]) / np.linalg.norm(basis.split(D)[0]))
     assert "unweighted" in capsys.readouterr().out
-    assert not check_band_share(lambda basis, D: 1.0 / right(basis, D))
+    assert not check_band_ratio(lambda basis, D: 1.0 / right(basis, D))
     assert "upside down" in capsys.readouterr().out
-    assert not check_band_share(lambda basis, D: 0.0)
+    assert not check_band_ratio(lambda basis, D: 0.0)
     assert "placeholder" in capsys.readouterr().out
 
 

@@ -34,7 +34,8 @@ def test_descriptors_match_a_per_vertex_loop(faces):
         np.testing.assert_allclose(detail[b], [sum(U[i, j] * M[i] * a[i] for i in range(len(D))) for j in range(5)],
                                    atol=1e-12)
     single = band_descriptors(basis, mean, P[1], n_smooth=5)
-    np.testing.assert_allclose(single[0], low[1]) and np.testing.assert_allclose(single[1], detail[1])
+    np.testing.assert_allclose(single[0], low[1])
+    np.testing.assert_allclose(single[1], detail[1])
 
 
 def test_descriptors_ignore_translation(faces):
