@@ -1,0 +1,103 @@
+"""Scores with their spread, the linear references against hand-built ones, and results files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dsm_lite.datasets import synthetic_faces
+from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, linear_references, markdown_table,
+                                 pca_model, read_results, result_row, score, within_noise, write_results)
+from dsm_lite.features import BandPipeline
+from dsm_lite.mesh import align
+from dsm_lite.metrics import dame, l1_error
+
+
+@pytest.fixture(scope="module")
+def faces():
+    ds = synthetic_faces(n_meshes=30, n_expressions=3, n_vertices=600, seed=5)
+    P, _ = align(ds.vertices)
+    return P[:24], P[24:], ds.faces
+
+
+def test_score_keeps_per_mesh_values_and_their_standard_error(faces):
+    train, test, F = faces
+    rec = test + 0.01 * np.random.default_rng(0).standard_normal(test.shape)
+    s = score(test, rec, F)
+    np.testing.assert_allclose(s.l1, l1_error(test, rec))
+    np.testing.assert_allclose(s.dame, dame(test, rec, F))
+    assert s.mean("l1") == pytest.approx(L1_SCALE * np.mean(l1_error(test, rec)))
+    values = DAME_SCALE * np.asarray(dame(test, rec, F))
+    assert s.sem("dame") == pytest.approx(np.std(values, ddof=1) / np.sqrt(len(values)))
+    assert len(s) == len(test)
+    with pytest.raises(ValueError, match="metric must be 'l1' or 'dame', got 'L2'"):
+        s.mean("L2")
+    with pytest.raises(ValueError, match="equal non-empty stacks"):
+        score(test, rec[:2], F)
+
+
+def test_within_noise_separates_different_and_equal_scores():
+    rng = np.random.default_rng(1)
+    a = Score(rng.normal(1e-3, 1e-4, 100), rng.normal(1e-2, 1e-3, 100))
+    b = Score(a.l1 + 1e-7, a.dame * 1.0001)
+    c = Score(a.l1 * 2, a.dame * 2)
+    assert within_noise(a, b, "l1") and within_noise(a, b, "dame")
+    assert not within_noise(a, c, "l1") and not within_noise(a, c, "dame")
+
+
+def test_pca_model_matches_a_projection_onto_the_top_components():
+    rng = np.random.default_rng(2)
+    X = rng.standard_normal((40, 6)) @ np.diag([5, 4, 3, 0.1, 0.1, 0.1]) + 2.0
+    rec = pca_model(X, 3)
+    mean = X.mean(0)
+    _, _, Vt = np.linalg.svd(X - mean)
+    expected = mean + (X - mean) @ Vt[:3].T @ Vt[:3]
+    np.testing.assert_allclose(rec(X), expected, atol=1e-10)
+    np.testing.assert_allclose(pca_model(X, 39)(X), X, atol=1e-9)   # every direction kept: exact
+    with pytest.raises(ValueError, match=r"n_components must be an integer in \[1, 39\], got 40"):
+        pca_model(X, 40)
+
+
+@pytest.mark.slow
+def test_linear_references_against_hand_built_models(faces):
+    train, test, F = faces
+    pipeline = BandPipeline.fit(train, F, refine=0)
+    refs = linear_references(pipeline, train, test, 8)
+    assert set(refs) == {"pca-euclidean", "pca-standardised", "pca-two-band"}
+    flat = lambda X: X.reshape(len(X), -1)
+    np.testing.assert_allclose(refs["pca-euclidean"], pca_model(flat(train), 8)(flat(test)).reshape(test.shape))
+    sd = train.std(axis=0)
+    mu = train.mean(axis=0)
+    by_hand = pca_model(flat((train - mu) / sd), 8)(flat((test - mu) / sd)).reshape(test.shape) * sd + mu
+    np.testing.assert_allclose(refs["pca-standardised"], by_hand, atol=1e-9)
+    (low_t, high_t), (low, high) = pipeline.encode(train), pipeline.encode(test)
+    two_band = pipeline.decode(pca_model(flat(low_t), 4)(flat(low)).reshape(low.shape),
+                               pca_model(flat(high_t), 4)(flat(high)).reshape(high.shape))
+    np.testing.assert_allclose(refs["pca-two-band"], two_band, atol=1e-12)
+    # on the training meshes, more components fit better
+    fit = lambda k: score(train, linear_references(pipeline, train, train, k)["pca-two-band"], F).mean("l1")
+    assert fit(16) < fit(4)
+    for rec in refs.values():
+        assert score(test, rec, F).mean("l1") < score(test, np.broadcast_to(mu, test.shape), F).mean("l1")
+    with pytest.raises(ValueError, match="must share n"):
+        linear_references(pipeline, train, test[:, :10], 8)
+
+
+def test_results_round_trip_through_json_and_csv(tmp_path):
+    s = Score(np.array([1e-3, 2e-3, 3e-3]), np.array([1e-2, 1e-2, 4e-2]))
+    rows = [result_row("dsm", "test", s, 64, command="dsm-lite train", seed=3, dataset="synthetic_faces()", epochs=5,
+                       wall_seconds=12.5),
+            result_row("pca-euclidean", "test", s, 64)]
+    write_results(rows, tmp_path / "results")
+    assert read_results(tmp_path / "results") == rows
+    assert json.loads((tmp_path / "results.json").read_text())[0]["command"] == "dsm-lite train"
+    csv_lines = (tmp_path / "results.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("model,split,n_meshes,l1,l1_se") and len(csv_lines) == 3
+    assert rows[0].l1 == pytest.approx(2.0) and rows[0].dame_se == pytest.approx(np.std([1, 1, 4], ddof=1) / np.sqrt(3))
+    table = markdown_table(rows, "test")
+    assert "| dsm | 64 | 2.000 ± 0.577 | 2.000 ± 1.000 | 3 |" in table
+    with pytest.raises(ValueError, match="no rows for split 'train'"):
+        markdown_table(rows, "train")
+    with pytest.raises(FileNotFoundError, match="no results file"):
+        read_results(tmp_path / "missing")
+    assert isinstance(rows[1], ResultRow)
