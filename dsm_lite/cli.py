@@ -99,8 +99,14 @@ def main(argv=None):
     p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",
                             description="Reconstruct the run's train/validation/test meshes and print "
                             "L1 and DAME beside the mean face and PCA of the same latent size.")
-    p_eval.add_argument("run", help="a run directory (its best.pt) or a checkpoint file")
+    p_eval.add_argument("run", nargs="?", help="a run directory (its best.pt) or a checkpoint file")
     p_eval.add_argument("--json", help="also write the metrics to this file")
+    p_eval.add_argument("--all", action="store_true",
+                        help="train and score the whole comparison (dsm_lite.evaluation.EVALUATION_MODELS and "
+                             "the linear references) into --out, resuming where a previous call stopped")
+    p_eval.add_argument("--out", default="results/evaluation", help="with --all: folder of the runs and results")
+    p_eval.add_argument("--epochs", type=int, default=None, help="with --all: epochs of every network")
+    p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
     p_ship = sub.add_parser("ship", help="export a run's best model as a shipped float16 file with its metrics",
                             description="Write the run's best model to dsm_lite/pretrained/NAME.pt (or --to), "
                             "evaluate the written file and record its metrics in NAME.json beside it.")
@@ -127,6 +133,14 @@ def main(argv=None):
         print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * 1e3:.3f}e-3, "
               f"DAME {test['dame'] * 1e2:.3f}e-2")
         return 0
+    if args.all:
+        from dsm_lite.evaluation import EVALUATION_EPOCHS, markdown_table, run_evaluation
+        rows = run_evaluation(args.out, epochs=args.epochs or EVALUATION_EPOCHS, models=args.models)
+        for split in sorted({r.split for r in rows}):
+            print(f"\n{split}\n" + markdown_table(rows, split))
+        return 0
+    if args.run is None:
+        parser.error("evaluate needs a run (or --all)")
     path = Path(args.run)
     path = path / "best.pt" if path.is_dir() else path
     model = load_model(path)

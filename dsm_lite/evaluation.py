@@ -31,7 +31,8 @@ from dsm_lite._checks import check_int
 from dsm_lite.metrics import dame, l1_error
 
 __all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_model", "linear_references",
-           "ResultRow", "result_row", "write_results", "read_results", "markdown_table"]
+           "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "EVALUATION_MODELS",
+           "EVALUATION_EPOCHS", "run_evaluation"]
 
 #: The paper's units: L1 is reported x 1e-3 and DAME x 1e-2.
 L1_SCALE, DAME_SCALE = 1e3, 1e2
@@ -201,3 +202,120 @@ def markdown_table(rows, split: str) -> str:
         lines.append(f"| {r.model} | {r.latent_size} | {r.l1:.3f} ± {r.l1_se:.3f} | {r.dame:.3f} ± {r.dame_se:.3f} | "
                      f"{r.n_meshes} |")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# the whole comparison, trained and scored at one budget
+
+#: The networks of the comparison (paper Tables 3 and 4, the split k and the conditioning factor):
+#: name -> settings of :class:`dsm_lite.train.TrainConfig` beyond the shared ones. ``k_fraction``
+#: sets ``k`` as a fraction of the vertex count.
+EVALUATION_MODELS = {
+    "dsm": {"model": "dsm", "gamma": 1.0},
+    "dsm-gamma0.4": {"model": "dsm", "gamma": 0.4},
+    "dsm-k2": {"model": "dsm", "k_fraction": 0.02},
+    "dsm-k10": {"model": "dsm", "k_fraction": 0.10},
+    "vgae-euclidean": {"model": "baseline", "representation": "euclidean"},
+    "vgae-standardised": {"model": "baseline", "representation": "standardised_euclidean"},
+    "vgae-dr": {"model": "baseline", "representation": "dr"},
+    "vgae-normalised-dr": {"model": "baseline", "representation": "normalised_dr"},
+}
+#: Epochs of every network of :func:`run_evaluation`: on 2 cores a DSM epoch over the 850 training
+#: faces takes about 28 s and a whole-mesh one about 15 s, so the eight networks take about
+#: 50 x (4 x 28 + 4 x 15) s = 2.4 hours, within the three the comparison may cost.
+EVALUATION_EPOCHS = 50
+
+
+def _config(name, epochs, n_meshes, threads, shared):
+    from dsm_lite.train import TrainConfig
+    settings = dict(EVALUATION_MODELS[name])
+    fraction = settings.pop("k_fraction", None)
+    cfg = TrainConfig(**{"n_meshes": n_meshes, "lr": 1e-3, "epochs": epochs, "threads": threads, **shared, **settings})
+    if fraction is not None:
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "k": int(round(fraction * cfg.n_vertices))})
+    return cfg
+
+
+def _provenance(cfg, out, epochs, wall):
+    return {"command": f"dsm-lite evaluate --all --out {out} --epochs {epochs}", "seed": cfg.seed,
+            "dataset": f"synthetic_faces(n_meshes={cfg.n_meshes}, n_vertices={cfg.n_vertices}, "
+                       f"seed={cfg.data_seed}, n_expressions={cfg.n_expressions})",
+            "epochs": cfg.epochs, "wall_seconds": round(float(wall), 1)}
+
+
+def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000, threads: int = 2,
+                   models=None, splits=("train", "test"), config=None, progress: bool = True, log=print) -> list:
+    """Train and score every network of :data:`EVALUATION_MODELS` and the linear references.
+
+    Each network trains in ``out/<name>`` (resuming its run if one is there) and, once trained,
+    is scored on ``splits``; its rows go to ``out/<name>.json`` and ``.csv`` at once, and a
+    network whose rows are there is skipped, so an interrupted sweep continues where it stopped.
+    The linear references (:func:`linear_references`, with the default split's pipeline) go to
+    ``out/linear.json``. All rows together are written to ``out/results.json`` and ``.csv``.
+
+    Parameters
+    ----------
+    out : str or os.PathLike
+        Folder of the runs and results files.
+    epochs : int
+        Training budget of every network.
+    n_meshes : int
+        Size of the data set (1,000: 200 people x 5 expressions, the shipped models' data).
+    threads : int
+        torch threads.
+    models : sequence of str, optional
+        A subset of :data:`EVALUATION_MODELS` (all by default).
+    splits : sequence of str
+        The splits scored.
+    config : dict, optional
+        Further :class:`~dsm_lite.train.TrainConfig` settings shared by every network (the tests
+        train tiny ones: ``n_vertices``, ``channels``, ...).
+
+    Returns
+    -------
+    rows : list of ResultRow
+    """
+    import time
+
+    from dsm_lite.train import _latent_size, load_model, prepare_data, train
+    out = Path(out)
+    shared = dict(config or {})
+    epochs = check_int(epochs, "epochs", 1)
+    names = list(EVALUATION_MODELS) if models is None else list(models)
+    unknown = [n for n in names if n not in EVALUATION_MODELS]
+    if unknown:
+        raise ValueError(f"unknown model {unknown[0]!r}; the comparison has {tuple(EVALUATION_MODELS)}")
+    rows = []
+    linear = out / "linear.json"
+    if not linear.is_file():
+        cfg = _config("dsm", epochs, n_meshes, threads, shared)
+        start = time.perf_counter()
+        data = prepare_data(cfg, features=False)
+        # the networks' latent size, or as many components as the training meshes span
+        latent = min(cfg.n_latent * cfg.channels[-1] * 2, len(data.meshes["train"]) - 1)
+        found = []
+        for split in splits:
+            refs = linear_references(data.pipeline, data.meshes["train"], data.meshes[split], latent)
+            found += [result_row(name, split, score(data.meshes[split], rec, data.faces), latent,
+                                 **_provenance(cfg, out, epochs, time.perf_counter() - start) | {"epochs": 0})
+                      for name, rec in refs.items()]
+        write_results(found, linear)
+        log(f"linear references: {len(found)} rows -> {linear}")
+    rows += read_results(linear)
+    for name in names:
+        path = out / f"{name}.json"
+        if not path.is_file():
+            cfg = _config(name, epochs, n_meshes, threads, shared)
+            start = time.perf_counter()
+            train(cfg, out / name, resume=True, progress=progress, log=log)
+            model = load_model(out / name / "best.pt")
+            data = prepare_data(cfg, model.pipeline, model.representation, features=False)
+            latent = _latent_size(model)
+            wall = time.perf_counter() - start
+            write_results([result_row(name, split, score(data.meshes[split], model.reconstruct(data.meshes[split]),
+                                                         data.faces), latent, **_provenance(cfg, out, epochs, wall))
+                           for split in splits], path)
+            log(f"{name}: scored -> {path}")
+        rows += read_results(path)
+    write_results(rows, out / "results")
+    return rows

@@ -42,7 +42,7 @@ CHECKPOINT_VERSION = 1
 MODELS = ("dsm", "baseline")
 #: Settings a resumed run may change: how long it trains, and where and on how many threads.
 RESUME_MAY_CHANGE = ("epochs", "threads", "device")
-BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "normalised_dr")
+BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "dr", "normalised_dr")
 
 
 class CheckpointError(ValueError):
@@ -59,7 +59,7 @@ class TrainConfig:
         The two-band DSM network or the whole-mesh baseline VGAE.
     gamma : float
         DSM's conditioning factor in [0, 1] (ignored by the baseline).
-    representation : {"euclidean", "standardised_euclidean", "normalised_dr"}
+    representation : {"euclidean", "standardised_euclidean", "dr", "normalised_dr"}
         The baseline's whole-mesh features (ignored by DSM, which uses standardised coordinates for
         the low band and normalised DR for the high band).
     n_meshes, n_expressions, n_vertices, data_seed : int
@@ -215,7 +215,7 @@ def _scales(cfg, pipeline, rep):
     for attr in ("scale", "half_range"):
         if getattr(rep, attr, None) is not None:
             return (getattr(rep, attr),)
-    return (np.ones(3),)
+    return (np.ones(rep.n_channels),)
 
 
 def build_net(cfg: TrainConfig, pipeline: BandPipeline, representation=None):
@@ -232,7 +232,7 @@ def _net(cfg, faces, pipeline, scales):
                                 radius=cfg.radius, n_latent=cfg.n_latent)
     if cfg.model == "dsm":
         return DSMNet(hierarchy, *scales, gamma=cfg.gamma, channels=cfg.channels, n_basis=cfg.n_basis)
-    in_channels = 9 if cfg.representation == "normalised_dr" else 3
+    in_channels = 9 if cfg.representation in ("dr", "normalised_dr") else 3
     return WholeMeshNet(hierarchy, scales[0], in_channels, cfg.channels, cfg.n_basis)
 
 

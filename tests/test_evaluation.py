@@ -101,3 +101,37 @@ def test_results_round_trip_through_json_and_csv(tmp_path):
     with pytest.raises(FileNotFoundError, match="no results file"):
         read_results(tmp_path / "missing")
     assert isinstance(rows[1], ResultRow)
+
+
+TINY = dict(n_vertices=600, n_expressions=2, split=(0.6, 0.2, 0.2), n_levels=3, channels=(8, 8, 8, 4), n_basis=4,
+            batch_size=4, refine=0)
+
+
+@pytest.mark.slow
+def test_run_evaluation_trains_scores_and_resumes(tmp_path):
+    from dsm_lite.evaluation import run_evaluation
+    logged = []
+    kw = dict(epochs=1, n_meshes=20, threads=1, models=["dsm-k10", "vgae-dr"], config=TINY, progress=False,
+              log=logged.append)
+    rows = run_evaluation(tmp_path, **kw)
+    names = {(r.model, r.split) for r in rows}
+    assert names == {(m, s) for m in ("pca-euclidean", "pca-standardised", "pca-two-band", "dsm-k10", "vgae-dr")
+                     for s in ("train", "test")}
+    assert (tmp_path / "dsm-k10" / "best.pt").is_file() and (tmp_path / "vgae-dr.csv").is_file()
+    assert read_results(tmp_path / "results") == rows
+    dsm = [r for r in rows if r.model == "dsm-k10"][0]
+    assert dsm.epochs == 1 and dsm.latent_size == 64 and dsm.command.startswith("dsm-lite evaluate --all")
+    assert all(np.isfinite([r.l1, r.dame, r.l1_se, r.dame_se]).all() for r in rows)
+    logged.clear()
+    assert run_evaluation(tmp_path, **kw) == rows            # everything there: nothing is trained again
+    assert not any("scored" in line for line in logged)
+    with pytest.raises(ValueError, match="unknown model 'dsm-k7'"):
+        run_evaluation(tmp_path, epochs=1, models=["dsm-k7"])
+
+
+@pytest.mark.slow
+def test_the_k_fraction_sets_the_split(tmp_path):
+    from dsm_lite.evaluation import _config
+    assert _config("dsm-k2", 3, 20, 1, {"n_vertices": 3500}).k == 70
+    assert _config("dsm-k10", 3, 20, 1, {"n_vertices": 600}).k == 60
+    assert _config("dsm", 3, 20, 1, {}).k is None
