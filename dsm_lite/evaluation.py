@@ -221,9 +221,9 @@ EVALUATION_MODELS = {
     "vgae-normalised-dr": {"model": "baseline", "representation": "normalised_dr"},
 }
 #: Epochs of every network of :func:`run_evaluation`: on 2 cores a DSM epoch over the 850 training
-#: faces takes about 28 s and a whole-mesh one about 15 s, so the eight networks take about
-#: 50 x (4 x 28 + 4 x 15) s = 2.4 hours, within the three the comparison may cost.
-EVALUATION_EPOCHS = 50
+#: faces took 36 s in the first sweep and a whole-mesh one takes about 20 s, so the eight networks
+#: take about 40 x (4 x 36 + 4 x 20) s = 2.5 hours, within the three the comparison may cost.
+EVALUATION_EPOCHS = 40
 
 
 def _config(name, epochs, n_meshes, threads, shared):
