@@ -85,10 +85,22 @@ def encode(model: MeshModel, P, aligned: bool = True):
 
 
 def decode(model: MeshModel, z_low, z_high, refine=None, anderson=0):
-    """Meshes (B, n, 3) in the aligned frame from codes (B, n_latent, c): decoders, DR inverse, assembly.
+    """Meshes in the aligned frame from codes: both decoders, the band inverses, the final assembly.
 
-    ``refine`` (the pipeline's steps by default) and ``anderson`` (0: plain steps) set the DR
-    inverse's refinement; the editor uses :data:`EDITOR_REFINE` and :data:`EDITOR_ANDERSON`.
+    Parameters
+    ----------
+    model : MeshModel
+    z_low, z_high : (B, n_latent, c) or (n_latent, c) float arrays
+        Codes, as :func:`encode` returns them.
+    refine : int, optional
+        DR refinement steps (the pipeline's by default).
+    anderson : int
+        Anderson memory of the refinement (0: plain steps); the editor uses
+        :data:`EDITOR_REFINE` steps with :data:`EDITOR_ANDERSON`.
+
+    Returns
+    -------
+    P : (B, n, 3) or (n, 3) float64 array
     """
     z_low, z_high = np.asarray(z_low), np.asarray(z_high)
     single = z_low.ndim == 2
@@ -266,7 +278,17 @@ def interpolation_grid(model: MeshModel, P_1, P_2, alphas, betas, refine=None, a
 
 
 def vertex_interpolation(P_1, P_2, t):
-    """``(1 - t) P_1 + t P_2`` for each weight in ``t``: (len(t), n, 3), or (n, 3) for a scalar ``t``."""
+    """Interpolation in vertex space, ``(1 - t) P_1 + t P_2``.
+
+    Parameters
+    ----------
+    P_1, P_2 : (n, 3) float arrays
+    t : float or (T,) float array
+
+    Returns
+    -------
+    P : (n, 3) float64 array for a scalar ``t``, else (T, n, 3)
+    """
     P_1, P_2 = np.asarray(P_1, dtype=np.float64), np.asarray(P_2, dtype=np.float64)
     if P_1.shape != P_2.shape:
         raise ValueError(f"P_1 and P_2 must have the same shape, got {P_1.shape} and {P_2.shape}")
