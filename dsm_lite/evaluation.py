@@ -277,7 +277,7 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     """
     import time
 
-    from dsm_lite.train import _latent_size, load_model, prepare_data, train
+    from dsm_lite.train import _latent_size, load_model, prepare_data, read_history, train
     out = Path(out)
     shared = dict(config or {})
     epochs = check_int(epochs, "epochs", 1)
@@ -306,15 +306,18 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
         path = out / f"{name}.json"
         if not path.is_file():
             cfg = _config(name, epochs, n_meshes, threads, shared)
-            start = time.perf_counter()
             train(cfg, out / name, resume=True, progress=progress, log=log)
+            start = time.perf_counter()
             model = load_model(out / name / "best.pt")
             data = prepare_data(cfg, model.pipeline, model.representation, features=False)
             latent = _latent_size(model)
-            wall = time.perf_counter() - start
-            write_results([result_row(name, split, score(data.meshes[split], model.reconstruct(data.meshes[split]),
-                                                         data.faces), latent, **_provenance(cfg, out, epochs, wall))
-                           for split in splits], path)
+            # every epoch's time from the run's history (across interrupted calls), then the scoring's
+            wall = float(np.sum(read_history(out / name)["seconds"]))
+            scores = {split: score(data.meshes[split], model.reconstruct(data.meshes[split]), data.faces)
+                      for split in splits}
+            wall += time.perf_counter() - start
+            write_results([result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall))
+                           for split, s in scores.items()], path)
             log(f"{name}: scored -> {path}")
         rows += read_results(path)
     write_results(rows, out / "results")

@@ -121,6 +121,8 @@ def test_run_evaluation_trains_scores_and_resumes(tmp_path):
     assert read_results(tmp_path / "results") == rows
     dsm = [r for r in rows if r.model == "dsm-k10"][0]
     assert dsm.epochs == 1 and dsm.latent_size == 64 and dsm.command.startswith("dsm-lite evaluate --all")
+    from dsm_lite.train import read_history
+    assert dsm.wall_seconds >= round(float(np.sum(read_history(tmp_path / "dsm-k10")["seconds"])), 1) > 0
     assert all(np.isfinite([r.l1, r.dame, r.l1_se, r.dame_se]).all() for r in rows)
     logged.clear()
     assert run_evaluation(tmp_path, **kw) == rows            # everything there: nothing is trained again
