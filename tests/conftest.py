@@ -66,3 +66,17 @@ def igl():
             pytest.fail(f"libigl is required (DSM_REQUIRE_IGL=1) but cannot be imported: {error}")
         pytest.skip(f"libigl not installed ({error}); install the test extras: pip install -e '.[test]'")
     return module
+
+
+#: A network that trains in seconds: 12 people x 2 expressions at 600 vertices, three levels, one epoch.
+TINY_RUN = dict(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
+                channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1)
+
+
+def train_tiny(out, **overrides):
+    """Train :data:`TINY_RUN` (with ``overrides``) into ``out``; returns (loaded model, config)."""
+    from dsm_lite.editing import load_pretrained
+    from dsm_lite.train import TrainConfig, train
+    cfg = TrainConfig(**{**TINY_RUN, **overrides})
+    train(cfg, out, progress=False)
+    return load_pretrained(str(out)), cfg

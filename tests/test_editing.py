@@ -2,19 +2,16 @@
 
 import numpy as np
 import pytest
+from conftest import train_tiny
 
 from dsm_lite.editing import PRETRAINED, decode, encode, load_pretrained
 from dsm_lite.datasets import synthetic_faces
-from dsm_lite.train import TrainConfig, prepare_data, train
+from dsm_lite.train import prepare_data
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
-                      channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1)
-    train(cfg, out, progress=False)
-    return load_pretrained(str(out)), cfg
+    return train_tiny(tmp_path_factory.mktemp("run"))
 
 
 def test_unknown_names_list_the_shipped_ones():
@@ -56,7 +53,7 @@ def test_raw_meshes_are_aligned_with_the_model_s_own_alignment(model):
 @pytest.mark.slow
 def test_reconstruction_frame_shows_face_reconstruction_and_its_damage(model):
     from dsm_lite.editing import reconstruction_frame
-    from dsm_lite.metrics import dame, dame_vertex_map
+    from dsm_lite.metrics import dame_vertex_map
     m, cfg = model
     P = prepare_data(cfg, m.pipeline, m.representation).meshes["test"]
     meshes, scalars = reconstruction_frame(m, P, 1.2)            # a slider value: rounds to 1
@@ -168,10 +165,7 @@ def test_editing_refuses_bad_input_by_name(model, test_meshes):
 @pytest.mark.parametrize("gamma", [0.0, 1.0])
 def test_band_leakage_is_zero_without_conditioning_and_not_with_it(tmp_path, gamma):
     from dsm_lite.editing import band_leakage, latent_unit
-    cfg = TrainConfig(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
-                      channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1, gamma=gamma)
-    train(cfg, tmp_path / "run", progress=False)
-    m = load_pretrained(str(tmp_path / "run"))
+    m, cfg = train_tiny(tmp_path / "run", gamma=gamma)
     P = prepare_data(cfg, m.pipeline, m.representation, features=False).meshes["test"]
     z_low, z_high = encode(m, P)
     for band in ("low", "high"):
@@ -195,13 +189,9 @@ def test_band_leakage_is_zero_without_conditioning_and_not_with_it(tmp_path, gam
 
 
 @pytest.fixture(scope="module")
-def partial_model(model, tmp_path_factory):
+def partial_model(tmp_path_factory):
     """A second tiny DSM model on the same data, trained with partial conditioning (gamma 0.4)."""
-    import dataclasses
-    _, cfg = model
-    out = tmp_path_factory.mktemp("gamma0.4")
-    train(dataclasses.replace(cfg, gamma=0.4), out, progress=False)
-    return load_pretrained(str(out))
+    return train_tiny(tmp_path_factory.mktemp("gamma0.4"), gamma=0.4)[0]
 
 
 @pytest.fixture

@@ -3,6 +3,7 @@ regenerating faces with a factor changed, and band swaps through a model."""
 
 import numpy as np
 import pytest
+from conftest import train_tiny
 
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.factors import (FactorProbe, band_descriptors, band_swap, factor_targets, fit_probes,
@@ -11,13 +12,19 @@ from dsm_lite.mesh import align
 from dsm_lite.spectral import SpectralBasis
 
 
-@pytest.fixture(scope="module")
-def faces():
-    ds = synthetic_faces(n_meshes=120, n_expressions=3, n_vertices=600, seed=3)
+def split_faces(n_meshes, n_expressions, k):
+    """Train and test data sets of 600-vertex faces (3 : 1 by person), their aligned meshes and the
+    training mean's k-eigenvector basis."""
+    ds = synthetic_faces(n_meshes=n_meshes, n_expressions=n_expressions, n_vertices=600, seed=3)
     train, _, test = train_val_test_split(ds, (0.75, 0.0, 0.25), seed=0)
     P, alignment = align(ds.vertices[train])
-    basis = SpectralBasis.from_mesh(P.mean(axis=0), ds.faces, 24)
+    basis = SpectralBasis.from_mesh(P.mean(axis=0), ds.faces, k)
     return ds.subset(train), ds.subset(test), P, alignment.align_new(ds.vertices[test])[0], basis
+
+
+@pytest.fixture(scope="module")
+def faces():
+    return split_faces(120, 3, 24)
 
 
 def test_descriptors_match_a_per_vertex_loop(faces):
@@ -88,11 +95,7 @@ def test_targets_are_the_drawn_factors_and_the_shown_depths(faces):
 
 @pytest.fixture(scope="module")
 def larger():
-    ds = synthetic_faces(n_meshes=240, n_expressions=2, n_vertices=600, seed=3)
-    train, _, test = train_val_test_split(ds, (0.75, 0.0, 0.25), seed=0)
-    P, alignment = align(ds.vertices[train])
-    basis = SpectralBasis.from_mesh(P.mean(axis=0), ds.faces, 40)
-    return ds.subset(train), ds.subset(test), P, alignment.align_new(ds.vertices[test])[0], basis
+    return split_faces(240, 2, 40)
 
 
 @pytest.mark.slow
@@ -139,13 +142,7 @@ def test_with_factors_regenerates_the_same_people_in_their_poses(faces):
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from dsm_lite.editing import load_pretrained
-    from dsm_lite.train import TrainConfig, train
-    out = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
-                      channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1)
-    train(cfg, out, progress=False)
-    return load_pretrained(str(out))
+    return train_tiny(tmp_path_factory.mktemp("run"))[0]
 
 
 @pytest.mark.slow

@@ -12,7 +12,7 @@ import matplotlib
 import numpy as np
 import pytest
 import trimesh
-from conftest import grid_patch
+from conftest import grid_patch, train_tiny
 from IPython.core.formatters import DisplayFormatter
 from PIL import Image as PILImage
 
@@ -509,14 +509,9 @@ def editing_models(tmp_path_factory):
 
     import torch
 
-    from dsm_lite.editing import load_pretrained
-    from dsm_lite.train import TrainConfig, prepare_data, train
+    from dsm_lite.train import prepare_data
 
-    cfg = TrainConfig(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
-                      channels=(8, 8, 8, 4), n_basis=4, batch_size=4, epochs=1, refine=0, threads=1)
-    out = tmp_path_factory.mktemp("run")
-    train(cfg, out, progress=False)
-    m = load_pretrained(str(out))
+    m, cfg = train_tiny(tmp_path_factory.mktemp("run"))
     other = copy.deepcopy(m)
     with torch.no_grad():
         for p in other.net.parameters():
