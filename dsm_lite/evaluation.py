@@ -2,8 +2,9 @@
 
 The paper reports L1 (x 1e-3) and DAME (x 1e-2) as means over a split. The bundled test split is
 small (100 meshes of 20 people), so every score here keeps its per-mesh values and reports the
-standard error of the mean beside it, and :func:`within_noise` says when two rows cannot be told
-apart. Beside every network stand the **linear references** of the same latent size, which cost
+standard error of the mean beside it, taken over people where it knows them (one person's five
+expressions are not independent samples). :func:`within_noise` says when two rows cannot be told
+apart, and :func:`paired_difference` compares two models on the same meshes, which is tighter. Beside every network stand the **linear references** of the same latent size, which cost
 seconds and say how much of a result is learned rather than linear (:func:`linear_references`):
 whole-mesh PCA of Euclidean and of standardised coordinates (the classic morphable model), and a
 two-band PCA (PCA of each band's features, decoded and assembled by the pipeline).
@@ -31,8 +32,9 @@ from dsm_lite._checks import check_int
 from dsm_lite.metrics import dame, l1_error
 
 __all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_model", "linear_references",
+           "paired_difference", "save_scores", "load_scores",
            "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "EVALUATION_MODELS",
-           "EVALUATION_EPOCHS", "run_evaluation"]
+           "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
 
 #: The paper's units: L1 is reported x 1e-3 and DAME x 1e-2.
 L1_SCALE, DAME_SCALE = 1e3, 1e2
@@ -47,35 +49,65 @@ class Score:
     l1, dame : (B,) float64 arrays
         Per mesh, in the metrics' own units (multiply by :data:`L1_SCALE`, :data:`DAME_SCALE`
         for the paper's).
+    groups : (B,) int array or None
+        Which person each mesh shows. Given, the standard errors are taken over the people's
+        means (a cluster standard error); without it, over the meshes.
     """
 
     l1: np.ndarray
     dame: np.ndarray
+    groups: np.ndarray | None = None
+
+    def __post_init__(self):
+        for name in ("l1", "dame") + (("groups",) if self.groups is not None else ()):
+            value = np.asarray(getattr(self, name))
+            if value.shape != np.shape(self.l1) or value.ndim != 1:
+                raise ValueError(f"Score.{name} must be a 1-D array as long as l1 ({len(self.l1)}), got shape {value.shape}")
+            object.__setattr__(self, name, value)
 
     def __len__(self):
         return len(self.l1)
 
-    def mean(self, metric: str) -> float:
-        """The split's mean of ``"l1"`` or ``"dame"``, in the paper's units."""
-        return float(np.mean(self._values(metric)))
+    def __eq__(self, other):
+        return isinstance(other, Score) and all(
+            np.array_equal(getattr(self, f), getattr(other, f)) for f in ("l1", "dame", "groups"))
 
-    def sem(self, metric: str) -> float:
-        """The standard error of that mean: the sample standard deviation over sqrt(B)."""
-        v = self._values(metric)
-        return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    @property
+    def n_groups(self) -> int:
+        """The number of people (of meshes, without ``groups``)."""
+        return len(self) if self.groups is None else len(np.unique(self.groups))
 
-    def _values(self, metric):
+    def values(self, metric: str) -> np.ndarray:
+        """Per-mesh ``"l1"`` or ``"dame"`` in the paper's units."""
         if metric not in ("l1", "dame"):
             raise ValueError(f"metric must be 'l1' or 'dame', got {metric!r}")
         return self.l1 * L1_SCALE if metric == "l1" else self.dame * DAME_SCALE
 
+    def mean(self, metric: str) -> float:
+        """The split's mean of ``"l1"`` or ``"dame"``, in the paper's units."""
+        return float(np.mean(self.values(metric)))
 
-def score(P_ref, P_rec, faces) -> Score:
-    """Score reconstructions ``P_rec`` (B, n, 3) of meshes ``P_ref`` (B, n, 3) with faces (m, 3)."""
+    def sem(self, metric: str) -> float:
+        """The standard error of that mean: the sample standard deviation of the per-person means
+        (of the meshes, without ``groups``) over the square root of their number."""
+        return _sem(self.values(metric), self.groups)
+
+
+def _sem(values, groups):
+    if groups is not None:
+        people, inverse = np.unique(groups, return_inverse=True)
+        values = np.bincount(inverse, weights=values) / np.bincount(inverse)
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+
+
+def score(P_ref, P_rec, faces, groups=None) -> Score:
+    """Score reconstructions ``P_rec`` (B, n, 3) of meshes ``P_ref`` (B, n, 3) with faces (m, 3);
+    ``groups`` (B,) says which person each mesh shows (see :class:`Score`)."""
     P_ref, P_rec = np.asarray(P_ref, dtype=np.float64), np.asarray(P_rec, dtype=np.float64)
     if P_ref.ndim != 3 or P_ref.shape != P_rec.shape or len(P_ref) == 0:
         raise ValueError(f"P_ref and P_rec must be equal non-empty stacks (B, n, 3), got {P_ref.shape} and {P_rec.shape}")
-    return Score(np.asarray(l1_error(P_ref, P_rec), dtype=np.float64), np.asarray(dame(P_ref, P_rec, faces), dtype=np.float64))
+    return Score(np.asarray(l1_error(P_ref, P_rec), dtype=np.float64), np.asarray(dame(P_ref, P_rec, faces), dtype=np.float64),
+                 None if groups is None else np.asarray(groups, dtype=np.int64))
 
 
 def within_noise(a: Score, b: Score, metric: str, z: float = 2.0) -> bool:
@@ -88,6 +120,43 @@ def within_noise(a: Score, b: Score, metric: str, z: float = 2.0) -> bool:
     same (a paired comparison would be tighter).
     """
     return abs(a.mean(metric) - b.mean(metric)) < z * float(np.hypot(a.sem(metric), b.sem(metric)))
+
+
+def paired_difference(a: Score, b: Score, metric: str) -> tuple:
+    """Mean and standard error of ``a - b`` on the same meshes, in the paper's units.
+
+    The differences are taken mesh by mesh, so what the two models share (a hard face is hard for
+    both) cancels; the standard error is over people when ``a`` has ``groups``. A difference more
+    than two standard errors from zero is one the split can tell.
+    """
+    if len(a) != len(b) or (a.groups is None) != (b.groups is None) or (
+            a.groups is not None and not np.array_equal(a.groups, b.groups)):
+        raise ValueError(f"paired scores must be of the same meshes, got {len(a)} and {len(b)} meshes "
+                         "(or different groups)")
+    d = a.values(metric) - b.values(metric)
+    return float(np.mean(d)), _sem(d, a.groups)
+
+
+def save_scores(scores: dict, path) -> None:
+    """Write ``{split: Score}`` to the .npz file ``path``, atomically (per-mesh values, for paired comparisons)."""
+    arrays = {}
+    for split, s in scores.items():
+        arrays |= {f"{split}/l1": s.l1, f"{split}/dame": s.dame}
+        if s.groups is not None:
+            arrays[f"{split}/groups"] = s.groups
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    _atomic_write(Path(path), buf.getvalue())
+
+
+def load_scores(path) -> dict:
+    """``{split: Score}`` written by :func:`save_scores`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no scores file {path}")
+    with np.load(path) as z:
+        return {split: Score(z[f"{split}/l1"], z[f"{split}/dame"], z[f"{split}/groups"] if f"{split}/groups" in z else None)
+                for split in [k.split("/")[0] for k in z.files if k.endswith("/l1")]}
 
 
 def pca_model(X_train, n_components: int):
@@ -141,7 +210,11 @@ def linear_references(pipeline, P_train, P, n_components: int) -> dict:
 
 @dataclass
 class ResultRow:
-    """One model on one split: means and standard errors in the paper's units, and provenance."""
+    """One model on one split: means and standard errors in the paper's units, and provenance.
+
+    ``n_people`` is the number of people the standard errors are taken over (0 in rows written
+    before they were; those errors are over the meshes).
+    """
 
     model: str
     split: str
@@ -156,19 +229,21 @@ class ResultRow:
     dataset: str = ""
     epochs: int = 0
     wall_seconds: float = 0.0
+    n_people: int = 0
 
 
 def result_row(model: str, split: str, s: Score, latent_size: int, **provenance) -> ResultRow:
     """A :class:`ResultRow` from a :class:`Score` and the run's provenance (command, seed, ...)."""
     return ResultRow(model, split, len(s), s.mean("l1"), s.sem("l1"), s.mean("dame"), s.sem("dame"),
-                     int(latent_size), **provenance)
+                     int(latent_size), **provenance, n_people=s.n_groups if s.groups is not None else 0)
 
 
-def _atomic_write(path: Path, text: str):
+def _atomic_write(path: Path, data):
+    """Write ``data`` (str or bytes) to ``path`` through a temporary file and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
+    with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
+        f.write(data)
     os.replace(tmp, path)
 
 
@@ -226,6 +301,14 @@ EVALUATION_MODELS = {
 EVALUATION_EPOCHS = 40
 
 
+#: The linear references' rows in ``linear.json`` (:func:`linear_references`).
+LINEAR_MODELS = ("pca-euclidean", "pca-standardised", "pca-two-band")
+
+
+def _scores_path(out, name):
+    return Path(out) / f"{name}.scores.npz"
+
+
 def _config(name, epochs, n_meshes, threads, shared):
     from dsm_lite.train import TrainConfig
     settings = dict(EVALUATION_MODELS[name])
@@ -248,10 +331,11 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     """Train and score every network of :data:`EVALUATION_MODELS` and the linear references.
 
     Each network trains in ``out/<name>`` (resuming its run if one is there) and, once trained,
-    is scored on ``splits``; its rows go to ``out/<name>.json`` and ``.csv`` at once, and a
-    network whose rows are there is skipped, so an interrupted sweep continues where it stopped.
-    The linear references (:func:`linear_references`, with the default split's pipeline) go to
-    ``out/linear.json``. All rows together are written to ``out/results.json`` and ``.csv``.
+    is scored on ``splits``; its rows go to ``out/<name>.json`` and ``.csv`` and its per-mesh
+    scores to ``out/<name>.scores.npz`` (:func:`load_scores`) at once, and a network whose files
+    are there is skipped, so an interrupted sweep continues where it stopped. The linear
+    references (:func:`linear_references`, with the default split's pipeline) go to
+    ``out/linear.json`` and ``out/<reference>.scores.npz``. All rows together are written to ``out/results.json`` and ``.csv``.
 
     Parameters
     ----------
@@ -287,24 +371,27 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
         raise ValueError(f"unknown model {unknown[0]!r}; the comparison has {tuple(EVALUATION_MODELS)}")
     rows = []
     linear = out / "linear.json"
-    if not linear.is_file():
+    if not (linear.is_file() and all(_scores_path(out, name).is_file() for name in LINEAR_MODELS)):
         cfg = _config("dsm", epochs, n_meshes, threads, shared)
         start = time.perf_counter()
         data = prepare_data(cfg, features=False)
         # the networks' latent size, or as many components as the training meshes span
         latent = min(cfg.n_latent * cfg.channels[-1] * 2, len(data.meshes["train"]) - 1)
-        found = []
+        scores = {name: {} for name in LINEAR_MODELS}
         for split in splits:
             refs = linear_references(data.pipeline, data.meshes["train"], data.meshes[split], latent)
-            found += [result_row(name, split, score(data.meshes[split], rec, data.faces), latent,
-                                 **_provenance(cfg, out, epochs, time.perf_counter() - start) | {"epochs": 0})
-                      for name, rec in refs.items()]
-        write_results(found, linear)
-        log(f"linear references: {len(found)} rows -> {linear}")
+            for name, rec in refs.items():
+                scores[name][split] = score(data.meshes[split], rec, data.faces, data.people.get(split))
+        wall = time.perf_counter() - start
+        for name in LINEAR_MODELS:
+            save_scores(scores[name], _scores_path(out, name))
+        write_results([result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall) | {"epochs": 0})
+                       for name in LINEAR_MODELS for split, s in scores[name].items()], linear)
+        log(f"linear references: {len(LINEAR_MODELS) * len(splits)} rows -> {linear}")
     rows += read_results(linear)
     for name in names:
         path = out / f"{name}.json"
-        if not path.is_file():
+        if not (path.is_file() and _scores_path(out, name).is_file()):
             cfg = _config(name, epochs, n_meshes, threads, shared)
             train(cfg, out / name, resume=True, progress=progress, log=log)
             start = time.perf_counter()
@@ -313,9 +400,10 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
             latent = _latent_size(model)
             # every epoch's time from the run's history (across interrupted calls), then the scoring's
             wall = float(np.sum(read_history(out / name)["seconds"]))
-            scores = {split: score(data.meshes[split], model.reconstruct(data.meshes[split]), data.faces)
-                      for split in splits}
+            scores = {split: score(data.meshes[split], model.reconstruct(data.meshes[split]), data.faces,
+                                   data.people.get(split)) for split in splits}
             wall += time.perf_counter() - start
+            save_scores(scores, _scores_path(out, name))
             write_results([result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall))
                            for split, s in scores.items()], path)
             log(f"{name}: scored -> {path}")

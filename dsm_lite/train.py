@@ -173,6 +173,7 @@ class Data:
     pipeline: BandPipeline
     representation: object = None
     features: dict = field(default_factory=dict)    # split name -> tuple of float32 tensors
+    people: dict = field(default_factory=dict)      # split name -> (B,) which person each mesh shows
 
 
 def split_datasets(cfg: TrainConfig) -> dict:
@@ -202,7 +203,8 @@ def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, represe
     if cfg.model == "baseline" and representation is None:
         representation = make_representation(cfg.representation, dr=pipeline.dr, refine=cfg.refine,
                                               weights=pipeline.basis.mass).fit(P_train)
-    data = Data(parts["train"].faces, meshes, alignment, pipeline, representation)
+    people = {name: part.identity for name, part in parts.items() if part.identity is not None}
+    data = Data(parts["train"].faces, meshes, alignment, pipeline, representation, people=people)
     if features:
         data.features = {name: network_inputs(cfg.model, pipeline, representation, P) for name, P in meshes.items()}
     return data

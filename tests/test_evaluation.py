@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from dsm_lite.datasets import synthetic_faces
-from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, linear_references, markdown_table,
-                                 pca_model, read_results, result_row, score, within_noise, write_results)
+from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, linear_references, load_scores,
+                                 markdown_table, paired_difference, pca_model, read_results, result_row, save_scores,
+                                 score, within_noise, write_results)
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame, l1_error
@@ -34,6 +35,50 @@ def test_score_keeps_per_mesh_values_and_their_standard_error(faces):
         s.mean("L2")
     with pytest.raises(ValueError, match="equal non-empty stacks"):
         score(test, rec[:2], F)
+
+
+def test_grouped_standard_error_is_over_the_people_means():
+    # two people, three meshes each: the error is that of two means, not of six values
+    s = Score(np.array([1, 2, 3, 5, 6, 7]) * 1e-3, np.ones(6) * 1e-2, groups=np.array([4, 4, 4, 9, 9, 9]))
+    assert s.mean("l1") == pytest.approx(4.0) and s.n_groups == 2
+    assert s.sem("l1") == pytest.approx(np.std([2.0, 6.0], ddof=1) / np.sqrt(2))     # = 2
+    ungrouped = Score(s.l1, s.dame)
+    assert ungrouped.sem("l1") == pytest.approx(np.std([1, 2, 3, 5, 6, 7], ddof=1) / np.sqrt(6))
+    assert s.sem("l1") > ungrouped.sem("l1")          # correlated meshes: the per-mesh error was too small
+    assert result_row("m", "test", s, 8).n_people == 2 and result_row("m", "test", ungrouped, 8).n_people == 0
+    with pytest.raises(ValueError, match=r"Score.groups must be a 1-D array as long as l1 \(6\), got shape \(5,\)"):
+        Score(s.l1, s.dame, groups=np.zeros(5))
+
+
+def test_paired_difference_cancels_what_two_models_share():
+    rng = np.random.default_rng(3)
+    hardness = rng.lognormal(0, 1, 60) * 1e-3          # some faces are hard for every model
+    people = np.repeat(np.arange(12), 5)
+    a = Score(hardness * 1.10, hardness, people)
+    b = Score(hardness, hardness * 1.2, people)
+    d, se = paired_difference(a, b, "l1")
+    assert d == pytest.approx(L1_SCALE * 0.1 * hardness.mean())
+    per_person = np.array([0.1 * L1_SCALE * hardness[people == p].mean() for p in range(12)])
+    assert se == pytest.approx(np.std(per_person, ddof=1) / np.sqrt(12))
+    assert within_noise(a, b, "l1")                     # unpaired, the 10 % is lost in the spread
+    assert abs(d) > 2 * se                              # paired, it is plain
+    assert paired_difference(a, b, "dame")[0] < 0
+    with pytest.raises(ValueError, match="paired scores must be of the same meshes, got 60 and 59"):
+        paired_difference(a, Score(b.l1[:59], b.dame[:59]), "l1")
+    with pytest.raises(ValueError, match="different groups"):
+        paired_difference(a, Score(b.l1, b.dame), "l1")
+
+
+def test_scores_round_trip_through_npz(tmp_path):
+    scores = {"train": Score(np.array([1e-3, 2e-3]), np.array([1e-2, 3e-2]), np.array([0, 1])),
+              "test": Score(np.array([4e-3]), np.array([5e-2]))}
+    save_scores(scores, tmp_path / "m.scores.npz")
+    back = load_scores(tmp_path / "m.scores.npz")
+    assert list(back) == ["train", "test"] and back == scores
+    assert back["test"].groups is None
+    assert not list(tmp_path.glob("*.tmp"))
+    with pytest.raises(FileNotFoundError, match="no scores file"):
+        load_scores(tmp_path / "other.scores.npz")
 
 
 def test_within_noise_separates_different_and_equal_scores():
@@ -124,9 +169,19 @@ def test_run_evaluation_trains_scores_and_resumes(tmp_path):
     from dsm_lite.train import read_history
     assert dsm.wall_seconds >= round(float(np.sum(read_history(tmp_path / "dsm-k10")["seconds"])), 1) > 0
     assert all(np.isfinite([r.l1, r.dame, r.l1_se, r.dame_se]).all() for r in rows)
+    for name in ("pca-euclidean", "pca-two-band", "dsm-k10", "vgae-dr"):   # per-mesh scores, errors over people
+        scores = load_scores(tmp_path / f"{name}.scores.npz")
+        for r in [r for r in rows if r.model == name]:
+            s = scores[r.split]
+            assert (r.l1, r.dame_se, r.n_meshes) == (pytest.approx(s.mean("l1")), pytest.approx(s.sem("dame")), len(s))
+            assert r.n_people == s.n_groups < r.n_meshes
     logged.clear()
     assert run_evaluation(tmp_path, **kw) == rows            # everything there: nothing is trained again
     assert not any("scored" in line for line in logged)
+    # rerun from scratch elsewhere, a network's row is reproduced well within its spread
+    again = [r for r in run_evaluation(tmp_path / "again", **kw | {"models": ["vgae-dr"]}) if r.model == "vgae-dr"]
+    for r, first in zip(again, [r for r in rows if r.model == "vgae-dr"]):
+        assert abs(r.l1 - first.l1) < 0.1 * first.l1_se and abs(r.dame - first.dame) < 0.1 * first.dame_se
     with pytest.raises(ValueError, match="unknown model 'dsm-k7'"):
         run_evaluation(tmp_path, epochs=1, models=["dsm-k7"])
 
