@@ -33,7 +33,8 @@ from dsm_lite.metrics import dame, l1_error
 
 __all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_model", "linear_references",
            "paired_difference", "save_scores", "load_scores",
-           "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "EVALUATION_MODELS",
+           "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "pareto_front",
+           "plot_tradeoff", "read_sweep", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
 
 #: The paper's units: L1 is reported x 1e-3 and DAME x 1e-2.
@@ -277,6 +278,67 @@ def markdown_table(rows, split: str) -> str:
         lines.append(f"| {r.model} | {r.latent_size} | {r.l1:.3f} ± {r.l1_se:.3f} | {r.dame:.3f} ± {r.dame_se:.3f} | "
                      f"{r.n_meshes} |")
     return "\n".join(lines)
+
+
+def pareto_front(points) -> np.ndarray:
+    """Which points no other point beats on both coordinates (lower is better on each).
+
+    Parameters
+    ----------
+    points : (N, 2) float array
+        One row per model: (L1, DAME), say.
+
+    Returns
+    -------
+    front : (N,) bool array
+        True where no other point is at most as large on both coordinates and smaller on one.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 2 or not np.isfinite(P).all():
+        raise ValueError(f"points must be a finite (N, 2) array, got shape {P.shape}")
+    no_worse = (P[None, :, :] <= P[:, None, :]).all(-1)      # [i, j]: j is no worse than i on both
+    better = (P[None, :, :] < P[:, None, :]).any(-1)
+    return ~(no_worse & better).any(1)
+
+
+def plot_tradeoff(rows, split: str, ax=None, label=True):
+    """The L1-DAME scatter of one split with its Pareto front (the paper's scatter figure).
+
+    Networks are dots and the linear references (rows with ``epochs == 0``) squares, each with
+    bars of one standard error; the front (:func:`pareto_front`) is the dashed staircase and its
+    members are ringed.
+
+    Returns
+    -------
+    ax : matplotlib Axes
+    """
+    import matplotlib.pyplot as plt
+    chosen = [r for r in rows if r.split == split]
+    if not chosen:
+        raise ValueError(f"no rows for split {split!r}; splits present: {sorted({r.split for r in rows})}")
+    ax = ax or plt.subplots(figsize=(5.5, 4.2))[1]
+    xy = np.array([[r.l1, r.dame] for r in chosen])
+    front = pareto_front(xy)
+    for r, (x, y) in zip(chosen, xy):
+        linear = r.epochs == 0
+        ax.errorbar(x, y, xerr=r.l1_se, yerr=r.dame_se, fmt="s" if linear else "o", ms=6, capsize=2,
+                    color="0.45" if linear else "C0" if r.model.startswith("dsm") else "C1",
+                    mfc="white" if linear else None)
+        if label:
+            ax.annotate(r.model, (x, y), xytext=(4, 3), textcoords="offset points", fontsize=7)
+    steps = xy[front][np.argsort(xy[front][:, 0])]
+    ax.step(steps[:, 0], steps[:, 1], where="post", ls="--", color="C3", lw=1, label="Pareto front")
+    ax.plot(*steps.T, "o", ms=11, mfc="none", mec="C3")
+    ax.set(xlabel="L1 ×10⁻³ (lower is better)", ylabel="DAME ×10⁻² (lower is better)", title=f"{split} split")
+    ax.legend(loc="upper right", fontsize=8)
+    return ax
+
+
+def read_sweep(out) -> tuple:
+    """A sweep's rows (``out/results.json``) and per-mesh scores: ``(rows, {model: {split: Score}})``."""
+    out = Path(out)
+    rows = read_results(out / "results")
+    return rows, {name: load_scores(_scores_path(out, name)) for name in dict.fromkeys(r.model for r in rows)}
 
 
 # --------------------------------------------------------------------------------------------

@@ -422,3 +422,36 @@ def check_interpolate_codes(fn, seed: int = 0) -> bool:
             hint = ""
         errors.append(f"case {case} (alpha={alpha}, beta={beta}): wrong codes{hint}")
     return _report("check_interpolate_codes", errors)
+
+
+def check_pareto_front(fn, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(points) -> (N,) bool``: the points no other point beats on both coordinates.
+
+    Lower is better on each coordinate, and a point is beaten only by one at most as large on both
+    and smaller on one (:func:`dsm_lite.evaluation.pareto_front`), so tied points both stay on the
+    front. Hints for a front of the largest values and for ties dropped.
+
+    Used in: ``06_evaluation.ipynb``.
+    """
+    from dsm_lite.evaluation import pareto_front
+    rng = np.random.default_rng(seed)
+    cases = [np.array([[1.0, 3.0], [3.0, 1.0], [2.0, 2.0], [3.0, 3.0]]), np.array([[1.0, 1.0], [1.0, 1.0], [2.0, 0.5]])]
+    cases += [rng.integers(0, 5, (12, 2)).astype(float) for _ in range(3)] + [rng.normal(size=(20, 2))]
+    errors = []
+    for case, P in enumerate(cases):
+        ref = pareto_front(P)
+        try:
+            got = np.asarray(fn(P.copy()))
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if got.shape == ref.shape and np.array_equal(got.astype(bool), ref):
+            continue
+        if got.shape == ref.shape and np.array_equal(got.astype(bool), pareto_front(-P)):
+            hint = " (that is the front of the largest values: lower L1 and DAME are better)"
+        elif got.shape == ref.shape and not (got.astype(bool) & ~ref).any() and (ref & ~got.astype(bool)).any():
+            hint = " (points missing: a tie does not beat a point, only a point no worse on both and better on one)"
+        else:
+            hint = ""
+        errors.append(f"case {case} ({len(P)} points): wrong front{hint}")
+    return _report("check_pareto_front", errors)

@@ -7,8 +7,9 @@ import pytest
 
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, linear_references, load_scores,
-                                 markdown_table, paired_difference, pca_model, read_results, result_row, save_scores,
-                                 score, within_noise, write_results)
+                                 markdown_table, paired_difference, pareto_front, pca_model, plot_tradeoff,
+                                 read_results, read_sweep, result_row, save_scores, score, within_noise,
+                                 write_results)
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame, l1_error
@@ -192,3 +193,38 @@ def test_the_k_fraction_sets_the_split(tmp_path):
     assert _config("dsm-k2", 3, 20, 1, {"n_vertices": 3500}).k == 70
     assert _config("dsm-k10", 3, 20, 1, {"n_vertices": 600}).k == 60
     assert _config("dsm", 3, 20, 1, {}).k is None
+
+
+def test_pareto_front_by_hand_and_against_a_loop():
+    # (1, 3) and (3, 1) trade off; (2, 2) is between them; (3, 3) is beaten by (2, 2); a tie stays
+    P = np.array([[1, 3], [3, 1], [2, 2], [3, 3], [2, 2]])
+    assert pareto_front(P).tolist() == [True, True, True, False, True]
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        Q = rng.integers(0, 6, (30, 2)).astype(float)      # integers: ties on one coordinate are common
+        loop = [not any((Q[j] <= Q[i]).all() and (Q[j] < Q[i]).any() for j in range(len(Q))) for i in range(len(Q))]
+        assert pareto_front(Q).tolist() == loop
+    with pytest.raises(ValueError, match=r"points must be a finite \(N, 2\) array, got shape \(3,\)"):
+        pareto_front([1.0, 2.0, 3.0])
+
+
+def test_plot_tradeoff_rings_the_front(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    s = lambda l1, d: Score(np.array([l1, l1]) * 1e-3, np.array([d, d]) * 1e-2)
+    rows = [result_row("a", "test", s(1, 3), 8, epochs=5), result_row("b", "test", s(3, 1), 8, epochs=5),
+            result_row("pca", "test", s(4, 4), 8), result_row("a", "train", s(1, 1), 8, epochs=5)]
+    ax = plot_tradeoff(rows, "test")
+    ringed = [line for line in ax.lines if line.get_marker() == "o" and line.get_markerfacecolor() == "none"]
+    assert len(ringed) == 1 and sorted(ringed[0].get_xdata()) == [1.0, 3.0]
+    assert [t.get_text() for t in ax.texts] == ["a", "b", "pca"] and ax.get_title() == "test split"
+    with pytest.raises(ValueError, match="no rows for split 'val'"):
+        plot_tradeoff(rows, "val")
+
+
+def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
+    scores = {"test": Score(np.array([1e-3, 3e-3]), np.array([1e-2, 2e-2]), np.array([0, 1]))}
+    save_scores(scores, tmp_path / "m.scores.npz")
+    write_results([result_row("m", "test", scores["test"], 8)], tmp_path / "results")
+    rows, back = read_sweep(tmp_path)
+    assert [r.model for r in rows] == ["m"] and back == {"m": scores}

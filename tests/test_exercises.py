@@ -211,3 +211,20 @@ def test_check_interpolate_codes_grades_right_and_wrong_answers(capsys):
     assert not check_interpolate_codes(lambda c1, c2, a, b: right(c2, c1, a, b))
     assert "the faces swapped" in capsys.readouterr().out
     assert not check_interpolate_codes(lambda c1, c2, a, b: (c1[0], c1[1]))
+
+
+def test_check_pareto_front_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.exercises import check_pareto_front
+
+    def right(P):   # a naive loop, written independently of the library's broadcast
+        return np.array([not any((q <= p).all() and (q < p).any() for q in P) for p in P])
+
+    assert check_pareto_front(right)
+    assert not check_pareto_front(lambda P: right(-P))
+    assert "front of the largest values" in capsys.readouterr().out
+    strict = lambda P: np.array([not any((q <= p).all() for j, q in enumerate(P) if j != i) for i, p in enumerate(P)])
+    assert not check_pareto_front(strict)
+    assert "a tie does not beat a point" in capsys.readouterr().out
+    assert not check_pareto_front(lambda P: np.ones(len(P), bool))
+    assert not check_pareto_front(lambda P: 1 / 0)
+    assert "raised ZeroDivisionError" in capsys.readouterr().out
