@@ -4,10 +4,13 @@ The paper reports L1 (x 1e-3) and DAME (x 1e-2) as means over a split. The bundl
 small (100 meshes of 20 people), so every score here keeps its per-mesh values and reports the
 standard error of the mean beside it, taken over people where it knows them (one person's five
 expressions are not independent samples). :func:`within_noise` says when two rows cannot be told
-apart, and :func:`paired_difference` compares two models on the same meshes, which is tighter. Beside every network stand the **linear references** of the same latent size, which cost
-seconds and say how much of a result is learned rather than linear (:func:`linear_references`):
-whole-mesh PCA of Euclidean and of standardised coordinates (the classic morphable model), and a
-two-band PCA (PCA of each band's features, decoded and assembled by the pipeline).
+apart, and :func:`paired_difference` compares two models on the same meshes, which is tighter.
+Beside every network stand the **linear references** of the same latent size, which cost seconds
+and say how much of a result is learned rather than linear (:func:`linear_references`): whole-mesh
+PCA of Euclidean and of standardised coordinates (the classic morphable model), and a two-band PCA
+(PCA of each band's features, decoded and assembled by the pipeline). :func:`comparison_table`
+sets every model beside a reference, and :func:`pareto_front` and :func:`plot_tradeoff` show the
+trade-off between the two metrics.
 
 Results are rows (:class:`ResultRow`) with the command, seed, data set, epochs and wall time that
 produced them, written as CSV and JSON (:func:`write_results`, :func:`read_results`) and rendered
@@ -33,7 +36,8 @@ from dsm_lite.metrics import dame, l1_error
 
 __all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_model", "linear_references",
            "paired_difference", "save_scores", "load_scores",
-           "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "pareto_front",
+           "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "verdict",
+           "comparison_table", "pareto_front",
            "plot_tradeoff", "read_sweep", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
 
@@ -63,7 +67,8 @@ class Score:
         for name in ("l1", "dame") + (("groups",) if self.groups is not None else ()):
             value = np.asarray(getattr(self, name))
             if value.shape != np.shape(self.l1) or value.ndim != 1:
-                raise ValueError(f"Score.{name} must be a 1-D array as long as l1 ({len(self.l1)}), got shape {value.shape}")
+                raise ValueError(f"Score.{name} must be a 1-D array as long as l1 ({len(self.l1)}), "
+                                 f"got shape {value.shape}")
             object.__setattr__(self, name, value)
 
     def __len__(self):
@@ -106,8 +111,10 @@ def score(P_ref, P_rec, faces, groups=None) -> Score:
     ``groups`` (B,) says which person each mesh shows (see :class:`Score`)."""
     P_ref, P_rec = np.asarray(P_ref, dtype=np.float64), np.asarray(P_rec, dtype=np.float64)
     if P_ref.ndim != 3 or P_ref.shape != P_rec.shape or len(P_ref) == 0:
-        raise ValueError(f"P_ref and P_rec must be equal non-empty stacks (B, n, 3), got {P_ref.shape} and {P_rec.shape}")
-    return Score(np.asarray(l1_error(P_ref, P_rec), dtype=np.float64), np.asarray(dame(P_ref, P_rec, faces), dtype=np.float64),
+        raise ValueError(f"P_ref and P_rec must be equal non-empty stacks (B, n, 3), "
+                         f"got {P_ref.shape} and {P_rec.shape}")
+    return Score(np.asarray(l1_error(P_ref, P_rec), dtype=np.float64),
+                 np.asarray(dame(P_ref, P_rec, faces), dtype=np.float64),
                  None if groups is None else np.asarray(groups, dtype=np.int64))
 
 
@@ -156,7 +163,7 @@ def load_scores(path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no scores file {path}")
     with np.load(path) as z:
-        return {split: Score(z[f"{split}/l1"], z[f"{split}/dame"], z[f"{split}/groups"] if f"{split}/groups" in z else None)
+        return {split: Score(z[f"{split}/l1"], z[f"{split}/dame"], z.get(f"{split}/groups"))
                 for split in [k.split("/")[0] for k in z.files if k.endswith("/l1")]}
 
 
@@ -280,6 +287,43 @@ def markdown_table(rows, split: str) -> str:
     return "\n".join(lines)
 
 
+def verdict(difference: float, se: float, z: float = 2.0) -> str:
+    """``"better"``, ``"worse"`` or ``"within noise"``: a paired difference (lower is better) read at ``z`` errors."""
+    return "within noise" if abs(difference) <= z * se else "better" if difference < 0 else "worse"
+
+
+def comparison_table(scores: dict, reference: str, split: str, models=None) -> str:
+    """Markdown: each model's paired difference from ``reference`` on one split, L1 and DAME.
+
+    Parameters
+    ----------
+    scores : dict of str -> dict of str -> Score
+        ``{model: {split: Score}}`` (:func:`read_sweep`).
+    reference : str
+        The model every other is compared with.
+    split : str
+    models : sequence of str, optional
+        The rows (default: every model with that split, but the reference).
+
+    Notes
+    -----
+    Each cell is :func:`paired_difference` (model minus reference, in the paper's units, ± one
+    standard error over people) and its :func:`verdict`: negative and better means the model's
+    error is lower.
+    """
+    if reference not in scores or split not in scores[reference]:
+        raise ValueError(f"no scores of {reference!r} on split {split!r}")
+    models = [m for m in scores if m != reference and split in scores[m]] if models is None else list(models)
+    lines = [f"| {split}: model − {reference} | ΔL1 ×10⁻³ | | ΔDAME ×10⁻² | |", "|---|---:|---|---:|---|"]
+    for m in models:
+        cells = []
+        for metric in ("l1", "dame"):
+            d, se = paired_difference(scores[m][split], scores[reference][split], metric)
+            cells += [f"{d:+.3f} ± {se:.3f}", verdict(d, se)]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def pareto_front(points) -> np.ndarray:
     """Which points no other point beats on both coordinates (lower is better on each).
 
@@ -397,7 +441,8 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     scores to ``out/<name>.scores.npz`` (:func:`load_scores`) at once, and a network whose files
     are there is skipped, so an interrupted sweep continues where it stopped. The linear
     references (:func:`linear_references`, with the default split's pipeline) go to
-    ``out/linear.json`` and ``out/<reference>.scores.npz``. All rows together are written to ``out/results.json`` and ``.csv``.
+    ``out/linear.json`` and ``out/<reference>.scores.npz``. All rows together are written to
+    ``out/results.json`` and ``.csv``.
 
     Parameters
     ----------

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from dsm_lite.datasets import synthetic_faces
-from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, linear_references, load_scores,
-                                 markdown_table, paired_difference, pareto_front, pca_model, plot_tradeoff,
-                                 read_results, read_sweep, result_row, save_scores, score, within_noise,
-                                 write_results)
+from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, comparison_table, linear_references,
+                                 load_scores, markdown_table, paired_difference, pareto_front, pca_model,
+                                 plot_tradeoff, read_results, read_sweep, result_row, save_scores, score, verdict,
+                                 within_noise, write_results)
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame, l1_error
@@ -228,3 +228,19 @@ def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     write_results([result_row("m", "test", scores["test"], 8)], tmp_path / "results")
     rows, back = read_sweep(tmp_path)
     assert [r.model for r in rows] == ["m"] and back == {"m": scores}
+
+
+def test_comparison_table_reads_paired_differences():
+    people = np.repeat(np.arange(4), 2)
+    base = np.linspace(1, 2, 8) * 1e-3
+    scores = {"ref": {"test": Score(base, base * 10, people)},
+              "better": {"test": Score(base * 0.5, base * 10, people)},
+              "worse": {"test": Score(base * 2, base * 10 + 1e-9 * np.arange(8), people)}}
+    table = comparison_table(scores, "ref", "test").splitlines()
+    assert table[0].startswith("| test: model − ref |") and len(table) == 4
+    d, se = paired_difference(scores["better"]["test"], scores["ref"]["test"], "l1")
+    assert table[2] == f"| better | {d:+.3f} ± {se:.3f} | better | +0.000 ± 0.000 | within noise |"
+    assert table[3].startswith("| worse | +") and "| worse |" in table[3][10:]
+    assert verdict(-1.0, 0.4) == "better" and verdict(1.0, 0.4) == "worse" and verdict(0.5, 0.3) == "within noise"
+    with pytest.raises(ValueError, match="no scores of 'pca' on split 'test'"):
+        comparison_table(scores, "pca", "test")
