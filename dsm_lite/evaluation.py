@@ -276,14 +276,16 @@ def read_results(path) -> list:
 
 
 def markdown_table(rows, split: str) -> str:
-    """A markdown table of the rows of one split: L1 x 1e-3 and DAME x 1e-2, each ± its standard error."""
+    """A markdown table of the rows of one split: L1 x 1e-3 and DAME x 1e-2, each ± its standard
+    error, and the meshes (people) they are taken over."""
     chosen = [r for r in rows if r.split == split]
     if not chosen:
         raise ValueError(f"no rows for split {split!r}; splits present: {sorted({r.split for r in rows})}")
-    lines = ["| model | latent | L1 ×10⁻³ | DAME ×10⁻² | meshes |", "|---|---:|---:|---:|---:|"]
+    lines = ["| model | latent | epochs | L1 ×10⁻³ | DAME ×10⁻² | meshes (people) |", "|---|---:|---:|---:|---:|---:|"]
     for r in chosen:
-        lines.append(f"| {r.model} | {r.latent_size} | {r.l1:.3f} ± {r.l1_se:.3f} | {r.dame:.3f} ± {r.dame_se:.3f} | "
-                     f"{r.n_meshes} |")
+        people = f" ({r.n_people})" if r.n_people else ""
+        lines.append(f"| {r.model} | {r.latent_size} | {r.epochs or '–'} | {r.l1:.3f} ± {r.l1_se:.3f} | "
+                     f"{r.dame:.3f} ± {r.dame_se:.3f} | {r.n_meshes}{people} |")
     return "\n".join(lines)
 
 
@@ -379,9 +381,15 @@ def plot_tradeoff(rows, split: str, ax=None, label=True):
 
 
 def read_sweep(out) -> tuple:
-    """A sweep's rows (``out/results.json``) and per-mesh scores: ``(rows, {model: {split: Score}})``."""
+    """A sweep's rows and per-mesh scores, ``(rows, {model: {split: Score}})``.
+
+    The linear references' rows (``out/linear.json``) come first, then those of every network of
+    :data:`EVALUATION_MODELS` scored so far (``out/<name>.json``), so a sweep still running can be
+    read.
+    """
     out = Path(out)
-    rows = read_results(out / "results")
+    rows = read_results(out / "linear")
+    rows += [r for name in EVALUATION_MODELS if (out / f"{name}.json").is_file() for r in read_results(out / name)]
     return rows, {name: load_scores(_scores_path(out, name)) for name in dict.fromkeys(r.model for r in rows)}
 
 

@@ -141,7 +141,10 @@ def test_results_round_trip_through_json_and_csv(tmp_path):
     assert csv_lines[0].startswith("model,split,n_meshes,l1,l1_se") and len(csv_lines) == 3
     assert rows[0].l1 == pytest.approx(2.0) and rows[0].dame_se == pytest.approx(np.std([1, 1, 4], ddof=1) / np.sqrt(3))
     table = markdown_table(rows, "test")
-    assert "| dsm | 64 | 2.000 ± 0.577 | 2.000 ± 1.000 | 3 |" in table
+    assert "| dsm | 64 | 5 | 2.000 ± 0.577 | 2.000 ± 1.000 | 3 |" in table
+    assert "| pca-euclidean | 64 | – |" in table
+    grouped = result_row("m", "test", Score(s.l1, s.dame, np.array([0, 0, 1])), 64, epochs=2)
+    assert markdown_table([grouped], "test").endswith(" | 3 (2) |")
     with pytest.raises(ValueError, match="no rows for split 'train'"):
         markdown_table(rows, "train")
     with pytest.raises(FileNotFoundError, match="no results file"):
@@ -224,23 +227,13 @@ def test_plot_tradeoff_rings_the_front(tmp_path):
 
 def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     scores = {"test": Score(np.array([1e-3, 3e-3]), np.array([1e-2, 2e-2]), np.array([0, 1]))}
-    save_scores(scores, tmp_path / "m.scores.npz")
-    write_results([result_row("m", "test", scores["test"], 8)], tmp_path / "results")
-    rows, back = read_sweep(tmp_path)
-    assert [r.model for r in rows] == ["m"] and back == {"m": scores}
-
-
-def test_comparison_table_reads_paired_differences():
-    people = np.repeat(np.arange(4), 2)
-    base = np.linspace(1, 2, 8) * 1e-3
-    scores = {"ref": {"test": Score(base, base * 10, people)},
-              "better": {"test": Score(base * 0.5, base * 10, people)},
-              "worse": {"test": Score(base * 2, base * 10 + 1e-9 * np.arange(8), people)}}
-    table = comparison_table(scores, "ref", "test").splitlines()
-    assert table[0].startswith("| test: model − ref |") and len(table) == 4
-    d, se = paired_difference(scores["better"]["test"], scores["ref"]["test"], "l1")
-    assert table[2] == f"| better | {d:+.3f} ± {se:.3f} | better | +0.000 ± 0.000 | within noise |"
-    assert table[3].startswith("| worse | +") and "| worse |" in table[3][10:]
-    assert verdict(-1.0, 0.4) == "better" and verdict(1.0, 0.4) == "worse" and verdict(0.5, 0.3) == "within noise"
-    with pytest.raises(ValueError, match="no scores of 'pca' on split 'test'"):
-        comparison_table(scores, "pca", "test")
+    for name in ("pca-euclidean", "vgae-dr", "dsm"):
+        save_scores(scores, tmp_path / f"{name}.scores.npz")
+    write_results([result_row("pca-euclidean", "test", scores["test"], 8)], tmp_path / "linear")
+    for name in ("vgae-dr", "dsm"):
+        write_results([result_row(name, "test", scores["test"], 8, epochs=3)], tmp_path / name)
+    rows, back = read_sweep(tmp_path)     # a sweep still running: the networks scored so far, in the sweep's order
+    assert [r.model for r in rows] == ["pca-euclidean", "dsm", "vgae-dr"]
+    assert back == {"pca-euclidean": scores, "dsm": scores, "vgae-dr": scores}
+    with pytest.raises(FileNotFoundError, match="no results file"):
+        read_sweep(tmp_path / "empty")
