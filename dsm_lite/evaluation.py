@@ -255,21 +255,28 @@ def _atomic_write(path: Path, data):
     os.replace(tmp, path)
 
 
+def _with(path, suffix):
+    """``path`` with ``suffix``, replacing a .json or .csv one: model names have dots of their own
+    (``dsm-gamma0.4``), which :meth:`Path.with_suffix` would cut."""
+    path = Path(path)
+    stem = path.name[:-len(path.suffix)] if path.suffix in (".json", ".csv") else path.name
+    return path.with_name(stem + suffix)
+
+
 def write_results(rows, path) -> None:
     """Write rows as ``path`` with suffix .json and .csv (same stem), each atomically."""
-    path = Path(path)
     rows = [asdict(r) for r in rows]
-    _atomic_write(path.with_suffix(".json"), json.dumps(rows, indent=1) + "\n")
+    _atomic_write(_with(path, ".json"), json.dumps(rows, indent=1) + "\n")
     buf = io.StringIO()
     writer = csv.DictWriter(buf, [f.name for f in fields(ResultRow)], lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_write(path.with_suffix(".csv"), buf.getvalue())
+    _atomic_write(_with(path, ".csv"), buf.getvalue())
 
 
 def read_results(path) -> list:
     """Rows written by :func:`write_results` (from the .json file)."""
-    path = Path(path).with_suffix(".json")
+    path = _with(path, ".json")
     if not path.is_file():
         raise FileNotFoundError(f"no results file {path}")
     return [ResultRow(**r) for r in json.loads(path.read_text())]

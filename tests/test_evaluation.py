@@ -150,6 +150,10 @@ def test_results_round_trip_through_json_and_csv(tmp_path):
     with pytest.raises(FileNotFoundError, match="no results file"):
         read_results(tmp_path / "missing")
     assert isinstance(rows[1], ResultRow)
+    # a model name with a dot of its own keeps it, with or without the suffix given
+    write_results(rows, tmp_path / "dsm-gamma0.4")
+    assert (tmp_path / "dsm-gamma0.4.json").is_file() and (tmp_path / "dsm-gamma0.4.csv").is_file()
+    assert read_results(tmp_path / "dsm-gamma0.4") == read_results(tmp_path / "dsm-gamma0.4.json") == rows
 
 
 TINY = dict(n_vertices=600, n_expressions=2, split=(0.6, 0.2, 0.2), n_levels=3, channels=(8, 8, 8, 4), n_basis=4,
@@ -227,13 +231,13 @@ def test_plot_tradeoff_rings_the_front(tmp_path):
 
 def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     scores = {"test": Score(np.array([1e-3, 3e-3]), np.array([1e-2, 2e-2]), np.array([0, 1]))}
-    for name in ("pca-euclidean", "vgae-dr", "dsm"):
+    for name in ("pca-euclidean", "vgae-dr", "dsm-gamma0.4"):
         save_scores(scores, tmp_path / f"{name}.scores.npz")
     write_results([result_row("pca-euclidean", "test", scores["test"], 8)], tmp_path / "linear")
-    for name in ("vgae-dr", "dsm"):
+    for name in ("vgae-dr", "dsm-gamma0.4"):
         write_results([result_row(name, "test", scores["test"], 8, epochs=3)], tmp_path / name)
     rows, back = read_sweep(tmp_path)     # a sweep still running: the networks scored so far, in the sweep's order
-    assert [r.model for r in rows] == ["pca-euclidean", "dsm", "vgae-dr"]
-    assert back == {"pca-euclidean": scores, "dsm": scores, "vgae-dr": scores}
+    assert [r.model for r in rows] == ["pca-euclidean", "dsm-gamma0.4", "vgae-dr"]
+    assert back == {"pca-euclidean": scores, "dsm-gamma0.4": scores, "vgae-dr": scores}
     with pytest.raises(FileNotFoundError, match="no results file"):
         read_sweep(tmp_path / "empty")
