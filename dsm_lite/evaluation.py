@@ -372,18 +372,23 @@ def plot_tradeoff(rows, split: str, ax=None, label=True):
     ax = ax or plt.subplots(figsize=(5.5, 4.2))[1]
     xy = np.array([[r.l1, r.dame] for r in chosen])
     front = pareto_front(xy)
+    span = np.ptp(xy, axis=0) + 1e-12
+    placed = []
     for r, (x, y) in zip(chosen, xy):
         linear = r.epochs == 0
         ax.errorbar(x, y, xerr=r.l1_se, yerr=r.dame_se, fmt="s" if linear else "o", ms=6, capsize=2,
                     color="0.45" if linear else "C0" if r.model.startswith("dsm") else "C1",
                     mfc="white" if linear else None)
-        if label:
-            ax.annotate(r.model, (x, y), xytext=(4, 3), textcoords="offset points", fontsize=7)
+        if label:   # a label near one already placed goes below its point instead of above
+            near = sum(np.all(np.abs((np.array([x, y]) - q) / span) < [0.12, 0.05]) for q in placed)
+            ax.annotate(r.model, (x, y), xytext=(4, 3 - 10 * (near % 2)) if near < 2 else (-4, -10),
+                        textcoords="offset points", fontsize=7, ha="left" if near < 2 else "right")
+            placed.append(np.array([x, y]))
     steps = xy[front][np.argsort(xy[front][:, 0])]
     ax.step(steps[:, 0], steps[:, 1], where="post", ls="--", color="C3", lw=1, label="Pareto front")
     ax.plot(*steps.T, "o", ms=11, mfc="none", mec="C3")
     ax.set(xlabel="L1 ×10⁻³ (lower is better)", ylabel="DAME ×10⁻² (lower is better)", title=f"{split} split")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     return ax
 
 

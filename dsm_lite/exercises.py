@@ -424,6 +424,12 @@ def check_interpolate_codes(fn, seed: int = 0) -> bool:
     return _report("check_interpolate_codes", errors)
 
 
+def _strict_front(P):
+    """The front of the common slip: any other point no worse on both (a tie included) beats a point."""
+    no_worse = (P[None, :, :] <= P[:, None, :]).all(-1) & ~np.eye(len(P), dtype=bool)
+    return ~no_worse.any(1)
+
+
 def check_pareto_front(fn, seed: int = 0) -> bool:
     """Grade a reader's ``fn(points) -> (N,) bool``: the points no other point beats on both coordinates.
 
@@ -449,7 +455,7 @@ def check_pareto_front(fn, seed: int = 0) -> bool:
             continue
         if got.shape == ref.shape and np.array_equal(got.astype(bool), pareto_front(-P)):
             hint = " (that is the front of the largest values: lower L1 and DAME are better)"
-        elif got.shape == ref.shape and not (got.astype(bool) & ~ref).any() and (ref & ~got.astype(bool)).any():
+        elif got.shape == ref.shape and np.array_equal(got.astype(bool), _strict_front(P)):
             hint = " (points missing: a tie does not beat a point, only a point no worse on both and better on one)"
         else:
             hint = ""
