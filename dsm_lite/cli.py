@@ -5,6 +5,8 @@ Examples::
     dsm-lite train --model dsm --gamma 0.4 --out runs/dsm-gamma0.4 --epochs 200
     dsm-lite train --out runs/dsm-gamma0.4 --resume --epochs 300     # continue, train longer
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
+    dsm-lite evaluate --all --out results/evaluation                 # the whole comparison (hours)
+    dsm-lite evaluate --tables --out results/evaluation              # its tables, as markdown
     dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4                     # export as a shipped model
 """
 
@@ -104,7 +106,10 @@ def main(argv=None):
     p_eval.add_argument("--all", action="store_true",
                         help="train and score the whole comparison (dsm_lite.evaluation.EVALUATION_MODELS and "
                              "the linear references) into --out, resuming where a previous call stopped")
-    p_eval.add_argument("--out", default="results/evaluation", help="with --all: folder of the runs and results")
+    p_eval.add_argument("--tables", action="store_true",
+                        help="print the results in --out as the README's markdown tables, training nothing")
+    p_eval.add_argument("--out", default="results/evaluation",
+                        help="with --all or --tables: folder of the runs and results")
     p_eval.add_argument("--epochs", type=int, default=None, help="with --all: epochs of every network")
     p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
     p_ship = sub.add_parser("ship", help="export a run's best model as a shipped float16 file with its metrics",
@@ -132,6 +137,10 @@ def main(argv=None):
         test = metrics["test"]["model"]
         print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * 1e3:.3f}e-3, "
               f"DAME {test['dame'] * 1e2:.3f}e-2")
+        return 0
+    if args.tables:
+        from dsm_lite.evaluation import results_markdown
+        print(results_markdown(args.out), end="")
         return 0
     if args.all:
         from dsm_lite.evaluation import EVALUATION_EPOCHS, markdown_table, run_evaluation

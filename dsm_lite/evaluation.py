@@ -38,7 +38,7 @@ __all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_mode
            "paired_difference", "save_scores", "load_scores",
            "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "verdict",
            "comparison_table", "pareto_front",
-           "plot_tradeoff", "read_sweep", "EVALUATION_MODELS",
+           "plot_tradeoff", "read_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
 
 #: The paper's units: L1 is reported x 1e-3 and DAME x 1e-2.
@@ -403,6 +403,18 @@ def read_sweep(out) -> tuple:
     rows = read_results(out / "linear")
     rows += [r for name in EVALUATION_MODELS if (out / f"{name}.json").is_file() for r in read_results(out / name)]
     return rows, {name: load_scores(_scores_path(out, name)) for name in dict.fromkeys(r.model for r in rows)}
+
+
+def results_markdown(out, reference: str = "pca-euclidean") -> str:
+    """The README's results section for a sweep in ``out``: per split, the table of every row
+    (:func:`markdown_table`) and every network's paired difference from ``reference``
+    (:func:`comparison_table`)."""
+    rows, scores = read_sweep(out)
+    networks = [m for m in scores if any(r.model == m and r.epochs > 0 for r in rows)]
+    parts = []
+    for split in dict.fromkeys(r.split for r in rows):
+        parts += [f"**{split} split**", markdown_table(rows, split), comparison_table(scores, reference, split, networks)]
+    return "\n\n".join(parts) + "\n"
 
 
 # --------------------------------------------------------------------------------------------

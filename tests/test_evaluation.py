@@ -241,3 +241,33 @@ def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     assert back == {"pca-euclidean": scores, "dsm-gamma0.4": scores, "vgae-dr": scores}
     with pytest.raises(FileNotFoundError, match="no results file"):
         read_sweep(tmp_path / "empty")
+
+
+def test_results_markdown_and_the_cli_print_the_same_tables(tmp_path, capsys):
+    from dsm_lite.cli import main
+    from dsm_lite.evaluation import results_markdown
+    people = np.repeat(np.arange(3), 2)
+    for name, factor in (("pca-euclidean", 1.0), ("dsm", 2.0)):
+        scores = {split: Score(np.linspace(1, 2, 6) * 1e-3 * factor, np.linspace(1, 3, 6) * 1e-2, people)
+                  for split in ("train", "test")}
+        save_scores(scores, tmp_path / f"{name}.scores.npz")
+        write_results([result_row(name, split, s, 8, epochs=0 if name.startswith("pca") else 4)
+                       for split, s in scores.items()], tmp_path / ("linear" if name.startswith("pca") else name))
+    text = results_markdown(tmp_path)
+    assert text.index("**train split**") < text.index("**test split**")
+    assert "| dsm | 8 | 4 | 3.000 ± " in text and "| test: model − pca-euclidean |" in text
+    assert "| dsm | +1.500 ± " in text and "| pca-euclidean | +" not in text     # the reference is not compared with itself
+    assert main(["evaluate", "--tables", "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().out == text
+
+
+def test_the_readme_tables_are_the_results_files():
+    """The README's results section is ``dsm-lite evaluate --tables`` of the committed results."""
+    from pathlib import Path
+
+    from dsm_lite.evaluation import results_markdown
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    begin, end = "<!-- results: dsm-lite evaluate --tables -->\n", "<!-- end results -->"
+    assert begin in readme and end in readme, "README.md lacks the results section's markers"
+    assert readme.split(begin, 1)[1].split(end, 1)[0] == results_markdown(root / "results" / "evaluation")
