@@ -354,42 +354,64 @@ def pareto_front(points) -> np.ndarray:
     return ~(no_worse & better).any(1)
 
 
-def plot_tradeoff(rows, split: str, ax=None, label=True):
+def plot_tradeoff(rows, split: str, ax=None, label=True, log=True):
     """The L1-DAME scatter of one split with its Pareto front (the paper's scatter figure).
 
-    Networks are dots and the linear references (rows with ``epochs == 0``) squares, each with
-    bars of one standard error; the front (:func:`pareto_front`) is the dashed staircase and its
-    members are ringed.
+    Networks are dots (DSM variants blue, others orange) and the linear references (rows with
+    ``epochs == 0``) open squares, each with bars of one standard error; the front
+    (:func:`pareto_front`) is the dashed staircase and its members are ringed. ``log`` puts both
+    axes on log scales, so that far-off models do not squeeze the rest into a corner.
 
     Returns
     -------
     ax : matplotlib Axes
     """
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
     chosen = [r for r in rows if r.split == split]
     if not chosen:
         raise ValueError(f"no rows for split {split!r}; splits present: {sorted({r.split for r in rows})}")
     ax = ax or plt.subplots(figsize=(5.5, 4.2))[1]
     xy = np.array([[r.l1, r.dame] for r in chosen])
     front = pareto_front(xy)
-    span = np.ptp(xy, axis=0) + 1e-12
-    placed = []
     for r, (x, y) in zip(chosen, xy):
         linear = r.epochs == 0
         ax.errorbar(x, y, xerr=r.l1_se, yerr=r.dame_se, fmt="s" if linear else "o", ms=6, capsize=2,
                     color="0.45" if linear else "C0" if r.model.startswith("dsm") else "C1",
                     mfc="white" if linear else None)
-        if label:   # a label near one already placed goes below its point instead of above
-            near = sum(np.all(np.abs((np.array([x, y]) - q) / span) < [0.12, 0.05]) for q in placed)
-            ax.annotate(r.model, (x, y), xytext=(4, 3 - 10 * (near % 2)) if near < 2 else (-4, -10),
-                        textcoords="offset points", fontsize=7, ha="left" if near < 2 else "right")
-            placed.append(np.array([x, y]))
     steps = xy[front][np.argsort(xy[front][:, 0])]
     ax.step(steps[:, 0], steps[:, 1], where="post", ls="--", color="C3", lw=1, label="Pareto front")
     ax.plot(*steps.T, "o", ms=11, mfc="none", mec="C3")
+    if log:
+        ax.set(xscale="log", yscale="log")
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_locator(LogLocator(subs=(1.0, 1.5, 2.0, 3.0, 5.0, 7.0)))
+            axis.set_major_formatter(FormatStrFormatter("%g"))
+            axis.set_minor_formatter(NullFormatter())
     ax.set(xlabel="L1 ×10⁻³ (lower is better)", ylabel="DAME ×10⁻² (lower is better)", title=f"{split} split")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8)
+    if label:
+        _place_labels(ax, xy, [r.model for r in chosen])
     return ax
+
+
+def _place_labels(ax, xy, names, fontsize=7):
+    """Annotate points, each label at the first of a few offsets that overlaps no label placed yet."""
+    ax.get_xlim(), ax.get_ylim()          # settle the autoscaled limits before converting to pixels
+    pts = ax.transData.transform(xy)
+    w_char, h = 0.6 * fontsize, 1.2 * fontsize
+    boxes = []
+    offsets = [(4, 3), (4, -11), (-4, 3), (-4, -11), (4, 13), (4, -21), (-4, 13), (-4, -21)]
+    for (px, py), (x, y), name in zip(pts, xy, names):
+        w = w_char * len(name)
+        for dx, dy in offsets:
+            x0 = px + dx if dx > 0 else px + dx - w
+            box = (x0, py + dy, x0 + w, py + dy + h)
+            if not any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in boxes):
+                break
+        boxes.append(box)
+        ax.annotate(name, (x, y), xytext=(dx, dy), textcoords="offset points", fontsize=fontsize,
+                    ha="left" if dx > 0 else "right")
 
 
 def read_sweep(out) -> tuple:
