@@ -37,7 +37,7 @@ from dsm_lite.metrics import dame, l1_error
 __all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_model", "linear_references",
            "paired_difference", "save_scores", "load_scores",
            "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "verdict",
-           "comparison_table", "pareto_front",
+           "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "read_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
 
@@ -93,16 +93,26 @@ class Score:
         """The split's mean of ``"l1"`` or ``"dame"``, in the paper's units."""
         return float(np.mean(self.values(metric)))
 
+    def group_means(self, metric: str) -> np.ndarray:
+        """Each person's mean ``"l1"`` or ``"dame"`` in the paper's units, in order of the person ids
+        (the per-mesh values, without ``groups``)."""
+        return _group_means(self.values(metric), self.groups)
+
     def sem(self, metric: str) -> float:
         """The standard error of that mean: the sample standard deviation of the per-person means
         (of the meshes, without ``groups``) over the square root of their number."""
         return _sem(self.values(metric), self.groups)
 
 
+def _group_means(values, groups):
+    if groups is None:
+        return values
+    inverse = np.unique(groups, return_inverse=True)[1]
+    return np.bincount(inverse, weights=values) / np.bincount(inverse)
+
+
 def _sem(values, groups):
-    if groups is not None:
-        people, inverse = np.unique(groups, return_inverse=True)
-        values = np.bincount(inverse, weights=values) / np.bincount(inverse)
+    values = _group_means(values, groups)
     return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
 
 
@@ -352,6 +362,14 @@ def pareto_front(points) -> np.ndarray:
     no_worse = (P[None, :, :] <= P[:, None, :]).all(-1)      # [i, j]: j is no worse than i on both
     better = (P[None, :, :] < P[:, None, :]).any(-1)
     return ~(no_worse & better).any(1)
+
+
+def pareto_models(rows, split: str) -> list:
+    """The models of one split's rows on its L1-DAME Pareto front (:func:`pareto_front`), in row order."""
+    chosen = [r for r in rows if r.split == split]
+    if not chosen:
+        raise ValueError(f"no rows for split {split!r}; splits present: {sorted({r.split for r in rows})}")
+    return [r.model for r, on in zip(chosen, pareto_front([[r.l1, r.dame] for r in chosen])) if on]
 
 
 def plot_tradeoff(rows, split: str, ax=None, label=True, log=True):

@@ -7,8 +7,8 @@ import pytest
 
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, comparison_table, linear_references,
-                                 load_scores, markdown_table, paired_difference, pareto_front, pca_model,
-                                 plot_tradeoff, read_results, read_sweep, result_row, save_scores, score, verdict,
+                                 load_scores, markdown_table, paired_difference, pareto_front, pareto_models,
+                                 pca_model, plot_tradeoff, read_results, read_sweep, result_row, save_scores, score, verdict,
                                  within_noise, write_results)
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align
@@ -271,3 +271,14 @@ def test_the_readme_tables_are_the_results_files():
     begin, end = "<!-- results: dsm-lite evaluate --tables -->\n", "<!-- end results -->"
     assert begin in readme and end in readme, "README.md lacks the results section's markers"
     assert readme.split(begin, 1)[1].split(end, 1)[0] == results_markdown(root / "results" / "evaluation")
+
+
+def test_group_means_and_pareto_models():
+    s = Score(np.array([1, 3, 5, 7]) * 1e-3, np.ones(4) * 1e-2, groups=np.array([2, 2, 0, 0]))
+    assert s.group_means("l1").tolist() == [6.0, 2.0]             # in order of the person ids
+    assert Score(s.l1, s.dame).group_means("l1").tolist() == [1.0, 3.0, 5.0, 7.0]
+    one = lambda l1, d: Score(np.array([l1]) * 1e-3, np.array([d]) * 1e-2)
+    rows = [result_row(m, "test", one(*v), 8) for m, v in (("a", (1, 3)), ("b", (3, 1)), ("c", (4, 4)))]
+    assert pareto_models(rows, "test") == ["a", "b"]
+    with pytest.raises(ValueError, match="no rows for split 'train'"):
+        pareto_models(rows, "train")
