@@ -4,6 +4,8 @@ Examples::
 
     dsm-lite train --model dsm --gamma 0.4 --out runs/dsm-gamma0.4 --epochs 200
     dsm-lite train --out runs/dsm-gamma0.4 --resume --epochs 300     # continue, train longer
+    dsm-lite train --nproc 2 --out runs/dsm --noise per_mesh         # two processes (DDP)
+    torchrun --nproc_per_node 4 -m dsm_lite.cli train --out runs/dsm # the same, launched by torchrun
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
     dsm-lite evaluate --all --out results/evaluation                 # the whole comparison (hours)
     dsm-lite evaluate --tables --out results/evaluation              # its tables, as markdown
@@ -44,6 +46,7 @@ _HELP = {
     "n_levels": "pooling levels",
     "n_latent": "latent vertices (the last level's centres)",
     "seed": "seed of weights, shuffling and sampling",
+    "noise": "random draws from torch's stream, or per mesh (the same run on any number of processes)",
     "device": "auto, cpu or cuda",
     "threads": "torch CPU threads (0 = torch's default)",
 }
@@ -84,6 +87,28 @@ def _flags(cfg):
     return flags
 
 
+def _without_nproc(argv):
+    out, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item == "--nproc":
+            skip = True
+        elif not item.startswith("--nproc="):
+            out.append(item)
+    return out
+
+
+def _torchrun(nproc, argv, parser):
+    """``dsm-lite train --nproc N ...``: the same command under ``torchrun --standalone`` on N processes."""
+    import subprocess
+    if nproc < 1:
+        parser.error(f"--nproc must be at least 1, got {nproc}")
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+               "-m", "dsm_lite.cli", *_without_nproc(argv)]
+    return subprocess.call(command)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="dsm-lite", description="Deep Spectral Meshes, taught and "
                                      "reproduced: train and evaluate models on the synthetic faces.")
@@ -97,6 +122,9 @@ def main(argv=None):
                          "read from it; only --epochs, --threads and --device may change; with no "
                          "checkpoint there, a new run starts from the flags given)")
     p_train.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_train.add_argument("--nproc", type=int, default=None,
+                         help="train on this many processes on this machine (torchrun --standalone "
+                         "--nproc_per_node N); one per GPU on CUDA, gloo processes on the CPU")
     _add_config_options(p_train)
     p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",
                             description="Reconstruct the run's train/validation/test meshes and print "
@@ -118,8 +146,11 @@ def main(argv=None):
     p_ship.add_argument("run", help="a run directory")
     p_ship.add_argument("name", help="the shipped name, e.g. dsm-gamma1.0")
     p_ship.add_argument("--to", help="folder to write to (default: the package's pretrained/ folder)")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
 
+    if args.command == "train" and args.nproc is not None:
+        return _torchrun(args.nproc, argv, parser)
     if args.command == "train":
         out = Path(args.out)
         base = None

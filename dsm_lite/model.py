@@ -24,7 +24,7 @@ __all__ = ["KL_WEIGHT", "DSMNet", "WholeMeshNet", "MeshModel", "conditioning", "
 KL_WEIGHT = 1e-6
 
 
-def conditioning(z, gamma: float, training: bool):
+def conditioning(z, gamma: float, training: bool, uniform=None):
     """The conditioning dropout on the other band's code: keep each entry with probability gamma.
 
     Kept entries are scaled by 1/gamma (inverted dropout, as ``torch.nn.functional.dropout``), so a
@@ -33,12 +33,17 @@ def conditioning(z, gamma: float, training: bool):
     ``gamma = 1`` keeps everything (full conditioning); ``gamma = 0`` zeroes everything, at test
     time too: a decoder that never saw the other band's code in training must not read it later
     through weights that training never touched.
+
+    ``uniform`` (the shape of ``z``, draws from U[0, 1)) decides which entries are kept in training
+    (``uniform < gamma``); torch's global stream decides when it is None.
     """
     if gamma <= 0.0:
         return torch.zeros_like(z)
     if not training or gamma >= 1.0:
         return z
-    return torch.nn.functional.dropout(z, p=1.0 - gamma, training=True)
+    if uniform is None:
+        return torch.nn.functional.dropout(z, p=1.0 - gamma, training=True)
+    return z * (uniform < gamma).to(z.dtype) / gamma
 
 
 def _l1(target, output, scale):
@@ -118,13 +123,26 @@ class DSMNet(nn.Module):
         out_high = self.high.decode_unchecked(torch.cat([z_high, conditioning(z_low, self.gamma, False)], dim=-1))
         return out_low, out_high
 
-    def forward(self, F_low, F_high):
-        """Reconstructions and codes: a dict with out_low, out_high, mu_*, log_sigma_*."""
+    def noise_shapes(self):
+        """Per-mesh shapes of the random draws of one training step (the keys of ``forward``'s
+        ``noise``): the two codes' normal draws and the two dropout masks' uniform draws."""
+        shape = (self.low.n_latent, self.low.channels[-1])
+        return {"eps_low": shape, "eps_high": shape, "keep_low": shape, "keep_high": shape}
+
+    def forward(self, F_low, F_high, noise=None):
+        """Reconstructions and codes: a dict with out_low, out_high, mu_*, log_sigma_*.
+
+        ``noise`` optionally holds the training step's random draws, each (B, n_latent, c):
+        ``eps_low``/``eps_high`` standard normal (the codes' samples), ``keep_low``/``keep_high``
+        uniform on [0, 1) (the conditioning dropout of each code, :func:`conditioning`). Without
+        it torch's global stream draws them.
+        """
+        noise = noise or {}
         mu_l, ls_l, mu_h, ls_h = self.encode(F_low, F_high)
-        z_l = VGAE.sample(mu_l, ls_l) if self.training else mu_l
-        z_h = VGAE.sample(mu_h, ls_h) if self.training else mu_h
-        other_h = conditioning(z_h.detach(), self.gamma, self.training)
-        other_l = conditioning(z_l.detach(), self.gamma, self.training)
+        z_l = VGAE.sample(mu_l, ls_l, noise.get("eps_low")) if self.training else mu_l
+        z_h = VGAE.sample(mu_h, ls_h, noise.get("eps_high")) if self.training else mu_h
+        other_h = conditioning(z_h.detach(), self.gamma, self.training, noise.get("keep_high"))
+        other_l = conditioning(z_l.detach(), self.gamma, self.training, noise.get("keep_low"))
         out_low = self.low.decode_unchecked(torch.cat([other_h, z_l], dim=-1))
         out_high = self.high.decode_unchecked(torch.cat([z_h, other_l], dim=-1))
         return {"out_low": out_low, "out_high": out_high, "mu_low": mu_l, "log_sigma_low": ls_l,
@@ -180,9 +198,16 @@ class WholeMeshNet(nn.Module):
         z_high = check_batch(z_high, self.net.n_latent, self.half, "z_high")
         return self.net.decode_unchecked(torch.cat([z_low, z_high], dim=-1))
 
-    def forward(self, F):
-        out, mu, log_sigma = self.net(F)
-        return {"out": out, "mu": mu, "log_sigma": log_sigma}
+    def noise_shapes(self):
+        """Per-mesh shape of the random draws of one training step: the code's normal draws."""
+        return {"eps": (self.net.n_latent, self.net.channels[-1])}
+
+    def forward(self, F, noise=None):
+        """Reconstruction and code: a dict with out, mu, log_sigma. ``noise`` optionally holds
+        ``eps`` (B, n_latent, 2 c), the code's standard-normal draws (torch's stream without it)."""
+        mu, log_sigma = self.net.encode(F)
+        z = VGAE.sample(mu, log_sigma, (noise or {}).get("eps")) if self.training else mu
+        return {"out": self.net.decode_unchecked(z), "mu": mu, "log_sigma": log_sigma}
 
     def losses(self, batch, out):
         (F,) = batch

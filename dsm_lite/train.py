@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dsm_lite import distributed
 from dsm_lite._checks import check_int
 from dsm_lite._io import atomic_write
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
@@ -40,6 +41,7 @@ __all__ = ["TrainConfig", "train", "load_model", "export_model", "ship", "unseen
 CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
 CHECKPOINT_VERSION = 1
 MODELS = ("dsm", "baseline")
+NOISE = ("stream", "per_mesh")
 #: Settings a resumed run may change: how long it trains, and where and on how many threads.
 RESUME_MAY_CHANGE = ("epochs", "threads", "device")
 BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "dr", "normalised_dr")
@@ -82,6 +84,12 @@ class TrainConfig:
         ``n_latent = 8``, the paper's latent vertex count).
     seed : int
         Seeds the weights, the shuffling and the sampling.
+    noise : {"stream", "per_mesh"}
+        Where the training step's random draws (the codes' samples, the conditioning dropout) come
+        from. "stream": torch's random stream, seeded by ``seed`` (each further process of a
+        distributed run has a stream of its own); what the shipped models used. "per_mesh": each
+        mesh's draws from a generator seeded by (seed, epoch, mesh), so that a run gives the same
+        result on any number of processes.
     device : {"auto", "cpu", "cuda"}
     threads : int
         torch intra-op threads on the CPU (0: torch's default).
@@ -110,6 +118,7 @@ class TrainConfig:
     n_levels: int = 4
     n_latent: int = 8
     seed: int = 0
+    noise: str = "stream"
     device: str = "auto"
     threads: int = 0
 
@@ -141,6 +150,7 @@ class TrainConfig:
              f"split must be three non-negative shares summing to 1, got {self.split!r}"),
             (len(self.channels) == self.n_levels + 1,
              f"channels must be {self.n_levels + 1} positive integers (n_levels + 1), got {self.channels!r}"),
+            (self.noise in NOISE, f"noise must be one of {NOISE}, got {self.noise!r}"),
             (self.device in ("auto", "cpu", "cuda"), f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}"),
         ]
         for ok, message in checks:
@@ -435,14 +445,6 @@ def export_model(run, dest, *, meta=None, metrics=None) -> Path:
 # the loop
 
 
-def _device(name):
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device='cuda' but torch sees no CUDA device; use --device cpu or auto")
-    return torch.device(name)
-
-
 def _optimisers(cfg, net):
     opts = {name: torch.optim.Adam(part.parameters(), lr=cfg.lr, betas=cfg.betas)
             for name, part in net.bands().items()}
@@ -462,22 +464,37 @@ def _loss_keys(net):
 
 
 @torch.no_grad()
-def validation_loss(net, features, device, batch_size=64):
-    """Mean per-band L1 (de-normalised feature units) of a split through the codes' means."""
+def validation_loss(net, features, device, batch_size=64, context=None):
+    """Mean per-band L1 (de-normalised feature units) of a split through the codes' means.
+
+    Under several processes (``context``) each rank scores its share of the meshes
+    (:func:`dsm_lite.distributed.shard`) and the sums are added up across ranks. Returns {} for an
+    empty split.
+    """
+    context = context or distributed.Context()
     net.eval()
     n = features[0].shape[0]
+    mine = distributed.shard(torch.arange(n), context)
     totals = {}
-    for i in range(0, n, batch_size):
-        batch = tuple(f[i:i + batch_size].to(device) for f in features)
+    for i in range(0, len(mine), batch_size):
+        batch = tuple(f[mine[i:i + batch_size]].to(device) for f in features)
         parts = net.losses(batch, net(*batch))
         for key, value in parts.items():
             if key.startswith("l1"):
                 totals[key] = totals.get(key, 0.0) + float(value) * batch[0].shape[0]
-    return {key: value / n for key, value in totals.items()}
+    if n == 0:
+        return {}
+    keys = ["l1_low", "l1_high"] if net.kind == "dsm" else ["l1"]     # every rank, in one order
+    return dict(zip(keys, (v / n for v in distributed.all_sum([totals.get(k, 0.0) for k in keys], context))))
 
 
 def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True, log=print):
     """Train a model, checkpointing after every epoch; returns the run's :class:`MeshModel` (best).
+
+    The same call trains on one process or, started by ``torchrun``, on several
+    (:mod:`dsm_lite.distributed`): each process takes its share of every batch of
+    ``cfg.batch_size`` meshes, DistributedDataParallel averages the gradients, and rank 0 alone
+    writes checkpoints, logs and the progress bar.
 
     Parameters
     ----------
@@ -490,18 +507,32 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         the settings in :data:`RESUME_MAY_CHANGE` may differ from the stored config: ``epochs``
         (to train longer), and ``threads`` and ``device``, which change how the same run is
         computed (and so its rounding: bit-for-bit equality holds only if they stay the same).
-        With no ``last.pt`` in ``out`` a new run starts.
+        With no ``last.pt`` in ``out`` a new run starts. A run with ``noise="stream"`` resumes on
+        as many processes as it was started on; one with ``noise="per_mesh"`` on any number.
     progress : bool
-        Show a tqdm progress bar with the losses.
+        Show a tqdm progress bar with the losses (rank 0).
+
+    Returns
+    -------
+    MeshModel or None
+        The best model; None on ranks other than 0.
 
     Raises
     ------
     FloatingPointError
-        If a loss becomes NaN or infinite; the last good checkpoint is kept.
+        If a loss becomes NaN or infinite (on any rank); the last good checkpoint is kept.
     ValueError
         For an existing run without ``resume``, or a config that differs from the run's.
     """
-    out = Path(out)
+    context, device = distributed.start(cfg.device)
+    try:
+        return _train(cfg, Path(out), resume, progress, log, context, device)
+    finally:
+        distributed.stop(context)
+
+
+def _setup(cfg, out, resume):
+    """The stored state (when resuming) and the prepared data: rank 0's part of the set-up."""
     last = out / "last.pt"
     state = None
     if resume and last.is_file():
@@ -513,18 +544,106 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
             raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
     elif last.is_file():
         raise ValueError(f"{out} already holds a run; pass resume=True (--resume) to continue it")
-
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = _device(cfg.device)
     if state is not None:
         pipeline = _pipeline_from_bytes(state["pipeline"])
         rep = _representation_from_state(state["representation"], pipeline, cfg.refine)
-        data = prepare_data(cfg, pipeline, rep)
+        return state, prepare_data(cfg, pipeline, rep)
+    return state, prepare_data(cfg)
+
+
+def _shared_setup(cfg, out, resume, context):
+    """(state, data) on every rank: rank 0 prepares them and sends them to the others, which get
+    the pipeline, the representation and the training and validation features (no meshes)."""
+    if not context.active:
+        return _setup(cfg, out, resume)
+    payload, failure = None, None
+    if context.main:
+        try:
+            state, data = _setup(cfg, out, resume)
+            payload = {"state": state, "pipeline": _pipeline_bytes(data.pipeline),
+                       "representation": _representation_state(data.representation),
+                       "features": {name: data.features[name] for name in ("train", "val")}}
+        except Exception as err:      # every rank must hear of it, or the others wait for ever
+            failure = err
+            payload = {"error": f"{type(err).__name__}: {err}"}
+    payload = distributed.broadcast(payload, context)
+    if failure is not None:
+        raise failure
+    if "error" in payload:
+        raise RuntimeError(f"rank 0 could not set up the run: {payload['error']}")
+    if context.main:
+        return state, data
+    pipeline = _pipeline_from_bytes(payload["pipeline"])
+    rep = _representation_from_state(payload["representation"], pipeline, cfg.refine)
+    return payload["state"], Data(pipeline.faces, {}, None, pipeline, rep, features=payload["features"])
+
+
+def _mesh_key(seed, epoch, mesh):
+    return ((seed * 1_000_003 + epoch) * 1_000_003 + mesh) % (2 ** 63)
+
+
+def _mesh_noise(shapes, index, seed, epoch, device):
+    """The random draws of a batch under ``noise="per_mesh"``: every mesh's from its own generator,
+    seeded by (seed, epoch, mesh), so they do not depend on the batch, the rank or the device.
+
+    ``shapes`` is the network's :meth:`noise_shapes`; keys ``eps_*`` are standard normal, the rest
+    uniform on [0, 1). Returns {key: (b, ...) tensor} for the meshes ``index`` (b,).
+    """
+    draws = {key: [] for key in shapes}
+    for mesh in index.tolist():
+        g = torch.Generator().manual_seed(_mesh_key(seed, epoch, mesh))
+        for key, shape in shapes.items():
+            draws[key].append(torch.randn(shape, generator=g) if key.startswith("eps") else torch.rand(shape, generator=g))
+    return {key: torch.stack(values).to(device) for key, values in draws.items()}
+
+
+def _seed_streams(cfg, context):
+    """Seed torch's stream (the sampling and dropout of ``noise="stream"``): rank 0 with ``cfg.seed``
+    (a single process is unchanged), other ranks with streams of their own."""
+    torch.manual_seed(cfg.seed if context.main else cfg.seed + 7_919 * context.rank)
+
+
+def _rng_states(device):
+    return {"cpu": torch.get_rng_state(), "cuda": _cuda_rng_state(device)}
+
+
+def _restore_rngs(cfg, state, context, device, out):
+    ranks = state.get("rank_rngs") or [{"cpu": state["rng"], "cuda": state.get("cuda_rng") or []}]
+    if len(ranks) == context.world:
+        mine = ranks[context.rank]
+    elif cfg.noise == "per_mesh":             # the stream draws nothing here: the seeds are enough
+        _seed_streams(cfg, context)
+        return
     else:
-        data = prepare_data(cfg)
+        raise ValueError(f"cannot resume {out} on {context.world} process(es): it was trained on {len(ranks)} "
+                         "with noise='stream', whose random draws belong to each process; resume it on "
+                         f"{len(ranks)}, or train with noise='per_mesh', which any number of processes reproduces")
+    torch.set_rng_state(mine["cpu"])
+    if device.type == "cuda" and mine["cuda"]:
+        torch.cuda.set_rng_state_all(mine["cuda"])
+
+
+def _wrap(net, context, device):
+    """The network as the loop calls it: DistributedDataParallel around it under several processes.
+
+    DSM's two band networks sit in one module whose forward runs both, so one wrapper averages the
+    gradients of both; each band keeps its own optimiser over its own (disjoint) parameters. The
+    buffers (scales, hierarchy) are constants: synchronised once, at the start, not every step.
+    """
+    if not context.active:
+        return net
+    from torch.nn.parallel import DistributedDataParallel
+    return DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None,
+                                   forward_sync_buffers=False)
+
+
+def _train(cfg, out, resume, progress, log, context, device):
+    last = out / "last.pt"
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    state, data = _shared_setup(cfg, out, resume, context)
     net = build_net(cfg, data.pipeline, data.representation).to(device)
-    torch.manual_seed(cfg.seed)                   # the sampling and dropout stream
+    _seed_streams(cfg, context)
     opts, scheds = _optimisers(cfg, net)
     history, best = [], {"epoch": -1, "val": math.inf, "net": None}
     start = 0
@@ -534,27 +653,29 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
             opts[name].load_state_dict(state["optimisers"][name])
             scheds[name].load_state_dict(state["schedulers"][name])
         history, best, start = state["history"], state["best"], state["epoch"] + 1
-        torch.set_rng_state(state["rng"])
-        if device.type == "cuda" and state.get("cuda_rng"):
-            torch.cuda.set_rng_state_all(state["cuda_rng"])
-        log(f"resuming {out} at epoch {start}")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
-
-    static = {
-        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-        "faces_hash": connectivity_hash(data.faces),
-        "pipeline": _pipeline_bytes(data.pipeline),
-        "representation": _representation_state(data.representation),
-        "alignment": {"scale": float(data.alignment.scale), "mean": torch.from_numpy(data.alignment.mean)},
-    }
-    if state is not None:
-        _write_outputs(out, static, cfg, history, best)
+        _restore_rngs(cfg, state, context, device, out)
+        if context.main:
+            log(f"resuming {out} at epoch {start}")
+    model = _wrap(net, context, device)
+    static = None
+    if context.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        static = {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "faces_hash": connectivity_hash(data.faces),
+            "pipeline": _pipeline_bytes(data.pipeline),
+            "representation": _representation_state(data.representation),
+            "alignment": {"scale": float(data.alignment.scale), "mean": torch.from_numpy(data.alignment.mean)},
+        }
+        if state is not None:
+            _write_outputs(out, static, cfg, history, best)
     train_features = data.features["train"]
     n_train = train_features[0].shape[0]
+    shapes = net.noise_shapes()
     epochs = range(start, cfg.epochs)
     bar = None
-    if progress:
+    if progress and context.main:
         from tqdm.auto import tqdm
         bar = tqdm(epochs, desc=out.name, unit="epoch", initial=start, total=cfg.epochs)
         epochs = bar
@@ -562,28 +683,39 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         t0 = time.perf_counter()
         net.train()
         sums, count = {}, 0
-        for idx in _batches(n_train, cfg.batch_size, cfg.seed, epoch):
+        for batch_index in _batches(n_train, cfg.batch_size, cfg.seed, epoch):
+            idx, weight = distributed.shard(batch_index, context), 1.0
+            if context.active:
+                # the ranks' mean losses, weighted by their shares of the batch, average (as DDP
+                # averages gradients) to the batch's mean loss; a rank left without a mesh runs
+                # one with weight 0, since every rank must join every gradient reduction
+                weight = len(idx) * context.world / len(batch_index)
+                idx = idx if len(idx) else batch_index[:1]
             batch = tuple(f[idx].to(device) for f in train_features)
-            parts = net.losses(batch, net(*batch))
+            noise = _mesh_noise(shapes, idx, cfg.seed, epoch, device) if cfg.noise == "per_mesh" else None
+            parts = net.losses(batch, model(*batch, noise=noise))
             total = sum(parts[name] for name in opts)
-            if not torch.isfinite(total):
+            if distributed.any_true(not torch.isfinite(total), context):
                 raise FloatingPointError(
-                    f"loss became {float(total.detach())} at epoch {epoch} "
-                    f"({ {k: round(float(v.detach()), 6) for k, v in parts.items()} }); "
+                    f"loss became {float(total.detach())} at epoch {epoch} (rank {context.rank}: "
+                    f"{ {k: round(float(v.detach()), 6) for k, v in parts.items()} }); "
                     f"stopped, keeping the last good checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
             for opt in opts.values():
                 opt.zero_grad(set_to_none=True)
-            total.backward()        # each band's loss reaches only its own parameters
+            (total * weight if context.active else total).backward()   # each band's loss reaches only its own parameters
             for opt in opts.values():
                 opt.step()
+            n_mine = len(idx) if weight > 0 else 0
             for key, value in parts.items():
-                sums[key] = sums.get(key, 0.0) + float(value.detach()) * len(idx)
-            count += len(idx)
+                sums[key] = sums.get(key, 0.0) + float(value.detach()) * n_mine
+            count += n_mine
+        keys = list(sums)
+        *totals, count = distributed.all_sum([sums[k] for k in keys] + [count], context)
         row = {"epoch": epoch, "lr": opts[next(iter(opts))].param_groups[0]["lr"]}   # this epoch's rate
         for sched in scheds.values():
             sched.step()
-        row.update({f"train_{k}": v / count for k, v in sums.items()})
-        val = validation_loss(net, data.features["val"], device) if data.meshes["val"].shape[0] else {}
+        row.update({f"train_{k}": v / count for k, v in zip(keys, totals)})
+        val = validation_loss(net, data.features["val"], device, context=context)
         if not all(math.isfinite(v) for v in val.values()):
             raise FloatingPointError(f"validation loss became {val} at epoch {epoch}; stopped, keeping the last "
                                      f"good checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
@@ -595,19 +727,24 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         score = sum(val.values()) if val else sum(v for k, v in row.items() if k.startswith("train_l1"))
         if score < best["val"]:
             best = {"epoch": epoch, "val": score,
-                    "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}}
-        # best.pt and the history first: a kill between the writes leaves last.pt one epoch
-        # behind, and resuming redoes that epoch and rewrites all three
-        _write_outputs(out, static, cfg, history, best)
-        save_checkpoint(last, dict(static, config=cfg.to_dict(), epoch=epoch, history=history, best=best,
-                                   net={k: v.detach().cpu() for k, v in net.state_dict().items()},
-                                   optimisers={k: o.state_dict() for k, o in opts.items()},
-                                   schedulers={k: s.state_dict() for k, s in scheds.items()},
-                                   rng=torch.get_rng_state(), cuda_rng=_cuda_rng_state(device)))
+                    "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()} if context.main else None}
+        rngs = distributed.gather(_rng_states(device), context)
+        if context.main:
+            # best.pt and the history first: a kill between the writes leaves last.pt one epoch
+            # behind, and resuming redoes that epoch and rewrites all three
+            _write_outputs(out, static, cfg, history, best)
+            save_checkpoint(last, dict(static, config=cfg.to_dict(), epoch=epoch, history=history, best=best,
+                                       net={k: v.detach().cpu() for k, v in net.state_dict().items()},
+                                       optimisers={k: o.state_dict() for k, o in opts.items()},
+                                       schedulers={k: s.state_dict() for k, s in scheds.items()},
+                                       rng=rngs[0]["cpu"], cuda_rng=rngs[0]["cuda"], rank_rngs=rngs))
         if bar is not None:
             bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.startswith(("train_l1", "val_l1"))})
     if bar is not None:
         bar.close()
+    distributed.barrier(context)           # the last checkpoint is written before any rank returns
+    if not context.main:
+        return None
     plot_history(out)
     return load_model(out / "best.pt")
 

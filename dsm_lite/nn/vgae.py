@@ -136,9 +136,13 @@ class VGAE(nn.Module):
         return x.transpose(0, 1)
 
     @staticmethod
-    def sample(mu, log_sigma):
-        """The reparameterised sample z = mu + sigma * eps with eps ~ N(0, 1) (gradients flow to both)."""
-        return mu + torch.exp(log_sigma) * torch.randn_like(mu)
+    def sample(mu, log_sigma, eps=None):
+        """The reparameterised sample z = mu + sigma * eps with eps ~ N(0, 1) (gradients flow to both).
+
+        ``eps`` (the shape of ``mu``) gives the standard-normal draws; torch's global stream draws
+        them when it is None.
+        """
+        return mu + torch.exp(log_sigma) * (torch.randn_like(mu) if eps is None else eps)
 
     def forward(self, features):
         """(reconstruction, mu, log_sigma): sample in training mode, the mean ``mu`` in eval mode."""
