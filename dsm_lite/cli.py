@@ -6,6 +6,8 @@ Examples::
     dsm-lite train --out runs/dsm-gamma0.4 --resume --epochs 300     # continue, train longer
     dsm-lite train --nproc 2 --out runs/dsm --noise per_mesh         # two processes (DDP)
     torchrun --nproc_per_node 4 -m dsm_lite.cli train --out runs/dsm # the same, launched by torchrun
+    dsm-lite features --data scans/ --workers 8                      # a folder's feature store, once
+    dsm-lite train --data scans/ --out runs/scans                    # train on it
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
     dsm-lite evaluate --all --out results/evaluation                 # the whole comparison (hours)
     dsm-lite evaluate --tables --out results/evaluation              # its tables, as markdown
@@ -30,6 +32,11 @@ _HELP = {
     "n_expressions": "expressions per person (the first is neutral)",
     "n_vertices": "template resolution",
     "data_seed": "seed of the synthetic data set",
+    "data": "a folder of OBJ/PLY/OFF meshes to train on instead of the synthetic faces (DSM only)",
+    "pattern": "glob pattern of the data's files (subfolders are people)",
+    "features": "folder of the data's feature store (default: DATA/.dsm_lite_features)",
+    "workers": "processes that build the feature store (0 = one per core, at most 8)",
+    "chunk": "meshes per step while building the feature store",
     "split_seed": "seed of the by-person train/validation/test split",
     "split": "shares of the people in train, validation, test",
     "k": "eigenvectors in the low band (default: 4%% of the vertices)",
@@ -60,7 +67,7 @@ def _add_config_options(parser):
         if isinstance(default, tuple):
             kwargs.update(nargs="+" if f.name == "channels" else len(default), type=type(default[0]))
         elif default is None:
-            kwargs.update(type=int)
+            kwargs.update(type=str if f.name in ("data", "features") else int)
         else:
             kwargs.update(type=type(default))
         parser.add_argument(flag, **kwargs)
@@ -126,6 +133,12 @@ def main(argv=None):
                          help="train on this many processes on this machine (torchrun --standalone "
                          "--nproc_per_node N); one per GPU on CUDA, gloo processes on the CPU")
     _add_config_options(p_train)
+    p_feat = sub.add_parser("features", help="build (or check) the feature store of a folder of meshes",
+                            description="Align and encode a folder data set (--data) into its feature store "
+                            "once, in chunks over worker processes, as `dsm-lite train` with the same flags "
+                            "would on first use; an existing store is checked against the files and settings.")
+    p_feat.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_config_options(p_feat)
     p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",
                             description="Reconstruct the run's train/validation/test meshes and print "
                             "L1 and DAME beside the mean face and PCA of the same latent size.")
@@ -158,6 +171,16 @@ def main(argv=None):
             base = read_checkpoint(out / "last.pt")["config"]
         cfg = _config_from(args, base)
         train(cfg, out, resume=args.resume, progress=not args.quiet)
+        return 0
+    if args.command == "features":
+        if args.data is None:
+            parser.error("features needs --data FOLDER")
+        from dsm_lite.train import feature_store
+        store = feature_store(_config_from(args), progress=not args.quiet)
+        size = sum(p.stat().st_size for p in store.path.iterdir())
+        counts = ", ".join(f"{name} {len(store.index(name))}" for name in ("train", "val", "test"))
+        print(f"{store.path}: {store.manifest['n_meshes']} meshes of {store.manifest['n_vertices']} vertices "
+              f"({counts}), k = {store.pipeline.k}, {size / 1e6:.0f} MB")
         return 0
     if args.command == "ship":
         from dsm_lite.editing import PRETRAINED_DIR

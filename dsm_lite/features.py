@@ -836,6 +836,10 @@ class BandPipeline:
         (``low.*``, ``high.*``). Written to a temporary file beside the destination and renamed
         into place (``os.replace``), so a crash never leaves a truncated file.
         """
+        return atomic_savez(path, **self.state_arrays())
+
+    def state_arrays(self) -> dict:
+        """Everything :meth:`save` stores, as a dict of numpy arrays (what a pipeline hash covers)."""
         arrays = {
             "version": np.int64(_FILE_VERSION), "mean": self.mean, "faces": self.faces,
             "eigenvalues": self.basis.eigenvalues, "eigenvectors": self.basis.eigenvectors,
@@ -845,7 +849,7 @@ class BandPipeline:
         }
         for band, rep in (("low", self.low_rep), ("high", self.high_rep)):
             arrays.update({f"{band}.{key}": value for key, value in rep.state_dict().items()})
-        return atomic_savez(path, **arrays)
+        return arrays
 
     @classmethod
     def load(cls, path, faces=None):

@@ -708,6 +708,26 @@ class Alignment:
         return P
 
 
+def procrustes_mean(update, mean, size, max_iter: int = 100, tol: float = 1e-13):
+    """Iterate generalised Procrustes' mean to a fixed point: ``mean <- update(mean)``.
+
+    ``update`` maps a mean (n, 3) to the average of the meshes rotated onto it (however the meshes
+    are held: :func:`align` has them in memory, :mod:`dsm_lite.store` reads them in chunks). Stops
+    when the mean moves by at most ``tol * size`` in one iteration, or warns (AlignmentWarning)
+    after ``max_iter``. Returns (mean, iterations).
+    """
+    for iteration in range(1, max_iter + 1):
+        new_mean = update(mean)
+        step = np.linalg.norm(new_mean - mean)
+        mean = new_mean
+        if step <= tol * size:
+            return mean, iteration
+    warnings.warn(f"generalised Procrustes did not converge in max_iter={max_iter} iterations: the mean "
+                  f"still moved by {step / size:.3g} of its size in the last one (tol={tol:g}); the "
+                  "alignment is the last iterate. Raise max_iter or tol", AlignmentWarning, stacklevel=3)
+    return mean, max_iter
+
+
 def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tuple[np.ndarray, Alignment]:
     """Rigidly align a data set of meshes to its mean and scale it into a cube of side 2.
 
@@ -770,19 +790,8 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
     if (sizes == 0).any():
         raise ValueError(f"mesh {int(np.argmax(sizes == 0))} has all its vertices at one point; nothing to align")
 
-    mean = Q[0]
-    size = sizes[0]
-    for iteration in range(1, max_iter + 1):
-        R = kabsch(Q, mean[None])
-        new_mean = (Q @ np.swapaxes(R, -1, -2)).mean(axis=0)
-        step = np.linalg.norm(new_mean - mean)
-        mean = new_mean
-        if step <= tol * size:
-            break
-    else:
-        warnings.warn(f"generalised Procrustes did not converge in max_iter={max_iter} iterations: the mean "
-                      f"still moved by {step / size:.3g} of its size in the last one (tol={tol:g}); the "
-                      "alignment is the last iterate. Raise max_iter or tol", AlignmentWarning, stacklevel=2)
+    mean, iteration = procrustes_mean(lambda m: (Q @ np.swapaxes(kabsch(Q, m[None]), -1, -2)).mean(axis=0),
+                                      Q[0], sizes[0], max_iter, tol)
 
     mirrored = _mirrored(Q, mean)
     if mirrored.size:

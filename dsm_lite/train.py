@@ -43,7 +43,7 @@ CHECKPOINT_VERSION = 1
 MODELS = ("dsm", "baseline")
 NOISE = ("stream", "per_mesh")
 #: Settings a resumed run may change: how long it trains, and where and on how many threads.
-RESUME_MAY_CHANGE = ("epochs", "threads", "device")
+RESUME_MAY_CHANGE = ("epochs", "threads", "device", "features", "workers", "chunk")
 BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "dr", "normalised_dr")
 
 
@@ -66,6 +66,18 @@ class TrainConfig:
         the low band and normalised DR for the high band).
     n_meshes, n_expressions, n_vertices, data_seed : int
         The data set: ``synthetic_faces(n_meshes, n_vertices, data_seed, n_expressions)``.
+    data : str or None
+        A folder of OBJ/PLY/OFF meshes to train on instead (DSM only): its files that match
+        ``pattern`` are aligned and encoded once into a feature store (:mod:`dsm_lite.store`),
+        and training reads batches from disk. Files in subfolders are grouped into people by
+        their first folder (:func:`dsm_lite.store.people_of`) for the split.
+    pattern : str
+        Glob pattern of the data's files, relative to ``data``.
+    features : str or None
+        The feature store's folder (``<data>/.dsm_lite_features`` if None): reused by later runs
+        with the same files and settings, refused if they differ.
+    workers, chunk : int
+        Processes (0: one per core, at most 8) and meshes per step while building the store.
     split_seed : int
     split : (float, float, float)
         Shares of the people in training, validation and test (``train_val_test_split``).
@@ -102,6 +114,11 @@ class TrainConfig:
     n_expressions: int = 5
     n_vertices: int = 3500
     data_seed: int = 0
+    data: str | None = None
+    pattern: str = "**/*"
+    features: str | None = None
+    workers: int = 0
+    chunk: int = 64
     split_seed: int = 0
     split: tuple = (0.85, 0.05, 0.10)
     k: int | None = None
@@ -126,7 +143,7 @@ class TrainConfig:
         for name, low in (("n_meshes", 1), ("n_expressions", 1), ("n_vertices", 1), ("data_seed", 0),
                           ("split_seed", 0), ("refine", 0), ("epochs", 1), ("batch_size", 1), ("n_basis", 1),
                           ("stride", 1), ("radius", 1), ("n_levels", 1), ("n_latent", 1), ("seed", 0),
-                          ("threads", 0)):
+                          ("threads", 0), ("workers", 0), ("chunk", 1)):
             check_int(getattr(self, name), name, low)
         if self.k is not None:
             check_int(self.k, "k", 1)
@@ -151,6 +168,11 @@ class TrainConfig:
             (len(self.channels) == self.n_levels + 1,
              f"channels must be {self.n_levels + 1} positive integers (n_levels + 1), got {self.channels!r}"),
             (self.noise in NOISE, f"noise must be one of {NOISE}, got {self.noise!r}"),
+            (self.data is None or isinstance(self.data, str), f"data must be a folder's path or None, got {self.data!r}"),
+            (self.features is None or isinstance(self.features, str),
+             f"features must be a folder's path or None, got {self.features!r}"),
+            (self.data is None or self.model == "dsm",
+             f"a folder data set (data={self.data!r}) trains DSM only: its feature store holds DSM's two bands"),
             (self.device in ("auto", "cpu", "cuda"), f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}"),
         ]
         for ok, message in checks:
@@ -196,13 +218,19 @@ def split_datasets(cfg: TrainConfig) -> dict:
 
 
 def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, representation=None, *,
-                 features: bool = True) -> Data:
+                 features: bool = True, progress: bool = False) -> Data:
     """The data set of a config, split by person, aligned on the training people, with features.
 
     ``pipeline`` and ``representation`` (from a checkpoint) are used instead of fitting new ones.
     ``features=False`` leaves the network inputs out (``Data.features`` empty): enough to evaluate a
     loaded model, which computes its own inputs, in a fraction of the time.
+
+    With ``cfg.data`` (a folder), the features are the feature store's memory-mapped arrays
+    (:func:`dsm_lite.store.open_store`, built on first use, with progress bars if ``progress``), and
+    ``Data.meshes`` is filled only when ``features=False`` (evaluation loads the aligned meshes).
     """
+    if cfg.data is not None:
+        return _folder_data(cfg, pipeline, features, progress)
     parts = split_datasets(cfg)
     P_train, alignment = align(parts["train"].vertices)
     meshes = {"train": P_train}
@@ -218,6 +246,24 @@ def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, represe
     if features:
         data.features = {name: network_inputs(cfg.model, pipeline, representation, P) for name, P in meshes.items()}
     return data
+
+
+def feature_store(cfg: TrainConfig, pipeline: BandPipeline | None = None, progress: bool = False):
+    """The :class:`~dsm_lite.store.FeatureStore` of a config's folder data set (built if missing)."""
+    from dsm_lite.store import open_store
+    store = cfg.features or str(Path(cfg.data) / ".dsm_lite_features")
+    return open_store(store, cfg.data, pattern=cfg.pattern, k=cfg.k, refine=cfg.refine, split=cfg.split,
+                      split_seed=cfg.split_seed, pipeline=pipeline, workers=cfg.workers, chunk=cfg.chunk,
+                      progress=progress)
+
+
+def _folder_data(cfg, pipeline, features, progress):
+    store = feature_store(cfg, pipeline, progress)
+    splits = ("train", "val", "test")
+    meshes = {} if features else {name: store.meshes(name) for name in splits}
+    return Data(store.pipeline.faces, meshes, store.alignment, store.pipeline,
+                features={name: store.features(name) for name in splits} if features else {},
+                people={name: store.people(name) for name in splits})
 
 
 def _scales(cfg, pipeline, rep):
@@ -531,7 +577,7 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         distributed.stop(context)
 
 
-def _setup(cfg, out, resume):
+def _setup(cfg, out, resume, progress=False):
     """The stored state (when resuming) and the prepared data: rank 0's part of the set-up."""
     last = out / "last.pt"
     state = None
@@ -547,19 +593,19 @@ def _setup(cfg, out, resume):
     if state is not None:
         pipeline = _pipeline_from_bytes(state["pipeline"])
         rep = _representation_from_state(state["representation"], pipeline, cfg.refine)
-        return state, prepare_data(cfg, pipeline, rep)
-    return state, prepare_data(cfg)
+        return state, prepare_data(cfg, pipeline, rep, progress=progress)
+    return state, prepare_data(cfg, progress=progress)
 
 
-def _shared_setup(cfg, out, resume, context):
+def _shared_setup(cfg, out, resume, context, progress=False):
     """(state, data) on every rank: rank 0 prepares them and sends them to the others, which get
     the pipeline, the representation and the training and validation features (no meshes)."""
     if not context.active:
-        return _setup(cfg, out, resume)
+        return _setup(cfg, out, resume, progress)
     payload, failure = None, None
     if context.main:
         try:
-            state, data = _setup(cfg, out, resume)
+            state, data = _setup(cfg, out, resume, progress)
             payload = {"state": state, "pipeline": _pipeline_bytes(data.pipeline),
                        "representation": _representation_state(data.representation),
                        "features": {name: data.features[name] for name in ("train", "val")}}
@@ -641,7 +687,7 @@ def _train(cfg, out, resume, progress, log, context, device):
     last = out / "last.pt"
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    state, data = _shared_setup(cfg, out, resume, context)
+    state, data = _shared_setup(cfg, out, resume, context, progress and context.main)
     net = build_net(cfg, data.pipeline, data.representation).to(device)
     _seed_streams(cfg, context)
     opts, scheds = _optimisers(cfg, net)

@@ -1,0 +1,578 @@
+"""Features at scale: a folder of meshes aligned, fitted and encoded in chunks, onto disk.
+
+For a data set larger than memory (thousands of scans of 11,500-26,000 vertices), the DSM
+network's inputs, the standardised low band and the normalised DR high band
+(:class:`~dsm_lite.features.BandPipeline`), are computed once into float32 ``.npy`` files that
+training reads batch by batch through memory maps. Every step works on ``chunk`` meshes at a time,
+over worker processes, so that peak memory depends on the chunk, not on the data set:
+
+1. **load**: every file is read (workers), checked against the first file's connectivity, hashed,
+   centred, and written to a float64 staging array ``centred.npy``;
+2. **align**: generalised Procrustes over the training meshes, one chunk at a time, as
+   :func:`dsm_lite.mesh.align` does over all of them at once (the same result, to rounding), and
+   the validation and test meshes aligned to its mean as :meth:`~dsm_lite.mesh.Alignment.align_new`;
+3. **fit**: the eigenbasis of the mean, then (workers) each chunk's bands and the raw DR features
+   of its high band, with the statistics of the training chunks merged into the two
+   representations' states;
+4. **encode**: (workers) each chunk's final float32 features.
+
+A store folder holds ``manifest.json`` (the settings, every file's name, size and BLAKE2 digest,
+the split, the pipeline's hash), ``pipeline.npz``, ``alignment.npz``, the staging array, and
+``<split>.low.npy`` / ``<split>.high.npy``. The manifest is written last, so an interrupted build
+leaves no store that looks complete. :func:`open_store` reuses a complete store and refuses one
+whose files, settings or pipeline differ from what is asked (:class:`StoreMismatch`).
+
+Used in: README.md ("Scaling up"): ``dsm-lite features`` and ``dsm-lite train --data FOLDER``
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dsm_lite._checks import check_int
+from dsm_lite._io import atomic_savez, atomic_write
+from dsm_lite.datasets import train_val_test_split
+from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
+from dsm_lite.features import BandPipeline, make_representation
+from dsm_lite.mesh import (MESH_SUFFIXES, Alignment, _mirrored, _warn_mirrored, check_same_faces, kabsch, load_mesh,
+                           procrustes_mean, validate_mesh)
+from dsm_lite.spectral import SpectralBasis, default_k
+
+__all__ = ["FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store", "mesh_files",
+           "pipeline_hash", "STORE_FORMAT", "STORE_VERSION"]
+
+STORE_FORMAT = "dsm_lite.features"
+STORE_VERSION = 1
+SPLITS = ("train", "val", "test")
+
+
+class StoreMismatch(ValueError):
+    """A feature store built from other files, other settings or another pipeline than asked."""
+
+
+# --------------------------------------------------------------------------------------------
+# files and hashes
+
+
+def mesh_files(folder, pattern: str = "**/*") -> list:
+    """The mesh files of a folder that match ``pattern``, as sorted paths relative to it.
+
+    Raises FileNotFoundError / NotADirectoryError / ValueError as
+    :func:`dsm_lite.datasets.load_mesh_folder` does (for a missing folder, a file, no meshes).
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"no folder at {folder}")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"{folder} is a file, not a folder of meshes")
+    files = sorted(p.relative_to(folder).as_posix() for p in folder.glob(pattern)
+                   if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise ValueError(f"no {'/'.join(MESH_SUFFIXES)} files matching {pattern!r} in {folder}")
+    return files
+
+
+def _digest(path) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def pipeline_hash(pipeline: BandPipeline) -> str:
+    """SHA-256 of everything a saved pipeline holds (:meth:`BandPipeline.state_arrays`)."""
+    h = hashlib.sha256()
+    for key, value in sorted(pipeline.state_arrays().items()):
+        a = np.ascontiguousarray(value)
+        h.update(f"{key}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def people_of(names) -> np.ndarray:
+    """Which person each file shows: its first folder (``person_3/face_01`` -> ``person_3``) when the
+    files lie in subfolders, else each file on its own. (B,) int64 array."""
+    heads = [n.split("/", 1)[0] if "/" in n else None for n in names]
+    if any(h is None for h in heads):
+        return np.arange(len(names), dtype=np.int64)
+    return np.unique(heads, return_inverse=True)[1].astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# arrays on disk
+
+
+def _rows(path, rows):
+    """Rows of a ``.npy`` file, copied out of a memory map that is closed again (so no page of the
+    file stays mapped, and counted in the resident memory, after the call)."""
+    m = np.load(path, mmap_mode="r")
+    out = np.array(m[rows])
+    del m
+    return out
+
+
+def _write_rows(path, start, values):
+    m = np.load(path, mmap_mode="r+")
+    m[start:start + len(values)] = values
+    m.flush()
+    del m
+
+
+def _new_array(path, shape, dtype):
+    np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape).flush()
+
+
+class MemmapFeature:
+    """One feature array of a store, read a batch at a time: ``f[index]`` is a float32 tensor.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    shape : tuple
+        (B, n, c).
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        m = np.load(self.path, mmap_mode="r")
+        self.shape = tuple(m.shape)
+        del m
+
+    def __len__(self):
+        return self.shape[0]
+
+    def __getitem__(self, index):
+        import torch
+        index = np.asarray(index.tolist() if hasattr(index, "tolist") else index, dtype=np.int64)
+        return torch.from_numpy(_rows(self.path, index))
+
+    def __repr__(self):
+        return f"MemmapFeature({str(self.path)!r}, shape={self.shape})"
+
+
+# --------------------------------------------------------------------------------------------
+# the store
+
+
+@dataclass
+class FeatureStore:
+    """A complete store: its folder, manifest, pipeline and alignment.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    manifest : dict
+    pipeline : BandPipeline
+    alignment : Alignment
+        Rotations and centroids of every mesh in file order, the common scale and mean.
+    """
+
+    path: Path
+    manifest: dict
+    pipeline: BandPipeline
+    alignment: Alignment
+
+    @property
+    def files(self) -> list:
+        return [f["name"] for f in self.manifest["files"]]
+
+    def index(self, split) -> np.ndarray:
+        """File indices (b,) of a split, in the order of its feature rows."""
+        return np.asarray(self.manifest["splits"][split], dtype=np.int64)
+
+    def features(self, split) -> tuple:
+        """(F_low, F_high) of a split as :class:`MemmapFeature` arrays ((b, n, 3) and (b, n, 9))."""
+        return MemmapFeature(self.path / f"{split}.low.npy"), MemmapFeature(self.path / f"{split}.high.npy")
+
+    def people(self, split) -> np.ndarray:
+        return np.asarray(self.manifest["people"], dtype=np.int64)[self.index(split)]
+
+    def meshes(self, split) -> np.ndarray:
+        """The aligned meshes (b, n, 3) of a split, in memory (for evaluation)."""
+        rows = self.index(split)
+        Q = _rows(self.path / "centred.npy", rows)
+        return self.alignment.scale * Q @ np.swapaxes(self.alignment.rotations[rows], -1, -2)
+
+
+def _settings(k, refine, split, split_seed, pattern):
+    return {"pattern": pattern, "k": k, "refine": int(refine), "split": [float(f) for f in split],
+            "split_seed": int(split_seed)}
+
+
+def open_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, split=(0.85, 0.05, 0.10),
+               split_seed=0, pipeline=None, workers=0, chunk=64, verify=True, progress=True,
+               log=print) -> FeatureStore:
+    """The feature store of a folder of meshes: reused if it matches, built if there is none.
+
+    Parameters
+    ----------
+    store : str or os.PathLike
+        The store's folder.
+    data : str or os.PathLike
+        The folder of OBJ/PLY/OFF meshes (one connectivity; subfolders are people, see
+        :func:`people_of`).
+    pattern : str
+        Glob pattern of the files, relative to ``data``.
+    k : int, optional
+        Eigenvectors in the low band (4 % of n by default).
+    refine : int
+        The pipeline's DR refinement steps.
+    split, split_seed
+        As :func:`dsm_lite.datasets.train_val_test_split`, over people.
+    pipeline : BandPipeline, optional
+        A fitted pipeline (from a checkpoint being resumed) the store must have been built with,
+        or, for a new store, is used instead of fitting one.
+    workers : int
+        Worker processes (0: one per CPU core, at most 8).
+    chunk : int
+        Meshes per step.
+    verify : bool
+        Re-hash every file of a store being reused (else only names and sizes are compared).
+    progress : bool
+        tqdm progress bars.
+
+    Raises
+    ------
+    StoreMismatch
+        If ``store`` holds a complete store of other files (naming the first added, missing or
+        changed one), other settings, or another pipeline than ``pipeline``.
+    """
+    store, data = Path(store), Path(data)
+    files = mesh_files(data, pattern)
+    manifest_path = store / "manifest.json"
+    if manifest_path.is_file():
+        manifest = json.loads(manifest_path.read_text())
+        _check_manifest(manifest, store, data, files, k, refine, split, split_seed, pattern, pipeline,
+                        verify, workers, chunk, progress)
+        return _load_store(store, manifest)
+    if store.exists() and any(store.iterdir()):
+        log(f"{store} holds an unfinished feature store (no manifest): building it again")
+        shutil.rmtree(store)
+    return build_store(store, data, pattern=pattern, k=k, refine=refine, split=split, split_seed=split_seed,
+                       pipeline=pipeline, workers=workers, chunk=chunk, progress=progress)
+
+
+def _load_store(store, manifest):
+    pipeline = BandPipeline.load(store / "pipeline.npz")
+    with np.load(store / "alignment.npz") as a:
+        alignment = Alignment(a["rotations"], a["centroids"], float(a["scale"]), a["mean"], int(a["n_iterations"]))
+    return FeatureStore(store, manifest, pipeline, alignment)
+
+
+def _check_manifest(manifest, store, data, files, k, refine, split, split_seed, pattern, pipeline, verify,
+                    workers, chunk, progress):
+    if manifest.get("format") != STORE_FORMAT or manifest.get("version") != STORE_VERSION:
+        raise StoreMismatch(f"{store} is not a dsm_lite feature store of version {STORE_VERSION} "
+                            f"(format {manifest.get('format')!r}, version {manifest.get('version')!r})")
+    fix = f"remove {store} to build it again, or give another store folder (--features)"
+    stored = manifest["settings"]
+    asked = _settings(stored["k"] if k is None else k, refine, split, split_seed, pattern)
+    if k is None and stored["k"] != default_k(manifest["n_vertices"]):
+        asked["k"] = default_k(manifest["n_vertices"])
+    diff = {key: (stored[key], asked[key]) for key in asked if stored[key] != asked[key]}
+    if diff:
+        raise StoreMismatch(f"{store} was built with other settings (stored, asked): {diff}; {fix}")
+    names = [f["name"] for f in manifest["files"]]
+    if names != files:
+        added, missing = sorted(set(files) - set(names)), sorted(set(names) - set(files))
+        what = (f"{len(added)} new file(s) in {data}, the first {added[0]!r}" if added else
+                f"{len(missing)} file(s) gone from {data}, the first {missing[0]!r}" if missing else
+                "the files' order differs")
+        raise StoreMismatch(f"{store} was built from another file list: {what}; {fix}")
+    for f in manifest["files"]:
+        size = (data / f["name"]).stat().st_size
+        if size != f["size"]:
+            raise StoreMismatch(f"{data / f['name']} changed since {store} was built (size {f['size']} -> "
+                                f"{size} bytes); {fix}")
+    if verify:
+        with _Workers(workers) as pool:
+            digests = pool.map(_digest, [data / f["name"] for f in manifest["files"]], progress, "verify files",
+                               chunksize=chunk)
+        for f, digest in zip(manifest["files"], digests):
+            if digest != f["blake2b"]:
+                raise StoreMismatch(f"{data / f['name']} changed since {store} was built (its contents differ); {fix}")
+    if pipeline is not None and pipeline_hash(pipeline) != manifest["pipeline_sha256"]:
+        raise StoreMismatch(f"{store} was built with another pipeline than the one given (hash "
+                            f"{manifest['pipeline_sha256'][:12]}... against {pipeline_hash(pipeline)[:12]}...); {fix}")
+
+
+# --------------------------------------------------------------------------------------------
+# workers
+
+
+def _pool(workers):
+    return multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker)
+
+
+def _n_workers(workers):
+    workers = check_int(workers, "workers", 0)
+    return workers or min(os.cpu_count() or 1, 8)
+
+
+class _Workers:
+    """Worker processes (spawned, one BLAS thread each), or this process alone for ``workers=1``."""
+
+    def __init__(self, workers):
+        self.n = _n_workers(workers)
+        self.pool = _pool(self.n) if self.n > 1 else None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.terminate() if exc[0] else self.pool.close()
+            self.pool.join()
+
+    def map(self, fn, items, progress, desc, chunksize=1):
+        """``[fn(item) for item in items]``, in order, with a progress bar."""
+        from tqdm.auto import tqdm
+        values = map(fn, items) if self.pool is None else self.pool.imap(fn, items, chunksize=chunksize)
+        return list(tqdm(values, total=len(items), desc=desc, disable=not progress, unit="chunk"))
+
+
+def _load_task(task):
+    """Load a chunk of files, check them against the first file's faces, write them centred."""
+    folder, names, start, staging, n, faces, fix_winding = task
+    digests, centroids, sizes, block = [], [], [], []
+    for name in names:
+        path = Path(folder) / name
+        digests.append((_digest(path), path.stat().st_size))
+        V, F = load_mesh(path, fix_winding=fix_winding)
+        if V.shape[0] != n:
+            raise ValueError(f"{name} has {V.shape[0]} vertices but the first file has {n}; "
+                             "all meshes must share one connectivity")
+        try:
+            check_same_faces(F, faces, "the first file's")
+        except ValueError as error:
+            raise ValueError(f"{name}: {error}; all meshes must share one connectivity") from None
+        c = V.mean(axis=0)
+        centroids.append(c)
+        sizes.append(np.linalg.norm(V - c))
+        block.append(V - c)
+    _write_rows(staging, start, np.stack(block))
+    return digests, np.stack(centroids), np.array(sizes)
+
+
+_WORKER = {}
+
+
+def _init_worker():
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(1)           # the processes share the cores: one BLAS thread each
+
+
+def _fit_task(task):
+    """Bands and raw DR features of a chunk: writes the DR features, returns the training statistics."""
+    store, rows, out_name, out_start, rotations, scale, is_train = task
+    basis, dr, mean = _worker_basis(store)
+    P = scale * _rows(Path(store) / "centred.npy", rows) @ np.swapaxes(rotations, -1, -2)
+    low, high = basis.split(P - mean)
+    raw = dr.encode(high + mean)
+    _write_rows(Path(store) / out_name, out_start, raw.astype(np.float32))
+    if not is_train:
+        return None
+    low = low + mean
+    flat = raw.reshape(-1, N_FEATURES)
+    return len(rows), low.mean(axis=0), ((low - low.mean(axis=0)) ** 2).sum(axis=0), flat.min(axis=0), flat.max(axis=0)
+
+
+def _worker_basis(store):
+    """(basis, DR solver, mean) of a store being built: a given pipeline's, or the new basis's."""
+    key = ("basis", str(store))
+    if key not in _WORKER:
+        _WORKER.clear()
+        if (Path(store) / "pipeline.npz").is_file():
+            pipeline = BandPipeline.load(Path(store) / "pipeline.npz")
+            _WORKER[key] = pipeline.basis, pipeline.dr, pipeline.mean
+        else:
+            basis = SpectralBasis.load(Path(store) / "basis.npz")
+            _WORKER[key] = basis, DeformationRepresentation(basis.vertices, basis.faces), basis.vertices
+    return _WORKER[key]
+
+
+def _worker_pipeline(store):
+    key = ("pipeline", str(store))
+    if key not in _WORKER:
+        _WORKER.clear()
+        _WORKER[key] = BandPipeline.load(Path(store) / "pipeline.npz")
+    return _WORKER[key]
+
+
+def _encode_task(task):
+    """A chunk's final float32 features, from its aligned meshes and its raw DR features."""
+    store, rows, split, start, rotations, scale = task
+    pipeline = _worker_pipeline(store)
+    P = scale * _rows(Path(store) / "centred.npy", rows) @ np.swapaxes(rotations, -1, -2)
+    low = pipeline.low_rep.forward(pipeline.low_band(P))
+    high_path = Path(store) / f"{split}.high.npy"
+    raw = _rows(high_path, np.arange(start, start + len(rows))).astype(np.float64)
+    _write_rows(Path(store) / f"{split}.low.npy", start, low.astype(np.float32))
+    _write_rows(high_path, start, pipeline.high_rep.normalise(raw).astype(np.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# building
+
+
+def _chunks(index, chunk):
+    return [index[i:i + chunk] for i in range(0, len(index), chunk)]
+
+
+def _merge_moments(parts):
+    """Population mean and standard deviation from per-chunk (count, mean, sum of squared deviations)."""
+    count, mean, m2 = 0, None, None
+    for n, mu, s in parts:                      # Chan et al.'s pairwise update
+        if mean is None:
+            count, mean, m2 = n, mu, s
+            continue
+        delta = mu - mean
+        total = count + n
+        mean = mean + delta * (n / total)
+        m2 = m2 + s + delta ** 2 * (count * n / total)
+        count = total
+    return mean, np.sqrt(m2 / count)
+
+
+def _procrustes(staging, train, sizes, chunk, max_iter=100, tol=1e-13):
+    """Generalised Procrustes over the centred training meshes, a chunk at a time.
+
+    The iteration of :func:`dsm_lite.mesh.align` with its defaults (the first mesh as reference):
+    returns the rotations (b, 3, 3), the scale and the aligned mean (n, 3), and the iterations.
+    """
+    Q0 = _rows(staging, train[:1])[0]
+
+    def update(mean):
+        total = np.zeros_like(mean)
+        for rows in _chunks(train, chunk):
+            Q = _rows(staging, rows)
+            total += (Q @ np.swapaxes(kabsch(Q, mean[None]), -1, -2)).sum(axis=0)
+        return total / len(train)
+
+    mean, iteration = procrustes_mean(update, Q0, sizes[0], max_iter, tol)
+    G = kabsch(mean, Q0)
+    frame = (mean @ G.T)[None]
+    rotations, radius, total, mirrored = [], 0.0, np.zeros_like(mean), 0
+    for rows in _chunks(train, chunk):
+        Q = _rows(staging, rows)
+        mirrored += _mirrored(Q, mean).size
+        R = kabsch(Q, frame)
+        rotated = Q @ np.swapaxes(R, -1, -2)
+        radius = max(radius, float(np.linalg.norm(rotated, axis=-1).max()))
+        total += rotated.sum(axis=0)
+        rotations.append(R)
+    if mirrored:
+        _warn_mirrored(f"{mirrored} of {len(train)} training meshes are mirror images of the data set's mean")
+    scale = 1.0 / radius
+    return np.concatenate(rotations), scale, scale * total / len(train), iteration
+
+
+def build_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, split=(0.85, 0.05, 0.10), split_seed=0,
+                pipeline=None, workers=0, chunk=64, fix_winding=False, progress=True) -> FeatureStore:
+    """Build the feature store of a folder of meshes (see the module's docstring and :func:`open_store`).
+
+    Returns
+    -------
+    FeatureStore
+
+    Raises
+    ------
+    ValueError
+        For a file whose connectivity differs from the first file's (naming it), bad settings, or
+        ``store`` already holding something.
+    """
+    store, data = Path(store), Path(data)
+    chunk = check_int(chunk, "chunk", 1)
+    workers = _n_workers(workers)
+    files = mesh_files(data, pattern)
+    if store.exists() and any(store.iterdir()):
+        raise ValueError(f"{store} is not empty; give an empty or new folder for the feature store")
+    store.mkdir(parents=True, exist_ok=True)
+    _WORKER.clear()                  # (when the work runs in this process) nothing of an earlier store
+    V0, F0 = load_mesh(data / files[0], fix_winding=fix_winding)
+    n = V0.shape[0]
+    people = people_of(files)
+    parts = dict(zip(SPLITS, train_val_test_split(people, split, seed=split_seed)))
+    staging = store / "centred.npy"
+    _new_array(staging, (len(files), n, 3), np.float64)
+
+    # 1. load
+    tasks = [(str(data), files[i:i + chunk], i, str(staging), n, F0, fix_winding) for i in range(0, len(files), chunk)]
+    with _Workers(workers) as pool:
+        return _build(store, data, files, tasks, pool, n, F0, people, parts, staging, k, refine, split, split_seed,
+                      pattern, pipeline, chunk, progress)
+
+
+def _build(store, data, files, tasks, pool, n, F0, people, parts, staging, k, refine, split, split_seed, pattern,
+           pipeline, chunk, progress):
+    from tqdm.auto import tqdm
+    loaded = pool.map(_load_task, tasks, progress, "load meshes")
+    digests = [d for part in loaded for d in part[0]]
+    centroids = np.concatenate([part[1] for part in loaded])
+    sizes = np.concatenate([part[2] for part in loaded])
+    if (sizes == 0).any():
+        raise ValueError(f"{files[int(np.argmax(sizes == 0))]} has all its vertices at one point; nothing to align")
+
+    # 2. align: the training meshes by Procrustes, the others to their mean
+    train = parts["train"]
+    R_train, scale, mean, iterations = _procrustes(staging, train, sizes[train], chunk)
+    rotations = np.zeros((len(files), 3, 3))
+    rotations[train] = R_train
+    others = np.concatenate([parts["val"], parts["test"]])
+    for rows in tqdm(_chunks(others, chunk), desc="align", disable=not progress or not len(others)):
+        rotations[rows] = kabsch(_rows(staging, rows), mean[None] / scale)
+    alignment = Alignment(rotations, centroids, scale, mean, iterations)
+    atomic_savez(store / "alignment.npz", rotations=rotations, centroids=centroids, scale=np.float64(scale),
+                 mean=mean, n_iterations=np.int64(iterations))
+
+    # 3. fit: the eigenbasis of the mean, then the training statistics of both bands
+    mean, faces = validate_mesh(mean, F0, check_winding=True)
+    if pipeline is None:
+        basis = SpectralBasis.from_mesh(mean, faces, default_k(n) if k is None else k)
+        basis.save(store / "basis.npz")
+    else:
+        pipeline.check_faces(faces)
+        basis = pipeline.basis
+        pipeline.save(store / "pipeline.npz")
+    for name, rows in parts.items():
+        _new_array(store / f"{name}.low.npy", (len(rows), n, 3), np.float32)
+        _new_array(store / f"{name}.high.npy", (len(rows), n, N_FEATURES), np.float32)
+    tasks = [(str(store), rows, f"{name}.high.npy", start, rotations[rows], scale, name == "train")
+             for name, index in parts.items() for start, rows in zip(range(0, len(index), chunk), _chunks(index, chunk))]
+    stats = [s for s in pool.map(_fit_task, tasks, progress, "fit bands") if s is not None]
+    if pipeline is None:
+        low_mean, low_std = _merge_moments([(n_, mu, m2) for n_, mu, m2, _, _ in stats])
+        low_rep = make_representation("standardised_euclidean").load_state_dict(
+            {"n_vertices": np.int64(n), "mean": low_mean, "std": low_std})
+        dr = DeformationRepresentation(mean, faces)
+        high_rep = make_representation("normalised_dr", dr=dr, refine=refine, weights=basis.mass).load_state_dict(
+            {"n_vertices": np.int64(n), "minimum": np.min([s[3] for s in stats], axis=0),
+             "maximum": np.max([s[4] for s in stats], axis=0)})
+        pipeline = BandPipeline(mean, faces, basis, dr, low_rep, high_rep, refine)
+    pipeline.save(store / "pipeline.npz")
+
+    # 4. encode
+    tasks = [(str(store), rows, name, start, rotations[rows], scale)
+             for name, index in parts.items() for start, rows in zip(range(0, len(index), chunk), _chunks(index, chunk))]
+    pool.map(_encode_task, tasks, progress, "encode features")
+    (store / "basis.npz").unlink(missing_ok=True)
+
+    manifest = {
+        "format": STORE_FORMAT, "version": STORE_VERSION, "n_vertices": n, "n_meshes": len(files),
+        "settings": _settings(pipeline.k, pipeline.refine, split, split_seed, pattern),
+        "pipeline_sha256": pipeline_hash(pipeline), "data": str(data.resolve()),
+        "files": [{"name": f, "size": size, "blake2b": d} for f, (d, size) in zip(files, digests)],
+        "people": people.tolist(), "splits": {name: rows.tolist() for name, rows in parts.items()},
+        "chunk": chunk, "workers": pool.n,
+    }
+    atomic_write(store / "manifest.json", lambda f: f.write((json.dumps(manifest, indent=1) + "\n").encode()))
+    return FeatureStore(store, manifest, pipeline, alignment)
