@@ -45,6 +45,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_datasets.py
 	$(BIN)/python benchmarks/bench_train.py
 	$(BIN)/python benchmarks/bench_editing.py
+	$(BIN)/python benchmarks/bench_scale.py
 
 # Train (or resume) the three shipped models one after another in runs/ and ship each
 # (dsm_lite/pretrained/NAME.pt and .json); hours on two cores. Each run continues exactly where it

@@ -46,21 +46,21 @@ def _tree_rss(root: int) -> int:
 
 
 class TreeMemory:
-    """Sample the summed resident memory of this process and its descendants on a thread.
+    """Sample the summed resident memory of a process and its descendants on a thread.
 
     Use as a context manager; ``peak_mb`` is the largest sum seen (MB), sampled every ``interval``
-    seconds, so a spike shorter than that may be missed.
+    seconds, so a spike shorter than that may be missed. ``pid``: the process (this one by
+    default); :meth:`watch` switches to another, e.g. a subprocess just started.
     """
 
-    def __init__(self, interval: float = 0.02):
-        self.interval, self.peak_mb = interval, 0.0
+    def __init__(self, interval: float = 0.02, pid: int | None = None):
+        self.interval, self.peak_mb, self.pid = interval, 0.0, pid or os.getpid()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self):
-        pid = os.getpid()
         while True:
-            self.peak_mb = max(self.peak_mb, _tree_rss(pid) / 1e6)
+            self.peak_mb = max(self.peak_mb, _tree_rss(self.pid) / 1e6)
             if self._stop.wait(self.interval):
                 return
 
@@ -71,4 +71,4 @@ class TreeMemory:
     def __exit__(self, *exc):
         self._stop.set()
         self._thread.join()
-        self.peak_mb = max(self.peak_mb, _tree_rss(os.getpid()) / 1e6)
+        self.peak_mb = max(self.peak_mb, _tree_rss(self.pid) / 1e6)

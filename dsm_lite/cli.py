@@ -22,7 +22,8 @@ import json
 import sys
 from pathlib import Path
 
-from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, ship, train
+# dsm_lite.train (and torch) is imported inside the functions: worker processes that the feature
+# store spawns import this module again as their __main__, and should not pay for torch.
 
 _HELP = {
     "model": "'dsm' (two conditioned VGAEs, low and high band) or 'baseline' (one whole-mesh VGAE)",
@@ -60,6 +61,7 @@ _HELP = {
 
 
 def _add_config_options(parser):
+    from dsm_lite.train import TrainConfig
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         default = f.default
@@ -74,6 +76,7 @@ def _add_config_options(parser):
 
 
 def _config_from(args, base=None):
+    from dsm_lite.train import TrainConfig
     values = dict(base or {})
     for f in dataclasses.fields(TrainConfig):
         given = getattr(args, f.name)
@@ -84,6 +87,7 @@ def _config_from(args, base=None):
 
 def _flags(cfg):
     """The command-line flags that reproduce ``cfg`` (only the settings that differ from the defaults)."""
+    from dsm_lite.train import TrainConfig
     default = TrainConfig()
     flags = []
     for f in dataclasses.fields(TrainConfig):
@@ -117,6 +121,7 @@ def _torchrun(nproc, argv, parser):
 
 
 def main(argv=None):
+    from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, ship, train
     parser = argparse.ArgumentParser(prog="dsm-lite", description="Deep Spectral Meshes, taught and "
                                      "reproduced: train and evaluate models on the synthetic faces.")
     sub = parser.add_subparsers(dest="command", required=True)

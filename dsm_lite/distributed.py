@@ -17,11 +17,17 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
 
-__all__ = ["Context", "start", "stop", "shard", "all_sum", "any_true", "broadcast", "gather", "barrier"]
+__all__ = ["Context", "start", "stop", "shard", "all_sum", "any_true", "broadcast", "gather", "barrier",
+           "SETUP_TIMEOUT"]
+
+#: How long a collective waits for the other ranks (rank 0 may build a feature store meanwhile;
+#: ``dsm-lite features`` builds it beforehand).
+SETUP_TIMEOUT = timedelta(hours=2)
 
 
 @dataclass(frozen=True)
@@ -102,7 +108,9 @@ def start(device: str = "auto") -> tuple[Context, torch.device]:
         torch.cuda.set_device(local_rank)
     owns = not dist.is_initialized()
     if owns:
-        dist.init_process_group(backend="nccl" if cuda else "gloo")
+        # the other ranks wait while rank 0 sets up (reads a checkpoint, builds a feature store):
+        # a longer limit than torch's default 30 minutes before a collective gives up
+        dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=SETUP_TIMEOUT)
     context = Context(dist.get_rank(), dist.get_world_size(), local_rank, dist.get_backend(), owns)
     return context, torch.device(f"cuda:{local_rank}" if cuda else "cpu")
 

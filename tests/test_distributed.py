@@ -48,6 +48,12 @@ def test_shard_gives_each_rank_an_interleaved_part_of_the_batch():
     assert distributed.shard(batch, distributed.Context()).tolist() == batch.tolist()
 
 
+def test_nproc_is_taken_out_of_the_command_torchrun_gets():
+    from dsm_lite.cli import _without_nproc
+    assert _without_nproc(["train", "--nproc", "2", "--out", "x", "--nproc=3", "--quiet"]) == ["train", "--out", "x",
+                                                                                               "--quiet"]
+
+
 def test_a_single_process_run_sets_up_no_process_group(tmp_path, monkeypatch):
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     train(TrainConfig(**TINY), tmp_path / "run", progress=False)

@@ -139,6 +139,19 @@ def test_an_unfinished_store_is_built_again(folder, tmp_path):
     assert (path / "manifest.json").is_file() and len(store.index("train")) == 12
 
 
+def test_the_features_command_builds_then_reuses_the_store(folder, tmp_path, capsys):
+    from dsm_lite.cli import main
+    args = ["features", "--data", str(folder), "--features", str(tmp_path / "store"), "--split", *map(str, SPLIT),
+            "--workers", "1", "--quiet"]
+    assert main(args) == 0
+    stamp = (tmp_path / "store" / "manifest.json").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (tmp_path / "store" / "manifest.json").stat().st_mtime_ns == stamp
+    assert "24 meshes of 600 vertices (train 12, val 6, test 6), k = 24" in capsys.readouterr().out
+    with pytest.raises(StoreMismatch, match="'k': \\(24, 30\\)"):
+        main(args + ["--k", "30"])
+
+
 TINY = dict(split=SPLIT, n_levels=3, channels=(8, 8, 8, 4), n_basis=4, batch_size=4, lr=1e-2, refine=0, threads=1,
             epochs=2, workers=1)
 
