@@ -78,7 +78,7 @@ def part_training(root, sizes, device, nproc):
             assert rc == 0, out
             print(f"{n} vertices: feature store of 32 meshes in {seconds:.0f} s, peak {peak:.0f} MB", flush=True)
         result = {"n": n}
-        for label, procs in (("1 process", 1), (f"{nproc} processes", nproc)):
+        for label, procs in (("1 process", 1), (f"{nproc} processes", nproc))[:2 if nproc > 1 else 1]:
             out_dir = root / f"run{n}-{procs}"
             shutil.rmtree(out_dir, ignore_errors=True)
             threads = os.cpu_count() if procs == 1 and device == "cpu" else 1
@@ -159,10 +159,10 @@ def main():
     args = parser.parse_args()
     root = Path(args.root).resolve()
     root.mkdir(parents=True, exist_ok=True)
-    nproc = max(2, torch.cuda.device_count()) if args.device == "cuda" else 2
+    nproc = torch.cuda.device_count() if args.device == "cuda" else 2
     print(f"machine: {machine(args.device)}", flush=True)
     rows = part_training(root, args.sizes, args.device, nproc) if args.sizes else []
-    if rows:
+    if rows and nproc > 1:
         print(f"\n| vertices | 1 process: epoch (s) | peak (MB) | {nproc} processes: epoch (s) | peak (MB) | "
               f"{nproc} processes vs 1 |\n|---:|---:|---:|---:|---:|---:|")
         for r in rows:

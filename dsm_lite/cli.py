@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -115,6 +116,10 @@ def _torchrun(nproc, argv, parser):
     import subprocess
     if nproc < 1:
         parser.error(f"--nproc must be at least 1, got {nproc}")
+    launched = [name for name in ("TORCHELASTIC_RUN_ID", "LOCAL_RANK", "WORLD_SIZE") if name in os.environ]
+    if launched:
+        parser.error(f"--nproc starts torchrun, but this process already runs under it ({launched[0]} is set): "
+                     "leave --nproc out of a command that torchrun launches")
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
                "-m", "dsm_lite.cli", *_without_nproc(argv)]
     return subprocess.call(command)
@@ -122,23 +127,24 @@ def _torchrun(nproc, argv, parser):
 
 def main(argv=None):
     from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, ship, train
-    parser = argparse.ArgumentParser(prog="dsm-lite", description="Deep Spectral Meshes, taught and "
+    parser = argparse.ArgumentParser(prog="dsm-lite", allow_abbrev=False, description="Deep Spectral Meshes, taught and "
                                      "reproduced: train and evaluate models on the synthetic faces.")
     sub = parser.add_subparsers(dest="command", required=True)
-    p_train = sub.add_parser("train", help="train a model (or continue a run with --resume)",
+    p_train = sub.add_parser("train", allow_abbrev=False, help="train a model (or continue a run with --resume)",
                              description="Train DSM or the baseline on the synthetic faces, writing "
                              "checkpoints (last.pt, best.pt), history.csv and losses.png to --out.")
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--resume", action="store_true",
                          help="continue the run in --out from its last checkpoint (settings are "
-                         "read from it; only --epochs, --threads and --device may change; with no "
+                         "read from it; only --epochs, --threads, --device and the feature store's "
+                         "--features, --workers and --chunk may change; with no "
                          "checkpoint there, a new run starts from the flags given)")
     p_train.add_argument("--quiet", action="store_true", help="no progress bar")
     p_train.add_argument("--nproc", type=int, default=None,
                          help="train on this many processes on this machine (torchrun --standalone "
                          "--nproc_per_node N); one per GPU on CUDA, gloo processes on the CPU")
     _add_config_options(p_train)
-    p_feat = sub.add_parser("features", help="build (or check) the feature store of a folder of meshes",
+    p_feat = sub.add_parser("features", allow_abbrev=False, help="build (or check) the feature store of a folder of meshes",
                             description="Align and encode a folder data set (--data) into its feature store "
                             "once, in chunks over worker processes, as `dsm-lite train` with the same flags "
                             "would on first use; an existing store is checked against the files and settings.")
@@ -189,6 +195,9 @@ def main(argv=None):
         return 0
     if args.command == "ship":
         from dsm_lite.editing import PRETRAINED_DIR
+        if read_checkpoint(Path(args.run) / "best.pt")["config"].get("data"):
+            parser.error("ship exports models trained on the synthetic faces (it measures them on unseen synthetic "
+                         "people); a run on a folder is used from its best.pt (load_model, dsm-lite evaluate)")
         dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
         cfg = TrainConfig.from_dict(read_checkpoint(Path(args.run) / "best.pt")["config"])
         command = "dsm-lite train " + " ".join(_flags(cfg)) + f" --out {args.run} && dsm-lite ship {args.run} {args.name}"

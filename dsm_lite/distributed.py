@@ -22,11 +22,11 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
-__all__ = ["Context", "start", "stop", "shard", "all_sum", "any_true", "broadcast", "gather", "barrier",
+__all__ = ["Context", "start", "stop", "shard", "all_sum", "ranks_where", "broadcast", "gather", "barrier",
            "SETUP_TIMEOUT"]
 
 #: How long a collective waits for the other ranks (rank 0 may build a feature store meanwhile;
-#: ``dsm-lite features`` builds it beforehand).
+#: ``dsm-lite features`` builds it beforehand). torchrun ends the other workers as soon as one dies.
 SETUP_TIMEOUT = timedelta(hours=2)
 
 
@@ -101,18 +101,23 @@ def start(device: str = "auto") -> tuple[Context, torch.device]:
     if world <= 1 and not (dist.is_available() and dist.is_initialized()):
         return Context(), torch.device("cuda" if cuda else "cpu")
     rank, local_rank = _env_int("RANK", 0), _env_int("LOCAL_RANK", 0)
+    gpu = local_rank
     if cuda:
-        if local_rank >= torch.cuda.device_count():
-            raise ValueError(f"process {rank} has LOCAL_RANK {local_rank} but this machine shows "
-                             f"{torch.cuda.device_count()} GPUs: start at most that many processes per machine")
-        torch.cuda.set_device(local_rank)
+        count = torch.cuda.device_count()
+        if count == 1:
+            gpu = 0                  # a launcher that shows each process its own GPU (CUDA_VISIBLE_DEVICES)
+        elif local_rank >= count:
+            raise ValueError(f"process {rank} has LOCAL_RANK {local_rank} but this machine shows {count} GPUs: "
+                             "start at most that many processes per machine")
+        torch.cuda.set_device(gpu)
     owns = not dist.is_initialized()
     if owns:
         # the other ranks wait while rank 0 sets up (reads a checkpoint, builds a feature store):
-        # a longer limit than torch's default 30 minutes before a collective gives up
+        # a longer limit than torch's defaults (gloo 30 minutes, nccl 10) before a collective gives
+        # up; it holds for the whole run, so a rank that hangs later is also waited for that long
         dist.init_process_group(backend="nccl" if cuda else "gloo", timeout=SETUP_TIMEOUT)
     context = Context(dist.get_rank(), dist.get_world_size(), local_rank, dist.get_backend(), owns)
-    return context, torch.device(f"cuda:{local_rank}" if cuda else "cpu")
+    return context, torch.device(f"cuda:{gpu}" if cuda else "cpu")
 
 
 def stop(context: Context) -> None:
@@ -139,9 +144,10 @@ def all_sum(values, context: Context) -> list:
     return t.tolist()
 
 
-def any_true(flag: bool, context: Context) -> bool:
-    """Whether ``flag`` is true on any rank (so that every rank takes the same branch)."""
-    return bool(all_sum([float(bool(flag))], context)[0] > 0)
+def ranks_where(flag: bool, context: Context) -> list:
+    """The ranks on which ``flag`` is true (the same list on every rank, so all take one branch)."""
+    votes = all_sum([float(bool(flag)) if r == context.rank else 0.0 for r in range(context.world)], context)
+    return [r for r, v in enumerate(votes) if v > 0]
 
 
 def broadcast(obj, context: Context):

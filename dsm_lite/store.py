@@ -32,6 +32,7 @@ import json
 import multiprocessing
 import os
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +51,8 @@ __all__ = ["FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "ope
            "pipeline_hash", "STORE_FORMAT", "STORE_VERSION"]
 
 STORE_FORMAT = "dsm_lite.features"
+#: Written first into a store being built: only a folder holding it is ever deleted and rebuilt.
+MARKER = ".dsm_lite_store"
 STORE_VERSION = 1
 SPLITS = ("train", "val", "test")
 
@@ -99,12 +102,10 @@ def pipeline_hash(pipeline: BandPipeline) -> str:
 
 
 def people_of(names) -> np.ndarray:
-    """Which person each file shows: its first folder (``person_3/face_01`` -> ``person_3``) when the
-    files lie in subfolders, else each file on its own. (B,) int64 array."""
-    heads = [n.split("/", 1)[0] if "/" in n else None for n in names]
-    if any(h is None for h in heads):
-        return np.arange(len(names), dtype=np.int64)
-    return np.unique(heads, return_inverse=True)[1].astype(np.int64)
+    """Which person each file shows, (B,) int64: the files of one first folder (``person_3/face_01``
+    -> ``person_3``) are one person; a file directly in the folder is a person of its own."""
+    keys = [("dir", n.split("/", 1)[0]) if "/" in n else ("file", n) for n in names]
+    return np.unique(np.array([f"{kind}:{key}" for kind, key in keys]), return_inverse=True)[1].astype(np.int64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -248,17 +249,41 @@ def open_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, sp
     """
     store, data = Path(store), Path(data)
     files = mesh_files(data, pattern)
-    manifest_path = store / "manifest.json"
-    if manifest_path.is_file():
-        manifest = json.loads(manifest_path.read_text())
-        _check_manifest(manifest, store, data, files, k, refine, split, split_seed, pattern, pipeline,
-                        verify, workers, chunk, progress)
-        return _load_store(store, manifest)
-    if store.exists() and any(store.iterdir()):
-        log(f"{store} holds an unfinished feature store (no manifest): building it again")
-        shutil.rmtree(store)
-    return build_store(store, data, pattern=pattern, k=k, refine=refine, split=split, split_seed=split_seed,
-                       pipeline=pipeline, workers=workers, chunk=chunk, progress=progress)
+    with _locked(store):
+        manifest_path = store / "manifest.json"
+        if manifest_path.is_file():
+            manifest = json.loads(manifest_path.read_text())
+            _check_manifest(manifest, store, data, files, k, refine, split, split_seed, pattern, pipeline,
+                            verify, workers, chunk, progress)
+            return _load_store(store, manifest)
+        if store.exists() and any(store.iterdir()):
+            if not (store / MARKER).is_file():
+                raise ValueError(f"{store} is not empty and holds no feature store: give an empty or new folder "
+                                 "for the store (--features)")
+            log(f"{store} holds an unfinished feature store (no manifest): building it again")
+            shutil.rmtree(store)
+        return build_store(store, data, pattern=pattern, k=k, refine=refine, split=split, split_seed=split_seed,
+                           pipeline=pipeline, workers=workers, chunk=chunk, progress=progress)
+
+
+@contextmanager
+def _locked(store):
+    """Hold an exclusive lock on ``<store>.lock`` (beside the store): one build at a time, and no
+    run reads a store another is building."""
+    import fcntl
+    lock = store.parent / f"{store.name}.lock"
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(lock, "a")
+    except OSError as err:
+        raise ValueError(f"cannot create the feature store at {store} ({err}); give a writable folder "
+                         "(--features)") from None
+    with handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _load_store(store, manifest):
@@ -285,8 +310,7 @@ def _check_manifest(manifest, store, data, files, k, refine, split, split_seed, 
     if names != files:
         added, missing = sorted(set(files) - set(names)), sorted(set(names) - set(files))
         what = (f"{len(added)} new file(s) in {data}, the first {added[0]!r}" if added else
-                f"{len(missing)} file(s) gone from {data}, the first {missing[0]!r}" if missing else
-                "the files' order differs")
+                f"{len(missing)} file(s) gone from {data}, the first {missing[0]!r}")
         raise StoreMismatch(f"{store} was built from another file list: {what}; {fix}")
     for f in manifest["files"]:
         size = (data / f["name"]).stat().st_size
@@ -296,7 +320,7 @@ def _check_manifest(manifest, store, data, files, k, refine, split, split_seed, 
     if verify:
         with _Workers(workers) as pool:
             digests = pool.map(_digest, [data / f["name"] for f in manifest["files"]], progress, "verify files",
-                               chunksize=chunk)
+                               chunksize=chunk, unit="file")
         for f, digest in zip(manifest["files"], digests):
             if digest != f["blake2b"]:
                 raise StoreMismatch(f"{data / f['name']} changed since {store} was built (its contents differ); {fix}")
@@ -333,21 +357,25 @@ class _Workers:
             self.pool.terminate() if exc[0] else self.pool.close()
             self.pool.join()
 
-    def map(self, fn, items, progress, desc, chunksize=1):
-        """``[fn(item) for item in items]``, in order, with a progress bar."""
+    def imap(self, fn, items, progress, desc, chunksize=1, unit="chunk"):
+        """``fn(item) for item in items``, in order, as they finish, with a progress bar."""
         from tqdm.auto import tqdm
         values = map(fn, items) if self.pool is None else self.pool.imap(fn, items, chunksize=chunksize)
-        return list(tqdm(values, total=len(items), desc=desc, disable=not progress, unit="chunk"))
+        return tqdm(values, total=len(items), desc=desc, disable=not progress, unit=unit)
+
+    def map(self, fn, items, progress, desc, chunksize=1, unit="chunk"):
+        """``[fn(item) for item in items]``, in order, with a progress bar."""
+        return list(self.imap(fn, items, progress, desc, chunksize, unit))
 
 
 def _load_task(task):
     """Load a chunk of files, check them against the first file's faces, write them centred."""
-    folder, names, start, staging, n, faces, fix_winding = task
+    folder, names, start, staging, n, faces = task
     digests, centroids, sizes, block = [], [], [], []
     for name in names:
         path = Path(folder) / name
         digests.append((_digest(path), path.stat().st_size))
-        V, F = load_mesh(path, fix_winding=fix_winding)
+        V, F = load_mesh(path)
         if V.shape[0] != n:
             raise ValueError(f"{name} has {V.shape[0]} vertices but the first file has {n}; "
                              "all meshes must share one connectivity")
@@ -428,19 +456,26 @@ def _chunks(index, chunk):
     return [index[i:i + chunk] for i in range(0, len(index), chunk)]
 
 
-def _merge_moments(parts):
-    """Population mean and standard deviation from per-chunk (count, mean, sum of squared deviations)."""
-    count, mean, m2 = 0, None, None
-    for n, mu, s in parts:                      # Chan et al.'s pairwise update
-        if mean is None:
-            count, mean, m2 = n, mu, s
-            continue
-        delta = mu - mean
-        total = count + n
-        mean = mean + delta * (n / total)
-        m2 = m2 + s + delta ** 2 * (count * n / total)
-        count = total
-    return mean, np.sqrt(m2 / count)
+class _Moments:
+    """Population mean and standard deviation of (n, 3) arrays, merged chunk by chunk (Chan et al.'s
+    pairwise update), with the per-channel extremes of the DR features beside them."""
+
+    def __init__(self):
+        self.count, self.mean, self.m2, self.minimum, self.maximum = 0, None, None, None, None
+
+    def add(self, count, mean, m2, minimum, maximum):
+        if self.mean is None:
+            self.count, self.mean, self.m2, self.minimum, self.maximum = count, mean, m2, minimum, maximum
+            return
+        delta, total = mean - self.mean, self.count + count
+        self.mean = self.mean + delta * (count / total)
+        self.m2 = self.m2 + m2 + delta ** 2 * (self.count * count / total)
+        self.count = total
+        self.minimum, self.maximum = np.minimum(self.minimum, minimum), np.maximum(self.maximum, maximum)
+
+    @property
+    def std(self):
+        return np.sqrt(self.m2 / self.count)
 
 
 def _procrustes(staging, train, sizes, chunk, max_iter=100, tol=1e-13):
@@ -477,7 +512,7 @@ def _procrustes(staging, train, sizes, chunk, max_iter=100, tol=1e-13):
 
 
 def build_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, split=(0.85, 0.05, 0.10), split_seed=0,
-                pipeline=None, workers=0, chunk=64, fix_winding=False, progress=True) -> FeatureStore:
+                pipeline=None, workers=0, chunk=64, progress=True) -> FeatureStore:
     """Build the feature store of a folder of meshes (see the module's docstring and :func:`open_store`).
 
     Returns
@@ -497,8 +532,9 @@ def build_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, s
     if store.exists() and any(store.iterdir()):
         raise ValueError(f"{store} is not empty; give an empty or new folder for the feature store")
     store.mkdir(parents=True, exist_ok=True)
+    (store / MARKER).write_text("a dsm_lite feature store; see manifest.json\n")
     _WORKER.clear()                  # (when the work runs in this process) nothing of an earlier store
-    V0, F0 = load_mesh(data / files[0], fix_winding=fix_winding)
+    V0, F0 = load_mesh(data / files[0])
     n = V0.shape[0]
     people = people_of(files)
     parts = dict(zip(SPLITS, train_val_test_split(people, split, seed=split_seed)))
@@ -506,7 +542,7 @@ def build_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, s
     _new_array(staging, (len(files), n, 3), np.float64)
 
     # 1. load
-    tasks = [(str(data), files[i:i + chunk], i, str(staging), n, F0, fix_winding) for i in range(0, len(files), chunk)]
+    tasks = [(str(data), files[i:i + chunk], i, str(staging), n, F0) for i in range(0, len(files), chunk)]
     with _Workers(workers) as pool:
         return _build(store, data, files, tasks, pool, n, F0, people, parts, staging, k, refine, split, split_seed,
                       pattern, pipeline, chunk, progress)
@@ -548,15 +584,16 @@ def _build(store, data, files, tasks, pool, n, F0, people, parts, staging, k, re
         _new_array(store / f"{name}.high.npy", (len(rows), n, N_FEATURES), np.float32)
     tasks = [(str(store), rows, f"{name}.high.npy", start, rotations[rows], scale, name == "train")
              for name, index in parts.items() for start, rows in zip(range(0, len(index), chunk), _chunks(index, chunk))]
-    stats = [s for s in pool.map(_fit_task, tasks, progress, "fit bands") if s is not None]
+    moments = _Moments()
+    for stats in pool.imap(_fit_task, tasks, progress, "fit bands"):
+        if stats is not None:               # merged as they come: nothing kept per chunk
+            moments.add(*stats)
     if pipeline is None:
-        low_mean, low_std = _merge_moments([(n_, mu, m2) for n_, mu, m2, _, _ in stats])
         low_rep = make_representation("standardised_euclidean").load_state_dict(
-            {"n_vertices": np.int64(n), "mean": low_mean, "std": low_std})
+            {"n_vertices": np.int64(n), "mean": moments.mean, "std": moments.std})
         dr = DeformationRepresentation(mean, faces)
         high_rep = make_representation("normalised_dr", dr=dr, refine=refine, weights=basis.mass).load_state_dict(
-            {"n_vertices": np.int64(n), "minimum": np.min([s[3] for s in stats], axis=0),
-             "maximum": np.max([s[4] for s in stats], axis=0)})
+            {"n_vertices": np.int64(n), "minimum": moments.minimum, "maximum": moments.maximum})
         pipeline = BandPipeline(mean, faces, basis, dr, low_rep, high_rep, refine)
     pipeline.save(store / "pipeline.npz")
 

@@ -16,6 +16,7 @@ import dataclasses
 import io
 import json
 import math
+import os
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -42,7 +43,8 @@ CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
 CHECKPOINT_VERSION = 1
 MODELS = ("dsm", "baseline")
 NOISE = ("stream", "per_mesh")
-#: Settings a resumed run may change: how long it trains, and where and on how many threads.
+#: Settings a resumed run may change: how long it trains, where and on how many threads, and where
+#: the feature store lies and how it is built (which does not change its contents).
 RESUME_MAY_CHANGE = ("epochs", "threads", "device", "features", "workers", "chunk")
 BASELINE_REPRESENTATIONS = ("euclidean", "standardised_euclidean", "dr", "normalised_dr")
 
@@ -151,6 +153,9 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
+        for name in ("data", "features"):            # paths are stored as strings (JSON, checkpoints)
+            if isinstance(getattr(self, name), os.PathLike):
+                setattr(self, name, os.fspath(getattr(self, name)))
         self.betas = tuple(float(b) for b in self.betas)
         self.split = tuple(float(f) for f in self.split)
         self.channels = tuple(check_int(c, "channels", 1) for c in self.channels)
@@ -171,6 +176,7 @@ class TrainConfig:
             (self.data is None or isinstance(self.data, str), f"data must be a folder's path or None, got {self.data!r}"),
             (self.features is None or isinstance(self.features, str),
              f"features must be a folder's path or None, got {self.features!r}"),
+            (isinstance(self.pattern, str) and self.pattern, f"pattern must be a glob pattern, got {self.pattern!r}"),
             (self.data is None or self.model == "dsm",
              f"a folder data set (data={self.data!r}) trains DSM only: its feature store holds DSM's two bands"),
             (self.device in ("auto", "cpu", "cuda"), f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}"),
@@ -258,7 +264,9 @@ def feature_store(cfg: TrainConfig, pipeline: BandPipeline | None = None, progre
 
 
 def _folder_data(cfg, pipeline, features, progress):
-    store = feature_store(cfg, pipeline, progress)
+    # the features must come from the run's own pipeline; evaluation reads only the aligned meshes
+    # (a model exported in float16 rebuilds its eigenbasis, which no longer hashes the same)
+    store = feature_store(cfg, pipeline if features else None, progress)
     splits = ("train", "val", "test")
     meshes = {} if features else {name: store.meshes(name) for name in splits}
     return Data(store.pipeline.faces, meshes, store.alignment, store.pipeline,
@@ -551,8 +559,9 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         Continue the run in ``out`` from its ``last.pt``: same parameters, optimiser states,
         learning-rate schedule and random stream, so the result equals an uninterrupted run. Only
         the settings in :data:`RESUME_MAY_CHANGE` may differ from the stored config: ``epochs``
-        (to train longer), and ``threads`` and ``device``, which change how the same run is
-        computed (and so its rounding: bit-for-bit equality holds only if they stay the same).
+        (to train longer), ``threads`` and ``device``, which change how the same run is computed
+        (and so its rounding: bit-for-bit equality holds only if they stay the same), and the
+        feature store's ``features``, ``workers`` and ``chunk``.
         With no ``last.pt`` in ``out`` a new run starts. A run with ``noise="stream"`` resumes on
         as many processes as it was started on; one with ``noise="per_mesh"`` on any number.
     progress : bool
@@ -741,11 +750,15 @@ def _train(cfg, out, resume, progress, log, context, device):
             noise = _mesh_noise(shapes, idx, cfg.seed, epoch, device) if cfg.noise == "per_mesh" else None
             parts = net.losses(batch, model(*batch, noise=noise))
             total = sum(parts[name] for name in opts)
-            if distributed.any_true(not torch.isfinite(total), context):
+            bad = distributed.ranks_where(not torch.isfinite(total), context)
+            if bad:
+                here = context.rank in bad
+                value = float(total.detach()) if here else "non-finite"
+                where = f" on rank(s) {bad}" if context.active else ""
+                detail = f" ({ {k: round(float(v.detach()), 6) for k, v in parts.items()} })" if here else ""
                 raise FloatingPointError(
-                    f"loss became {float(total.detach())} at epoch {epoch} (rank {context.rank}: "
-                    f"{ {k: round(float(v.detach()), 6) for k, v in parts.items()} }); "
-                    f"stopped, keeping the last good checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
+                    f"loss became {value}{where} at epoch {epoch}{detail}; stopped, keeping the last good "
+                    f"checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
             for opt in opts.values():
                 opt.zero_grad(set_to_none=True)
             (total * weight if context.active else total).backward()   # each band's loss reaches only its own parameters

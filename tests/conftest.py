@@ -80,3 +80,13 @@ def train_tiny(out, **overrides):
     cfg = TrainConfig(**{**TINY_RUN, **overrides})
     train(cfg, out, progress=False)
     return load_pretrained(str(out)), cfg
+
+
+def write_folder(folder, n_meshes=24, n_vertices=600, seed=3, n_expressions=3):
+    """Synthetic faces as PLY files in ``folder``, one subfolder per person; returns the data set."""
+    from dsm_lite.datasets import synthetic_faces
+    from dsm_lite.mesh import save_mesh
+    ds = synthetic_faces(n_meshes=n_meshes, n_vertices=n_vertices, seed=seed, n_expressions=n_expressions)
+    for i, V in enumerate(ds.vertices):
+        save_mesh(folder / f"person_{ds.identity[i]:03d}" / f"face_{i:04d}.ply", V, ds.faces)
+    return ds

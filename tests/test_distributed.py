@@ -8,6 +8,7 @@ import time
 
 import pytest
 import torch
+from conftest import write_folder
 
 from dsm_lite import distributed
 from dsm_lite.train import TrainConfig, read_checkpoint, train
@@ -54,6 +55,15 @@ def test_nproc_is_taken_out_of_the_command_torchrun_gets():
                                                                                                "--quiet"]
 
 
+def test_nproc_is_refused_where_abbreviated_or_already_under_torchrun(monkeypatch):
+    from dsm_lite.cli import main
+    with pytest.raises(SystemExit):                     # not read as --nproc (torchrun within torchrun)
+        main(["train", "--np", "2", "--out", "x"])
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    with pytest.raises(SystemExit):
+        main(["train", "--nproc", "2", "--out", "x"])
+
+
 def test_a_single_process_run_sets_up_no_process_group(tmp_path, monkeypatch):
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     train(TrainConfig(**TINY), tmp_path / "run", progress=False)
@@ -80,6 +90,18 @@ def test_two_gloo_processes_give_the_parameters_of_one(tmp_path, gamma):
             assert two["history"][0][key] == pytest.approx(value, rel=1e-5), key
     stream = _run(TrainConfig(**TINY, gamma=gamma), tmp_path / "stream", 2)
     assert _max_difference(one["net"], stream["net"]) > 1e-5
+
+
+@pytest.mark.slow
+def test_two_processes_on_a_folder_read_the_feature_store_and_match_one(tmp_path):
+    """A folder data set: rank 0 builds the store, both ranks read their shards of each batch from it."""
+    write_folder(tmp_path / "data", n_meshes=45, n_expressions=3)
+    cfg = TrainConfig(**{**TINY, "n_meshes": 200}, data=str(tmp_path / "data"), features=str(tmp_path / "store"),
+                      workers=1, noise="per_mesh", gamma=0.5)
+    two = _run(cfg, tmp_path / "two", 2)
+    assert (tmp_path / "store" / "manifest.json").is_file()
+    one = _run(cfg, tmp_path / "one", 1)
+    assert _max_difference(one["net"], two["net"]) < 1e-5
 
 
 @pytest.mark.slow

@@ -8,21 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from dsm_lite.datasets import load_mesh_folder, synthetic_faces, train_val_test_split
+from conftest import write_folder
+
+from dsm_lite.datasets import load_mesh_folder, train_val_test_split
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align, save_mesh
 from dsm_lite.store import StoreMismatch, build_store, open_store, people_of, pipeline_hash
 from dsm_lite.train import TrainConfig, prepare_data, read_checkpoint, train
 
 SPLIT = (0.6, 0.2, 0.2)
-
-
-def write_folder(folder, n_meshes=24, n_vertices=600, seed=3, n_expressions=3):
-    """Synthetic faces as PLY files, one subfolder per person; returns the data set."""
-    ds = synthetic_faces(n_meshes=n_meshes, n_vertices=n_vertices, seed=seed, n_expressions=n_expressions)
-    for i, V in enumerate(ds.vertices):
-        save_mesh(folder / f"person_{ds.identity[i]:03d}" / f"face_{i:04d}.ply", V, ds.faces)
-    return ds
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +61,9 @@ def test_store_holds_the_in_memory_pipelines_features(folder, tmp_path, workers)
 
 
 def test_people_are_the_first_folders():
-    assert people_of(["b/1", "a/2", "b/3"]).tolist() == [1, 0, 1]
-    assert people_of(["x", "y", "a/z"]).tolist() == [0, 1, 2]
+    assert people_of(["b/1", "a/2", "b/3/c"]).tolist() == [1, 0, 1]
+    people = people_of(["x", "a/1", "y", "a/2"])                     # top-level files: one person each
+    assert people[1] == people[3] and len({people[0], people[1], people[2]}) == 3
 
 
 @pytest.fixture()
@@ -134,9 +129,17 @@ def test_a_file_of_another_connectivity_is_refused(tmp_path):
 def test_an_unfinished_store_is_built_again(folder, tmp_path):
     path = tmp_path / "store"
     path.mkdir()
+    (path / ".dsm_lite_store").write_text("")
     (path / "centred.npy").write_bytes(b"half a file")
     store = open_store(path, folder, split=SPLIT, workers=1, progress=False, log=lambda *a: None)
     assert (path / "manifest.json").is_file() and len(store.index("train")) == 12
+
+
+def test_a_folder_that_is_not_a_store_is_never_deleted(folder, tmp_path):
+    (tmp_path / "thesis.txt").write_text("years of work")
+    with pytest.raises(ValueError, match="not empty and holds no feature store"):
+        open_store(tmp_path, folder, split=SPLIT, workers=1, progress=False)
+    assert (tmp_path / "thesis.txt").read_text() == "years of work"
 
 
 def test_the_features_command_builds_then_reuses_the_store(folder, tmp_path, capsys):
@@ -171,6 +174,7 @@ def test_training_on_a_folder_reads_the_store_and_resumes(folder, tmp_path):
     assert evaluated.meshes["test"].shape == (6, 600, 3)
     with pytest.raises(ValueError, match="trains DSM only"):
         TrainConfig(data=str(folder), model="baseline")
+    assert TrainConfig(data=folder).data == str(folder)                # a Path is kept as its string
 
 
 _PEAK = """
