@@ -175,6 +175,9 @@ def test_training_on_a_folder_reads_the_store_and_resumes(folder, tmp_path):
     with pytest.raises(ValueError, match="trains DSM only"):
         TrainConfig(data=str(folder), model="baseline")
     assert TrainConfig(data=folder).data == str(folder)                # a Path is kept as its string
+    from dsm_lite.cli import main
+    with pytest.raises(SystemExit):                  # ship measures on unseen synthetic people: not for folders
+        main(["ship", str(tmp_path / "straight"), "folder-model", "--to", str(tmp_path)])
 
 
 _PEAK = """
