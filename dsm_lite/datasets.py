@@ -27,6 +27,7 @@ __all__ = [
     "FaceDataset",
     "synthetic_faces",
     "load_mesh_folder",
+    "mesh_files",
     "train_val_test_split",
     "sample_identities",
     "sample_expressions",
@@ -382,6 +383,34 @@ def synthetic_faces(
     )
 
 
+def mesh_files(folder, pattern: str = "*") -> list:
+    """The mesh files (OBJ/PLY/OFF) of a folder that match ``pattern``, as paths relative to it.
+
+    Returns
+    -------
+    files : list of str
+        POSIX paths relative to ``folder`` (``"person_3/face_01.ply"``), sorted as paths.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the folder does not exist.
+    NotADirectoryError
+        If ``folder`` is a file.
+    ValueError
+        If no mesh file matches.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"no folder at {folder}")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"{folder} is a file, not a folder of meshes")
+    files = sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise ValueError(f"no {'/'.join(MESH_SUFFIXES)} files matching {pattern!r} in {folder}")
+    return [p.relative_to(folder).as_posix() for p in files]
+
+
 def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> FaceDataset:
     """Load a folder of OBJ/PLY/OFF meshes that share one connectivity, sorted by file path.
 
@@ -418,14 +447,8 @@ def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> 
     Used in: ``00_synthetic_faces.ipynb`` (bring your own data).
     """
     folder = Path(path)
-    if not folder.exists():
-        raise FileNotFoundError(f"no folder at {folder}")
-    if not folder.is_dir():
-        raise NotADirectoryError(f"{folder} is a file, not a folder of meshes")
-    files = sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-    if not files:
-        raise ValueError(f"no {'/'.join(MESH_SUFFIXES)} files matching {pattern!r} in {folder}")
-    relative = [p.relative_to(folder) for p in files]
+    relative = [Path(name) for name in mesh_files(folder, pattern)]
+    files = [folder / r for r in relative]
     names = [r.with_suffix("").as_posix() for r in relative]
     first_with = {}
     for r, name in zip(relative, names):

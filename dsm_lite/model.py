@@ -205,9 +205,8 @@ class WholeMeshNet(nn.Module):
     def forward(self, F, noise=None):
         """Reconstruction and code: a dict with out, mu, log_sigma. ``noise`` optionally holds
         ``eps`` (B, n_latent, 2 c), the code's standard-normal draws (torch's stream without it)."""
-        mu, log_sigma = self.net.encode(F)
-        z = VGAE.sample(mu, log_sigma, (noise or {}).get("eps")) if self.training else mu
-        return {"out": self.net.decode_unchecked(z), "mu": mu, "log_sigma": log_sigma}
+        out, mu, log_sigma = self.net(F, (noise or {}).get("eps"))
+        return {"out": out, "mu": mu, "log_sigma": log_sigma}
 
     def losses(self, batch, out):
         (F,) = batch

@@ -40,14 +40,14 @@ import numpy as np
 
 from dsm_lite._checks import check_int
 from dsm_lite._io import atomic_savez, atomic_write
-from dsm_lite.datasets import train_val_test_split
+from dsm_lite.datasets import mesh_files, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
 from dsm_lite.features import BandPipeline, make_representation
-from dsm_lite.mesh import (MESH_SUFFIXES, Alignment, _mirrored, _warn_mirrored, check_same_faces, kabsch, load_mesh,
+from dsm_lite.mesh import (Alignment, _mirrored, _warn_mirrored, check_same_faces, kabsch, load_mesh,
                            procrustes_mean, validate_mesh)
 from dsm_lite.spectral import SpectralBasis, default_k
 
-__all__ = ["FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store", "mesh_files",
+__all__ = ["FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store",
            "pipeline_hash", "STORE_FORMAT", "STORE_VERSION"]
 
 STORE_FORMAT = "dsm_lite.features"
@@ -63,24 +63,6 @@ class StoreMismatch(ValueError):
 
 # --------------------------------------------------------------------------------------------
 # files and hashes
-
-
-def mesh_files(folder, pattern: str = "**/*") -> list:
-    """The mesh files of a folder that match ``pattern``, as sorted paths relative to it.
-
-    Raises FileNotFoundError / NotADirectoryError / ValueError as
-    :func:`dsm_lite.datasets.load_mesh_folder` does (for a missing folder, a file, no meshes).
-    """
-    folder = Path(folder)
-    if not folder.exists():
-        raise FileNotFoundError(f"no folder at {folder}")
-    if not folder.is_dir():
-        raise NotADirectoryError(f"{folder} is a file, not a folder of meshes")
-    files = sorted(p.relative_to(folder).as_posix() for p in folder.glob(pattern)
-                   if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-    if not files:
-        raise ValueError(f"no {'/'.join(MESH_SUFFIXES)} files matching {pattern!r} in {folder}")
-    return files
 
 
 def _digest(path) -> str:
@@ -181,10 +163,6 @@ class FeatureStore:
     manifest: dict
     pipeline: BandPipeline
     alignment: Alignment
-
-    @property
-    def files(self) -> list:
-        return [f["name"] for f in self.manifest["files"]]
 
     def index(self, split) -> np.ndarray:
         """File indices (b,) of a split, in the order of its feature rows."""
@@ -300,9 +278,7 @@ def _check_manifest(manifest, store, data, files, k, refine, split, split_seed, 
                             f"(format {manifest.get('format')!r}, version {manifest.get('version')!r})")
     fix = f"remove {store} to build it again, or give another store folder (--features)"
     stored = manifest["settings"]
-    asked = _settings(stored["k"] if k is None else k, refine, split, split_seed, pattern)
-    if k is None and stored["k"] != default_k(manifest["n_vertices"]):
-        asked["k"] = default_k(manifest["n_vertices"])
+    asked = _settings(default_k(manifest["n_vertices"]) if k is None else k, refine, split, split_seed, pattern)
     diff = {key: (stored[key], asked[key]) for key in asked if stored[key] != asked[key]}
     if diff:
         raise StoreMismatch(f"{store} was built with other settings (stored, asked): {diff}; {fix}")
@@ -353,9 +329,13 @@ class _Workers:
         return self
 
     def __exit__(self, *exc):
-        if self.pool is not None:
-            self.pool.terminate() if exc[0] else self.pool.close()
-            self.pool.join()
+        if self.pool is None:
+            return
+        if exc[0] is None:
+            self.pool.close()
+        else:
+            self.pool.terminate()             # a failed task: do not wait for the rest
+        self.pool.join()
 
     def imap(self, fn, items, progress, desc, chunksize=1, unit="chunk"):
         """``fn(item) for item in items``, in order, as they finish, with a progress bar."""

@@ -513,10 +513,6 @@ def _batches(n, batch_size, seed, epoch):
     return [order[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
-def _loss_keys(net):
-    return list(net.bands())
-
-
 @torch.no_grad()
 def validation_loss(net, features, device, batch_size=64, context=None):
     """Mean per-band L1 (de-normalised feature units) of a split through the codes' means.
@@ -607,10 +603,12 @@ def _setup(cfg, out, resume, progress=False):
 
 
 def _shared_setup(cfg, out, resume, context, progress=False):
-    """(state, data) on every rank: rank 0 prepares them and sends them to the others, which get
-    the pipeline, the representation and the training and validation features (no meshes)."""
+    """(state, data, the pipeline's bytes) on every rank: rank 0 prepares them and sends them to the
+    others, which get the pipeline, the representation and the training and validation features
+    (no meshes)."""
     if not context.active:
-        return _setup(cfg, out, resume, progress)
+        state, data = _setup(cfg, out, resume, progress)
+        return state, data, _pipeline_bytes(data.pipeline)
     payload, failure = None, None
     if context.main:
         try:
@@ -627,10 +625,11 @@ def _shared_setup(cfg, out, resume, context, progress=False):
     if "error" in payload:
         raise RuntimeError(f"rank 0 could not set up the run: {payload['error']}")
     if context.main:
-        return state, data
+        return state, data, payload["pipeline"]
     pipeline = _pipeline_from_bytes(payload["pipeline"])
     rep = _representation_from_state(payload["representation"], pipeline, cfg.refine)
-    return payload["state"], Data(pipeline.faces, {}, None, pipeline, rep, features=payload["features"])
+    return (payload["state"], Data(pipeline.faces, {}, None, pipeline, rep, features=payload["features"]),
+            payload["pipeline"])
 
 
 def _mesh_key(seed, epoch, mesh):
@@ -696,7 +695,7 @@ def _train(cfg, out, resume, progress, log, context, device):
     last = out / "last.pt"
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    state, data = _shared_setup(cfg, out, resume, context, progress and context.main)
+    state, data, pipeline_bytes = _shared_setup(cfg, out, resume, context, progress and context.main)
     net = build_net(cfg, data.pipeline, data.representation).to(device)
     _seed_streams(cfg, context)
     opts, scheds = _optimisers(cfg, net)
@@ -719,7 +718,7 @@ def _train(cfg, out, resume, progress, log, context, device):
         static = {
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "faces_hash": connectivity_hash(data.faces),
-            "pipeline": _pipeline_bytes(data.pipeline),
+            "pipeline": pipeline_bytes,
             "representation": _representation_state(data.representation),
             "alignment": {"scale": float(data.alignment.scale), "mean": torch.from_numpy(data.alignment.mean)},
         }

@@ -193,8 +193,10 @@ print(own_peak_mb(), tree.peak_mb)
 @pytest.mark.slow
 def test_peak_memory_follows_the_chunk_not_the_data_set(tmp_path):
     """Four times the meshes (100 -> 400 at 4,000 vertices: 9.6 -> 38 MB of coordinates, 19 -> 77 MB
-    of features) leave the peak resident memory of the main process, and of it with its two workers,
-    within a few MB. Measured: main 164 -> 168 MB, with the workers 520 -> 518 MB."""
+    of features) leave the peak resident memory of the main process within a few MB, and of it with
+    its two workers within the noise of sampling them every 20 ms, well below the ~115 MB that
+    holding the data set would add. Measured: main 163 -> 168 MB; with the workers 502 -> 520 MB,
+    520 -> 518 MB, ... from run to run."""
     peaks = {}
     for n in (100, 400):
         write_folder(tmp_path / f"data{n}", n_meshes=n, n_vertices=4000, n_expressions=4, seed=n)
@@ -202,7 +204,8 @@ def test_peak_memory_follows_the_chunk_not_the_data_set(tmp_path):
                               capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, done.stderr[-3000:]
         peaks[n] = [float(v) for v in done.stdout.split()]      # MB: the main process, it and its workers
-    growth = [big - small for small, big in zip(peaks[100], peaks[400])]
-    assert max(growth) < 15, peaks
+    main, tree = (big - small for small, big in zip(peaks[100], peaks[400]))
+    assert main < 15, peaks            # VmHWM: exact
+    assert tree < 40, peaks            # sampled
     manifest = json.loads((tmp_path / "store400" / "manifest.json").read_text())
     assert manifest["n_meshes"] == 400

@@ -144,8 +144,9 @@ class VGAE(nn.Module):
         """
         return mu + torch.exp(log_sigma) * (torch.randn_like(mu) if eps is None else eps)
 
-    def forward(self, features):
-        """(reconstruction, mu, log_sigma): sample in training mode, the mean ``mu`` in eval mode."""
+    def forward(self, features, eps=None):
+        """(reconstruction, mu, log_sigma): sample in training mode (with the draws ``eps``, as
+        :meth:`sample`), the mean ``mu`` in eval mode."""
         mu, log_sigma = self.encode(features)
-        z = self.sample(mu, log_sigma) if self.training else mu
+        z = self.sample(mu, log_sigma, eps) if self.training else mu
         return self.decode_unchecked(z), mu, log_sigma
