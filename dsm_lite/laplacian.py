@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from dsm_lite.mesh import validate_mesh
 
-__all__ = ["cotan_laplacian", "mass_matrix", "corner_cotangents"]
+__all__ = ["cotan_laplacian", "mass_matrix", "vertex_areas", "corner_cotangents"]
 
 # Corner c of a face is opposite the edge (c+1, c+2) (indices mod 3).
 _NEXT = np.array([1, 2, 0])
@@ -72,11 +72,17 @@ def _corner_cotangents(V, F):
     return cot, double_area
 
 
-def cotan_laplacian(V, F):
+def cotan_laplacian(V, F, *, validate=True):
     """Cotangent Laplacian, positive semi-definite, rows summing to zero.
 
-    Parameters as in :func:`corner_cotangents`: ``V`` (n, 3) float64, ``F`` (m, 3) int, one
-    edge-manifold mesh, with or without boundary.
+    Parameters
+    ----------
+    V, F : (n, 3) float64 array, (m, 3) int array
+        One edge-manifold mesh, with or without boundary, as in :func:`corner_cotangents`.
+    validate : bool
+        Check the mesh (:func:`dsm_lite.mesh.validate_mesh`, one mesh). ``False`` is for callers
+        that have checked it already, at their own entry point, and pass ``V`` as float64 and
+        ``F`` as int64 arrays.
 
     Returns
     -------
@@ -100,11 +106,8 @@ def cotan_laplacian(V, F):
 
     Used in: notebooks/01_laplacian_eigenbases.ipynb
     """
-    V, F = _validate_single(V, F)
-    return _cotan_laplacian(V, F)
-
-
-def _cotan_laplacian(V, F):
+    if validate:
+        V, F = _validate_single(V, F)
     n = V.shape[0]
     cot, _ = _corner_cotangents(V, F)
     i = F[:, _NEXT].ravel()
@@ -126,14 +129,39 @@ def mass_matrix(V, F, kind="voronoi"):
     V, F : (n, 3) float64 array, (m, 3) int array
         One mesh, as in :func:`corner_cotangents`.
     kind : {"voronoi", "barycentric"}
-        ``"voronoi"``: mixed Voronoi areas (Meyer et al. 2003), equal to
-        ``igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)``. ``"barycentric"``: a third of
-        each incident face's area.
+        The rule of :func:`vertex_areas`. ``"voronoi"`` is equal to
+        ``igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)``.
 
     Returns
     -------
     M : (n, n) scipy.sparse.csr_matrix, float64
-        Diagonal with positive entries; its trace is the surface area.
+        ``diag(vertex_areas(V, F, kind))``: diagonal with positive entries; its trace is the
+        surface area.
+
+    Used in: notebooks/01_laplacian_eigenbases.ipynb
+    """
+    return sp.csr_matrix(sp.diags_array(vertex_areas(V, F, kind), format="csr"))
+
+
+def vertex_areas(V, F, kind="voronoi", *, validate=True):
+    """The area of each vertex: the diagonal of :func:`mass_matrix`.
+
+    Parameters
+    ----------
+    V, F : (n, 3) float64 array, (m, 3) int array
+        One mesh, as in :func:`corner_cotangents`.
+    kind : {"voronoi", "barycentric"}
+        ``"voronoi"``: mixed Voronoi areas (Meyer et al. 2003). ``"barycentric"``: a third of
+        each incident face's area.
+    validate : bool
+        Check the mesh (:func:`dsm_lite.mesh.validate_mesh`, one mesh). ``False`` is for callers
+        that have checked it already, at their own entry point, and pass ``V`` as float64 and
+        ``F`` as int64 arrays.
+
+    Returns
+    -------
+    areas : (n,) float64 array
+        Positive at every vertex of a face; they sum to the surface area.
 
     Notes
     -----
@@ -152,11 +180,8 @@ def mass_matrix(V, F, kind="voronoi"):
     """
     if kind not in ("voronoi", "barycentric"):
         raise ValueError(f"kind must be 'voronoi' or 'barycentric', got {kind!r}")
-    V, F = _validate_single(V, F)
-    return sp.csr_matrix(sp.diags_array(_mass_diagonal(V, F, kind), format="csr"))
-
-
-def _mass_diagonal(V, F, kind):
+    if validate:
+        V, F = _validate_single(V, F)
     n = V.shape[0]
     cot, double_area = _corner_cotangents(V, F)
     area = 0.5 * double_area

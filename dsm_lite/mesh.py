@@ -614,14 +614,49 @@ def kabsch(A, B) -> np.ndarray:
     return np.swapaxes(Wt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
 
 
-def _mirrored(Q, target) -> np.ndarray:
-    """Indices ``b`` of the centred meshes ``Q`` (B, n, 3) that only a reflection maps onto ``target`` (n, 3)."""
+def mirrored_meshes(Q, target) -> np.ndarray:
+    """Which centred meshes only a reflection maps onto ``target``: no rotation can align them.
+
+    Parameters
+    ----------
+    Q : (B, n, 3) float64 array
+        Meshes with their vertex centroids at the origin, in correspondence with ``target``.
+    target : (n, 3) float64 array
+        The mesh they are aligned to (centred here).
+
+    Returns
+    -------
+    indices : (k,) int64 array
+        Ascending indices ``b`` of the mirrored meshes; empty when none is.
+
+    Notes
+    -----
+    With the cross-covariance :math:`H_b = Q_b^\\top (T - \\bar T)`, mesh :math:`b` is mirrored
+    when :math:`\\det H_b < 0`, so that the best orthogonal map is a reflection, and
+    :math:`\\sigma_3(H_b) > \\texttt{MIRROR\\_RTOL}\\,\\sigma_1(H_b)`: a (nearly) planar mesh's
+    mirror image is also a rotation of it, and is not counted. The inputs are trusted (the
+    public entry points that call this, :func:`align` and :meth:`Alignment.align_new`, check them).
+    """
     H = np.swapaxes(Q, -1, -2) @ (target - target.mean(axis=0))
     sigma = np.linalg.svd(H, compute_uv=False)
     return np.flatnonzero((np.linalg.det(H) < 0) & (sigma[:, 2] > MIRROR_RTOL * sigma[:, 0]))
 
 
-def _warn_mirrored(what: str) -> None:
+def warn_mirrored(what: str) -> None:
+    """Issue the :class:`AlignmentWarning` for mirror images found by :func:`mirrored_meshes`.
+
+    Parameters
+    ----------
+    what : str
+        Which meshes are mirrored, the start of the message ("mesh 3 (1 of 20) is a mirror
+        image of the data set's mean").
+
+    Warns
+    -----
+    AlignmentWarning
+        ``what`` followed by the remedy, attributed to the caller of the function that calls
+        this (``stacklevel=3``): the user's call of the public entry point.
+    """
     warnings.warn(f"{what}: no rotation aligns a mirror image, so its aligned copy stays mirrored; mirror "
                   "it back (negate one coordinate) first", AlignmentWarning, stacklevel=3)
 
@@ -689,10 +724,10 @@ class Alignment:
                 f"meshes have {P.shape[1]} vertices but the data set's mean has {self.mean.shape[0]}"
             )
         centroids = P.mean(axis=1)
-        mirrored = _mirrored(P - centroids[:, None], self.mean)
+        mirrored = mirrored_meshes(P - centroids[:, None], self.mean)
         if mirrored.size:
-            _warn_mirrored(f"mesh {int(mirrored[0])} ({mirrored.size} of {len(P)}) is a mirror image of the "
-                           "data set's mean")
+            warn_mirrored(f"mesh {int(mirrored[0])} ({mirrored.size} of {len(P)}) is a mirror image of the "
+                          "data set's mean")
         R = kabsch(P - centroids[:, None], self.mean[None] / self.scale)
         transforms = Alignment(R, centroids, self.scale, self.mean, 0)
         aligned = transforms.to_aligned(P)
@@ -793,12 +828,12 @@ def align(P, *, reference=None, max_iter: int = 100, tol: float = 1e-13) -> tupl
     mean, iteration = procrustes_mean(lambda m: (Q @ np.swapaxes(kabsch(Q, m[None]), -1, -2)).mean(axis=0),
                                       Q[0], sizes[0], max_iter, tol)
 
-    mirrored = _mirrored(Q, mean)
+    mirrored = mirrored_meshes(Q, mean)
     if mirrored.size:
-        _warn_mirrored(f"mesh {int(mirrored[0])} ({mirrored.size} of {len(Q)}) is a mirror image of the "
-                       "data set's mean")
-    if reference is not None and _mirrored(mean[None], target).size:
-        _warn_mirrored("the data set's mean is a mirror image of reference")
+        warn_mirrored(f"mesh {int(mirrored[0])} ({mirrored.size} of {len(Q)}) is a mirror image of the "
+                      "data set's mean")
+    if reference is not None and mirrored_meshes(mean[None], target).size:
+        warn_mirrored("the data set's mean is a mirror image of reference")
     # Fix the remaining global rotation: rotate the converged mean onto the reference frame.
     G = kabsch(mean, target)
     R = kabsch(Q, (mean @ G.T)[None])

@@ -26,7 +26,7 @@ import scipy.sparse.linalg as sla
 
 from dsm_lite._checks import check_int
 from dsm_lite._io import atomic_savez, read_saved
-from dsm_lite.laplacian import _cotan_laplacian, _mass_diagonal
+from dsm_lite.laplacian import cotan_laplacian, vertex_areas
 from dsm_lite.mesh import (as_real_array, check_consistent_winding, check_finite, check_same_faces, edge_face_counts,
                            validate_mesh, vertex_normals)
 
@@ -718,8 +718,8 @@ class SpectralBasis:
             if not allow_disconnected:
                 raise ValueError(msg + "; pass allow_disconnected=True to compute it anyway")
             warnings.warn(msg, UserWarning, stacklevel=2)
-        L = _cotan_laplacian(V, F)
-        m = _mass_diagonal(V, F, mass_kind)
+        L = cotan_laplacian(V, F, validate=False)
+        m = vertex_areas(V, F, mass_kind, validate=False)
         lam, U = eigenpairs(L, m, k, solver=solver, area=float(m.sum()),
                             perimeter=_boundary_length(V, F), min_block=n_components + 1, seed=seed)
         return cls(lam, U, m, V, F, n_components)

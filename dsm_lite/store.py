@@ -43,8 +43,8 @@ from dsm_lite._io import atomic_savez, atomic_write
 from dsm_lite.datasets import mesh_files, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
 from dsm_lite.features import BandPipeline, make_representation
-from dsm_lite.mesh import (Alignment, _mirrored, _warn_mirrored, check_same_faces, kabsch, load_mesh,
-                           procrustes_mean, validate_mesh)
+from dsm_lite.mesh import (Alignment, check_same_faces, kabsch, load_mesh, mirrored_meshes, procrustes_mean,
+                           validate_mesh, warn_mirrored)
 from dsm_lite.spectral import SpectralBasis, default_k
 
 __all__ = ["FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store",
@@ -479,14 +479,14 @@ def _procrustes(staging, train, sizes, chunk, max_iter=100, tol=1e-13):
     rotations, radius, total, mirrored = [], 0.0, np.zeros_like(mean), 0
     for rows in _chunks(train, chunk):
         Q = _rows(staging, rows)
-        mirrored += _mirrored(Q, mean).size
+        mirrored += mirrored_meshes(Q, mean).size
         R = kabsch(Q, frame)
         rotated = Q @ np.swapaxes(R, -1, -2)
         radius = max(radius, float(np.linalg.norm(rotated, axis=-1).max()))
         total += rotated.sum(axis=0)
         rotations.append(R)
     if mirrored:
-        _warn_mirrored(f"{mirrored} of {len(train)} training meshes are mirror images of the data set's mean")
+        warn_mirrored(f"{mirrored} of {len(train)} training meshes are mirror images of the data set's mean")
     scale = 1.0 / radius
     return np.concatenate(rotations), scale, scale * total / len(train), iteration
 

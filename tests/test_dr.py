@@ -13,6 +13,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 import dsm_lite.dr as dr_module
+import dsm_lite.mesh as mesh_module
 from conftest import grid_patch
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.dr import (
@@ -677,6 +678,20 @@ def test_an_inconsistently_wound_face_is_refused(face):
                                          rf"\[{', '.join(map(str, G[flipped[0]]))}\] .*"
                                          rf"{len(flipped)} of {len(F)} faces .* fix_winding"):
         DeformationRepresentation(mean, G)
+
+
+def test_the_winding_check_runs_once_per_connectivity(patch_dr, monkeypatch):
+    V, F, _ = patch_dr
+    calls = []
+    check = mesh_module.check_consistent_winding
+    monkeypatch.setattr(mesh_module, "check_consistent_winding", lambda faces: calls.append(1) or check(faces))
+    dr = DeformationRepresentation(V, F)
+    assert len(calls) == 1
+    P = V + 0.01 * np.sin(3 * V[:, [1, 2, 0]])
+    dr.decode(dr.encode(np.stack([P, V])))
+    dr.round_trip(P)
+    dr.deformation_gradients(P)
+    assert len(calls) == 1                       # encodes and decodes trust the checked faces
 
 
 def test_bad_reference_meshes_are_refused():

@@ -7,7 +7,7 @@ import scipy.spatial
 import trimesh
 
 from conftest import grid_patch
-from dsm_lite.laplacian import corner_cotangents, cotan_laplacian, mass_matrix
+from dsm_lite.laplacian import corner_cotangents, cotan_laplacian, mass_matrix, vertex_areas
 
 
 
@@ -115,6 +115,17 @@ def test_vectorised_matches_naive_loop(name):
     np.testing.assert_allclose(cotan_laplacian(V, F).toarray(), L_ref, atol=1e-11)
     np.testing.assert_allclose(mass_matrix(V, F).diagonal(), vor, rtol=1e-12)
     np.testing.assert_allclose(mass_matrix(V, F, kind="barycentric").diagonal(), bary, rtol=1e-12)
+    np.testing.assert_allclose(vertex_areas(V, F), vor, rtol=1e-12)
+    np.testing.assert_allclose(vertex_areas(V, F, "barycentric"), bary, rtol=1e-12)
+
+
+@pytest.mark.parametrize("name", MESHES)
+def test_unvalidated_calls_give_the_same_matrices(name):
+    V, F = MESHES[name]
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    L_ref, vor, _ = naive_matrices(V, F)
+    np.testing.assert_allclose(cotan_laplacian(V, F, validate=False).toarray(), L_ref, atol=1e-11)
+    np.testing.assert_allclose(vertex_areas(V, F, validate=False), vor, rtol=1e-12)
 
 
 @pytest.mark.parametrize("name", MESHES)
@@ -203,9 +214,13 @@ def test_bad_input_is_refused(V, F, message):
         cotan_laplacian(V, F)
     with pytest.raises(ValueError, match=message):
         mass_matrix(V, F)
+    with pytest.raises(ValueError, match=message):
+        vertex_areas(V, F)
 
 
 def test_unknown_mass_kind_is_named():
     V, F = MESHES["icosphere"]
     with pytest.raises(ValueError, match=r"kind must be 'voronoi' or 'barycentric', got 'lumped'"):
         mass_matrix(V, F, kind="lumped")
+    with pytest.raises(ValueError, match=r"kind must be 'voronoi' or 'barycentric', got 'lumped'"):
+        vertex_areas(V, F, kind="lumped", validate=False)

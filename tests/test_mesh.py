@@ -22,6 +22,7 @@ from dsm_lite.mesh import (
     face_normals,
     kabsch,
     load_mesh,
+    mirrored_meshes,
     save_mesh,
     validate_mesh,
     vertex_normals,
@@ -354,6 +355,18 @@ def test_align_warns_for_a_mirrored_mesh(shape_stack):
         tf.align_new(np.stack([P[0], P[5] * [1.0, -1.0, 1.0]]))
     with pytest.warns(AlignmentWarning, match=r"the data set's mean is a mirror image of reference"):
         align(P, reference=P[0] * [1.0, 1.0, -1.0])
+
+
+def test_mirrored_meshes_names_the_rotated_mirror_images_only(shape_stack):
+    P, _ = shape_stack
+    target = P[0] - P[0].mean(axis=0)
+    R = random_rotations(6, np.random.default_rng(4))
+    # By construction: 1 and 4 are rotated mirror images of the target, the rest rotated copies.
+    reflect = np.array([[1.0, 1, 1], [-1, 1, 1], [1, 1, 1], [1, 1, 1], [1, 1, -1], [1, 1, 1]])
+    Q = (target[None] * reflect[:, None]) @ np.swapaxes(R, 1, 2)
+    np.testing.assert_array_equal(mirrored_meshes(Q, target), [1, 4])
+    flat = target * [1.0, 1.0, 0.0]                # a plane's mirror image is its half turn
+    assert mirrored_meshes((flat * [-1.0, 1.0, 1.0])[None], flat).size == 0
 
 
 def test_a_mirrored_flat_mesh_is_a_rotation_and_does_not_warn():
