@@ -1,8 +1,12 @@
 """Reconstruction metrics: mean absolute coordinate error (L1) and the Dihedral Angle Mesh Error.
 
 Both compare meshes that share one connectivity, vertex by vertex, and both are batched over a
-leading axis of meshes. The paper reports ``L1 × 10³`` and ``DAME × 10²`` on meshes in the
-aligned frame (a cube of side 2, see :func:`dsm_lite.mesh.align`).
+leading axis of meshes. Every metric takes its arguments in one order, under one set of names:
+the reference ``P_ref`` (the ground truth), the reconstruction ``P_rec`` (the compared mesh), and,
+where the metric needs them, the shared triangles ``faces``; the earlier keyword spellings
+(``P``, ``Q``, ``F``) raise a ``TypeError`` that names the new one. The paper reports
+``L1 × 10³`` and ``DAME × 10²`` on meshes in the aligned frame (a cube of side 2, see
+:func:`dsm_lite.mesh.align`).
 
 DAME (Váša and Rus, "Dihedral Angle Mesh Error: a fast perception correlated distortion measure
 for fixed connectivity triangle meshes", SGP 2012) is used here in the form the Deep Spectral
@@ -13,9 +17,12 @@ descriptions of the metric and are kept here, in one place, so they can be check
 original paper.
 """
 
+import functools
+
 import numpy as np
 import scipy.sparse as sp
 
+from dsm_lite._checks import refuse_renamed_keywords
 from dsm_lite.mesh import check_consistent_winding, edge_keys, validate_faces, validate_vertices
 
 __all__ = [
@@ -36,13 +43,34 @@ MASKING_MAX = 100.0 / np.pi
 MASKING_Z = np.sqrt(np.log(MASKING_MAX)) / np.pi
 
 
-def l1_error(P, Q, reduce="mesh"):
-    """Mean absolute coordinate difference between meshes.
+def _renamed_keywords(**names):
+    """Make a function refuse the old keyword spellings ``names`` (old -> new) of its arguments.
+
+    The check runs before the call binds its arguments, so ``dame(P_ref, P=x, F=faces)`` raises
+    the :func:`~dsm_lite._checks.refuse_renamed_keywords` message naming ``P_rec`` rather than
+    Python's "missing required argument".
+    """
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            old = {key: kwargs[key] for key in names if key in kwargs}
+            refuse_renamed_keywords(old, names, f"{fn.__qualname__}()")
+            return fn(*args, **kwargs)
+        return wrapper
+    return decorate
+
+
+@_renamed_keywords(P="P_ref", Q="P_rec")
+def l1_error(P_ref, P_rec, reduce="mesh"):
+    """Mean absolute coordinate difference between reconstructions and their references.
 
     Parameters
     ----------
-    P, Q : (n, 3) or (B, n, 3) float arrays
-        Meshes in correspondence; leading axes broadcast (one reference against a batch).
+    P_ref : (n, 3) or (B, n, 3) float array
+        Reference meshes.
+    P_rec : (n, 3) or (B, n, 3) float array
+        Reconstructions, in correspondence with ``P_ref``; leading axes broadcast (one reference
+        against a batch). L1 is symmetric, so the order only matters for the names.
     reduce : {"mesh", "all"}
         ``"mesh"``: one value per mesh; ``"all"``: one value for the whole batch.
 
@@ -53,7 +81,9 @@ def l1_error(P, Q, reduce="mesh"):
 
     Notes
     -----
-    .. math:: \\mathrm{L1}(P, Q) = \\frac{1}{3n} \\sum_{i=1}^{n} \\sum_{a=1}^{3} |P_{ia} - Q_{ia}|.
+    .. math:: \\mathrm{L1}(P, P') = \\frac{1}{3n} \\sum_{i=1}^{n} \\sum_{a=1}^{3} |P_{ia} - P'_{ia}|
+
+    with the reference :math:`P` and the reconstruction :math:`P'`.
 
     ``reduce="all"`` averages over meshes too, which equals the mean of the per-mesh values.
 
@@ -61,14 +91,16 @@ def l1_error(P, Q, reduce="mesh"):
     """
     if reduce not in ("mesh", "all"):
         raise ValueError(f"reduce must be 'mesh' or 'all', got {reduce!r}")
-    P = validate_vertices(P, "P")
-    Q = validate_vertices(Q, "Q")
-    if P.shape[-2] != Q.shape[-2]:
-        raise ValueError(f"P and Q must have the same number of vertices, got {P.shape} and {Q.shape}")
+    P_ref = validate_vertices(P_ref, "P_ref")
+    P_rec = validate_vertices(P_rec, "P_rec")
+    if P_ref.shape[-2] != P_rec.shape[-2]:
+        raise ValueError(f"P_ref and P_rec must have the same number of vertices, got {P_ref.shape} and "
+                         f"{P_rec.shape}")
     try:
-        diff = np.abs(P - Q)
+        diff = np.abs(P_ref - P_rec)
     except ValueError:
-        raise ValueError(f"P and Q must hold the same number of meshes, got {P.shape} and {Q.shape}") from None
+        raise ValueError(f"P_ref and P_rec must hold the same number of meshes, got {P_ref.shape} and "
+                         f"{P_rec.shape}") from None
     if reduce == "all":
         return float(diff.mean())
     per_mesh = diff.mean(axis=(-2, -1))
@@ -104,10 +136,10 @@ class DameMetric:
 
     Parameters
     ----------
-    F : (m, 3) int array
+    faces : (m, 3) int array
         Triangles, consistently oriented, edge-manifold.
     n_vertices : int, optional
-        Number of vertices of the meshes to compare; ``F.max() + 1`` by default.
+        Number of vertices of the meshes to compare; ``faces.max() + 1`` by default.
 
     Attributes
     ----------
@@ -135,7 +167,8 @@ class DameMetric:
     zero on a flat edge, positive on a convex edge (one that bends away from the side the
     normals face, as on the outside of a closed mesh with counter-clockwise faces) and negative
     on a concave one; a fold the other way flips the sign, which an unsigned angle would miss. With
-    :math:`\\theta_e` on the reference :math:`P` and :math:`\\theta'_e` on the compared mesh,
+    :math:`\\theta_e` on the reference :math:`P` (``P_ref``) and :math:`\\theta'_e` on the
+    reconstruction :math:`P'` (``P_rec``),
 
     .. math::
         \\mathrm{DAME}(P, P') = \\frac{\\sum_e |\\mathrm{wrap}(\\theta'_e - \\theta_e)|\\, m_e\\, w_e}{\\sum_e w_e},
@@ -148,17 +181,18 @@ class DameMetric:
     Used in: notebooks/03_dr_features.ipynb
     """
 
-    def __init__(self, F, n_vertices=None):
-        F = np.asarray(F)
+    @_renamed_keywords(F="faces")
+    def __init__(self, faces, n_vertices=None):
+        faces = np.asarray(faces)
         if n_vertices is None:
-            if F.ndim != 2 or F.shape[-1] != 3 or F.size == 0:
-                raise ValueError(f"faces must have shape (m, 3) with m >= 1, got {F.shape}")
-            n_vertices = int(np.max(F)) + 1
-        self.faces = validate_faces(F, n_vertices)
+            if faces.ndim != 2 or faces.shape[-1] != 3 or faces.size == 0:
+                raise ValueError(f"faces must have shape (m, 3) with m >= 1, got {faces.shape}")
+            n_vertices = int(np.max(faces)) + 1
+        self.faces = validate_faces(faces, n_vertices)
         self.n_vertices = int(n_vertices)
         n = self.n_vertices
         tail = self.faces.ravel()                               # half-edge h = 3f + c runs
-        head = self.faces[:, [1, 2, 0]].ravel()                 # F[f, c] -> F[f, c+1]
+        head = self.faces[:, [1, 2, 0]].ravel()                 # faces[f, c] -> faces[f, c+1]
         key = edge_keys(tail, head, n)
         order = np.argsort(key, kind="stable")
         key_sorted = key[order]
@@ -176,7 +210,7 @@ class DameMetric:
             check_consistent_winding(self.faces)  # raises, naming a face to flip
         self.edges = np.column_stack([tail[h0], head[h0]])
         self.faces_of_edge = np.column_stack([h0 // 3, h1 // 3])
-        # Half-edge 3f + c runs F[f, c] -> F[f, c+1]; the face's third vertex is F[f, c+2].
+        # Half-edge 3f + c runs faces[f, c] -> faces[f, c+1]; the face's third vertex is faces[f, c+2].
         opposite = self.faces[:, [2, 0, 1]].ravel()
         self._corners = np.stack([tail[h0], head[h0], opposite[h0], opposite[h1]])   # (4, E)
         E = len(self.edges)
@@ -237,12 +271,12 @@ class DameMetric:
         area1 = np.sqrt(np.maximum(uu * (w0 * w0 + w1 * w1 + w2 * w2) - uw * uw, 0.0))
         return theta, 0.25 * (area0 + area1)
 
-    def _pairs(self, P_ref, P):
+    def _pairs(self, P_ref, P_rec):
         """Yield (index, |Δθ| m, w) per interior edge for each pair of the broadcast batch."""
-        lead = np.broadcast_shapes(P_ref.shape[:-2], P.shape[:-2])
+        lead = np.broadcast_shapes(P_ref.shape[:-2], P_rec.shape[:-2])
         count = int(np.prod(lead))
         refs = P_ref.reshape((-1,) + P_ref.shape[-2:])
-        meshes = P.reshape((-1,) + P.shape[-2:])
+        meshes = P_rec.reshape((-1,) + P_rec.shape[-2:])
         shared_ref, shared_mesh = len(refs) == 1, len(meshes) == 1
         if shared_ref:
             theta_ref, w = self._geometry(refs[0], weights=True)
@@ -257,54 +291,61 @@ class DameMetric:
                 theta = self._geometry(meshes[k])[0]
             yield k, _angle_distance(theta, theta_ref) * mask, w
 
-    def _inputs(self, P_ref, P):
-        P_ref, P = self._checked(P_ref, "P_ref"), self._checked(P, "P")
+    def _inputs(self, P_ref, P_rec):
+        P_ref, P_rec = self._checked(P_ref, "P_ref"), self._checked(P_rec, "P_rec")
         try:
-            lead = np.broadcast_shapes(P_ref.shape[:-2], P.shape[:-2])
+            lead = np.broadcast_shapes(P_ref.shape[:-2], P_rec.shape[:-2])
         except ValueError:
-            raise ValueError(f"P_ref and P must hold the same number of meshes, got {P_ref.shape} and "
-                             f"{P.shape}") from None
-        return P_ref, P, lead
+            raise ValueError(f"P_ref and P_rec must hold the same number of meshes, got {P_ref.shape} and "
+                             f"{P_rec.shape}") from None
+        return P_ref, P_rec, lead
 
-    def __call__(self, P_ref, P):
-        """DAME of ``P`` against the reference ``P_ref``.
+    @_renamed_keywords(P="P_rec")
+    def __call__(self, P_ref, P_rec):
+        """DAME of the reconstructions ``P_rec`` against the references ``P_ref``.
 
         Parameters
         ----------
         P_ref : (n, 3) or (B, n, 3) float array
             Reference (ground-truth) meshes: their angles set the masking and their areas the
             weights.
-        P : (n, 3) or (B, n, 3) float array
-            Compared meshes; leading axes broadcast against ``P_ref``.
+        P_rec : (n, 3) or (B, n, 3) float array
+            Reconstructions (the compared meshes); leading axes broadcast against ``P_ref``.
 
         Returns
         -------
         dame : float or (B,) float64 array
             A float when both inputs are single meshes.
         """
-        P_ref, P, lead = self._inputs(P_ref, P)
+        P_ref, P_rec, lead = self._inputs(P_ref, P_rec)
         value = np.empty(int(np.prod(lead)))
-        for k, err, w in self._pairs(P_ref, P):
+        for k, err, w in self._pairs(P_ref, P_rec):
             total = w.sum()
             value[k] = err @ w / total if total > 0 else 0.0
         return float(value[0]) if lead == () else value.reshape(lead)
 
-    def edge_map(self, P_ref, P):
+    @_renamed_keywords(P="P_rec")
+    def edge_map(self, P_ref, P_rec):
         """Masked angle error per interior edge, :math:`|\\mathrm{wrap}(\\theta'_e - \\theta_e)|\\, m_e`.
+
+        Parameters as in :meth:`__call__`: ``P_ref``, ``P_rec`` (n, 3) or (B, n, 3) float arrays.
 
         Returns
         -------
         errors : (E,) or (B, E) float64 array
             Ordered as :attr:`edges`; DAME is their ``w``-weighted mean.
         """
-        P_ref, P, lead = self._inputs(P_ref, P)
+        P_ref, P_rec, lead = self._inputs(P_ref, P_rec)
         out = np.empty((int(np.prod(lead)), len(self.edges)))
-        for k, err, _ in self._pairs(P_ref, P):
+        for k, err, _ in self._pairs(P_ref, P_rec):
             out[k] = err
         return out.reshape(lead + (len(self.edges),))
 
-    def vertex_map(self, P_ref, P):
+    @_renamed_keywords(P="P_rec")
+    def vertex_map(self, P_ref, P_rec):
         """Area-weighted mean of the masked angle errors of the interior edges at each vertex.
+
+        Parameters as in :meth:`__call__`: ``P_ref``, ``P_rec`` (n, 3) or (B, n, 3) float arrays.
 
         Returns
         -------
@@ -312,9 +353,9 @@ class DameMetric:
             :math:`\\sum_{e \\ni i} |\\Delta\\theta_e| m_e w_e / \\sum_{e \\ni i} w_e`; 0 at a
             vertex with no interior edge.
         """
-        P_ref, P, lead = self._inputs(P_ref, P)
+        P_ref, P_rec, lead = self._inputs(P_ref, P_rec)
         out = np.empty((int(np.prod(lead)), self.n_vertices))
-        for k, err, w in self._pairs(P_ref, P):
+        for k, err, w in self._pairs(P_ref, P_rec):
             num, den = self._incidence @ (err * w), self._incidence @ w
             out[k] = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
         return out.reshape(lead + (self.n_vertices,))
@@ -323,15 +364,15 @@ class DameMetric:
 _METRICS = {}
 
 
-def _metric(F, n_vertices):
+def _metric(faces, n_vertices):
     """A cached DameMetric: the edge tables are built once per connectivity."""
-    F = np.ascontiguousarray(F)
-    key = (int(n_vertices), F.shape, F.dtype.str, F.tobytes())
+    faces = np.ascontiguousarray(faces)
+    key = (int(n_vertices), faces.shape, faces.dtype.str, faces.tobytes())
     metric = _METRICS.get(key)
     if metric is None:
         if len(_METRICS) >= 8:
             _METRICS.pop(next(iter(_METRICS)))
-        metric = _METRICS[key] = DameMetric(F, n_vertices)
+        metric = _METRICS[key] = DameMetric(faces, n_vertices)
     return metric
 
 
@@ -342,16 +383,20 @@ def _n_vertices(P_ref):
     return shape[-2]
 
 
-def dame(P_ref, P, F):
-    """Dihedral Angle Mesh Error of meshes ``P`` against references ``P_ref``.
+_OLD_KEYWORDS = {"P": "P_rec", "F": "faces"}
+
+
+@_renamed_keywords(**_OLD_KEYWORDS)
+def dame(P_ref, P_rec, faces):
+    """Dihedral Angle Mesh Error of reconstructions ``P_rec`` against references ``P_ref``.
 
     Parameters
     ----------
     P_ref : (n, 3) or (B, n, 3) float array
         Reference meshes (angles for masking, areas for weights).
-    P : (n, 3) or (B, n, 3) float array
-        Compared meshes; leading axes broadcast against ``P_ref``.
-    F : (m, 3) int array
+    P_rec : (n, 3) or (B, n, 3) float array
+        Reconstructions (the compared meshes); leading axes broadcast against ``P_ref``.
+    faces : (m, 3) int array
         Shared, consistently oriented triangles.
 
     Returns
@@ -360,18 +405,20 @@ def dame(P_ref, P, F):
 
     Notes
     -----
-    See :class:`DameMetric` for the formula. The edge tables of ``F`` are cached, so repeated
+    See :class:`DameMetric` for the formula. The edge tables of ``faces`` are cached, so repeated
     calls on one connectivity cost only the angle computations.
 
     Used in: notebooks/03_dr_features.ipynb
     """
-    return _metric(F, _n_vertices(P_ref))(P_ref, P)
+    return _metric(faces, _n_vertices(P_ref))(P_ref, P_rec)
 
 
-def dame_edge_map(P_ref, P, F):
+@_renamed_keywords(**_OLD_KEYWORDS)
+def dame_edge_map(P_ref, P_rec, faces):
     """Per-edge DAME terms, for pictures.
 
-    Parameters as in :func:`dame`: ``P_ref``, ``P`` (n, 3) or (B, n, 3) float, ``F`` (m, 3) int.
+    Parameters as in :func:`dame`: ``P_ref``, ``P_rec`` (n, 3) or (B, n, 3) float, ``faces`` (m, 3)
+    int.
 
     Returns
     -------
@@ -382,14 +429,16 @@ def dame_edge_map(P_ref, P, F):
 
     Used in: notebooks/03_dr_features.ipynb
     """
-    metric = _metric(F, _n_vertices(P_ref))
-    return metric.edges, metric.edge_map(P_ref, P)
+    metric = _metric(faces, _n_vertices(P_ref))
+    return metric.edges, metric.edge_map(P_ref, P_rec)
 
 
-def dame_vertex_map(P_ref, P, F):
+@_renamed_keywords(**_OLD_KEYWORDS)
+def dame_vertex_map(P_ref, P_rec, faces):
     """Per-vertex DAME density, for colouring a mesh.
 
-    Parameters as in :func:`dame`: ``P_ref``, ``P`` (n, 3) or (B, n, 3) float, ``F`` (m, 3) int.
+    Parameters as in :func:`dame`: ``P_ref``, ``P_rec`` (n, 3) or (B, n, 3) float, ``faces`` (m, 3)
+    int.
 
     Returns
     -------
@@ -399,4 +448,4 @@ def dame_vertex_map(P_ref, P, F):
 
     Used in: notebooks/03_dr_features.ipynb
     """
-    return _metric(F, _n_vertices(P_ref)).vertex_map(P_ref, P)
+    return _metric(faces, _n_vertices(P_ref)).vertex_map(P_ref, P_rec)

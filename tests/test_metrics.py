@@ -205,12 +205,33 @@ def test_edge_and_vertex_maps_are_consistent_with_dame():
     assert dame_vertex_map(np.stack([V, P]), P, F).shape == (2, len(V))
 
 
-def test_degenerate_faces_give_finite_values():
-    V, P, F = perturbed_patch(seed=7)
-    P = P.copy()
-    a, b, c = F[10]
-    P[c] = 0.5 * (P[a] + P[b])                     # face 10 collapses onto its edge
-    assert np.isfinite(dame(V, P, F)) and np.isfinite(dame(P, V, F))
+def hinge_strip(phi, psi, degenerate):
+    """Faces A = (0, 1, 2), B = (1, 0, 3), C = (2, 1, 4) in the plane z = 0 (A and B right triangles
+    of area 1/2), B turned about edge (0, 1) by phi and C about edge (1, 2) by psi; with
+    ``degenerate`` C is collapsed instead, vertex 4 at the midpoint of edge (1, 2) (area 0)."""
+    half = 0.5 * (1 + np.cos(psi))
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -np.cos(phi), np.sin(phi)],
+                  [half, half, np.sin(psi) / np.sqrt(2)]])
+    if degenerate:
+        V[4] = [0.5, 0.5, 0.0]
+    return V, np.array([[0, 1, 2], [1, 0, 3], [2, 1, 4]])
+
+
+def test_a_degenerate_face_contributes_a_zero_angle_and_no_area():
+    phi, psi = 0.3, 0.5
+    collapsed, F = hinge_strip(phi, 0.0, degenerate=True)
+    folded, _ = hinge_strip(0.0, psi, degenerate=False)
+    m = lambda theta: np.exp((MASKING_Z * theta) ** 2)
+    # Reference collapsed: edge (0, 1) has angle phi and weight (1/2 + 1/2)/2; edge (1, 2) has the
+    # zero angle of the collapsed face (masking 1) and weight (1/2 + 0)/2. The compared mesh bends
+    # only edge (1, 2), by psi.
+    assert dame(collapsed, folded, F) == pytest.approx((phi * m(phi) / 2 + psi / 4) / (3 / 4), rel=1e-14)
+    # Compared mesh collapsed: its angle at (1, 2) is zero; C's area in the reference is
+    # |edge (1, 2)| · (√2 / 2) / 2 = 1/2, so both edges weigh 1/2.
+    assert dame(folded, collapsed, F) == pytest.approx((phi + psi * m(psi)) / 2, rel=1e-14)
+    edges, errors = dame_edge_map(collapsed, folded, F)
+    by_edge = {tuple(sorted(e)): err for e, err in zip(edges.tolist(), errors)}
+    assert by_edge == pytest.approx({(0, 1): phi * m(phi), (1, 2): psi}, rel=1e-14)
 
 
 # --------------------------------------------------------------------------------------------
@@ -219,11 +240,11 @@ def test_degenerate_faces_give_finite_values():
 
 def test_bad_inputs_are_refused():
     V, P, F = perturbed_patch()
-    with pytest.raises(ValueError, match="P has 99 vertices but the faces index 100"):
+    with pytest.raises(ValueError, match="P_rec has 99 vertices but the faces index 100"):
         dame(V, P[:-1], F)
     bad = P.copy()
     bad[3, 0] = np.nan
-    with pytest.raises(ValueError, match="P must be finite"):
+    with pytest.raises(ValueError, match="P_rec must be finite"):
         dame(V, bad, F)
     with pytest.raises(ValueError, match="same number of meshes"):
         dame(np.stack([V] * 2), np.stack([P] * 3), F)
@@ -233,10 +254,37 @@ def test_bad_inputs_are_refused():
         dame(np.eye(4)[:, :3], np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 0, 3], [0, 1, 3]]))
     with pytest.raises(ValueError, match="faces must have shape"):
         DameMetric(F[:, :2])
-    with pytest.raises(ValueError, match="P and Q must have the same number of vertices"):
+    with pytest.raises(ValueError, match="P_ref and P_rec must have the same number of vertices"):
         l1_error(V, V[:-1])
     with pytest.raises(ValueError, match="reduce must be 'mesh' or 'all'"):
         l1_error(V, P, reduce="sum")
+
+
+def test_every_metric_takes_reference_reconstruction_and_faces_by_name():
+    V, P, F = perturbed_patch()
+    metric = DameMetric(faces=F)
+    assert l1_error(P_ref=V, P_rec=P) == l1_error(V, P)
+    assert dame(P_ref=V, P_rec=P, faces=F) == dame(V, P, F)
+    assert metric(P_ref=V, P_rec=P) == dame(V, P, F)
+    np.testing.assert_array_equal(dame_edge_map(P_ref=V, P_rec=P, faces=F)[1], metric.edge_map(V, P))
+    np.testing.assert_array_equal(dame_vertex_map(P_ref=V, P_rec=P, faces=F), metric.vertex_map(V, P))
+
+
+@pytest.mark.parametrize("call, old, new", [
+    (lambda V, P, F: l1_error(P=V, P_rec=P), "P", "P_ref"),
+    (lambda V, P, F: l1_error(V, Q=P), "Q", "P_rec"),
+    (lambda V, P, F: dame(V, P=P, F=F), "P", "P_rec"),
+    (lambda V, P, F: dame(V, P, F=F), "F", "faces"),
+    (lambda V, P, F: dame_edge_map(V, P, F=F), "F", "faces"),
+    (lambda V, P, F: dame_vertex_map(V, P=P, faces=F), "P", "P_rec"),
+    (lambda V, P, F: DameMetric(F=F), "F", "faces"),
+    (lambda V, P, F: DameMetric(F)(V, P=P), "P", "P_rec"),
+    (lambda V, P, F: DameMetric(F).edge_map(V, P=P), "P", "P_rec"),
+    (lambda V, P, F: DameMetric(F).vertex_map(V, P=P), "P", "P_rec"),
+])
+def test_old_keyword_spellings_are_refused_naming_the_new_one(call, old, new):
+    with pytest.raises(TypeError, match=rf"the keyword '{old}' was renamed '{new}'"):
+        call(*perturbed_patch())
 
 
 def _shares_edge(f, g):
