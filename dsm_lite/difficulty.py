@@ -23,52 +23,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dsm_lite._checks import check_int
+from dsm_lite._checks import check_int, renamed
 from dsm_lite.datasets import FaceDataset, sample_identities, synthetic_faces, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
+from dsm_lite.evaluation import DAME_SCALE, L1_SCALE
+from dsm_lite.linear import PCA
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame, l1_error
 from dsm_lite.spectral import SpectralBasis, default_k
 from dsm_lite.synthetic import (AGE, DETAIL_FACTORS, EXPRESSION_FACTORS, IDENTITY_FACTORS, JAW_MAX_ANGLE,
                                 SyntheticFaceModel)
 
-__all__ = ["DifficultyReport", "difficulty", "pca_fit", "pca_reconstruct", "family_deformations"]
+__all__ = ["DifficultyReport", "difficulty", "family_deformations"]
 
 #: Component counts the report tries by default (capped at the training set's rank).
 COMPONENTS = (1, 4, 16, 32, 64, 128)
 
-
-def pca_fit(X, n_components: int):
-    """Principal components of row vectors.
-
-    Parameters
-    ----------
-    X : (B, d) float array
-        One sample per row (a mesh flattened to ``3 n`` coordinates).
-    n_components : int
-        How many to keep, at most ``B - 1`` (``B`` samples span ``B - 1`` directions about their
-        mean).
-
-    Returns
-    -------
-    mean : (d,) float64 array
-    components : (n_components, d) float64 array
-        Orthonormal rows, in order of decreasing variance.
-    """
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[0] < 2:
-        raise ValueError(f"X must have shape (B, d) with B >= 2, got {X.shape}")
-    n_components = check_int(n_components, "n_components", 0, X.shape[0] - 1)
-    mean = X.mean(axis=0)
-    _, _, Vt = np.linalg.svd(X - mean, full_matrices=False)
-    return mean, Vt[:n_components]
-
-
-def pca_reconstruct(X, mean, components):
-    """Project rows of ``X`` (B, d) onto ``mean + span(components)``: the best linear fit."""
-    X = np.asarray(X, dtype=np.float64)
-    centred = X - mean
-    return mean + (centred @ components.T) @ components
+__getattr__ = renamed(__name__, {"pca_fit": "dsm_lite.linear.PCA(n_components).fit(X)",
+                                 "pca_reconstruct": "dsm_lite.linear.PCA: pca.inverse_transform(pca.transform(X))"})
 
 
 def family_deformations(model: SyntheticFaceModel, factors: dict) -> dict:
@@ -117,10 +89,10 @@ class DifficultyReport:
         The PCA sizes tried.
     mean_face : dict
         ``{"L1": ..., "DAME": ...}`` of the training mean as the prediction of every held-out
-        mesh: L1 x 10^-3 and DAME x 10^-2 in the aligned frame (the paper's units).
+        mesh, in the aligned frame (raw: :meth:`markdown` shows them in the paper's units).
     pca : dict of str -> (len(components),) array
         ``"L1"``, ``"DAME"`` of whole-mesh Euclidean PCA, and ``"L1 share"``, ``"DAME share"``:
-        the same over the mean face's.
+        the same over the mean face's (raw, like ``mean_face``).
     bands : dict of str -> dict
         For ``"low"`` and ``"high"``: PCA fitted to that band's deformations alone, with the
         band's mean as reference: ``"L1"``, ``"DAME"``, their shares and ``"energy left"`` (the
@@ -173,8 +145,8 @@ class DifficultyReport:
                f"from the {JAW_MAX_ANGLE / 2:g}° jaw at the chin. DR round trip of the open jaw: "
                f"{100 * self.jaw['dr error plain']:.1f} % without refinement, "
                f"{100 * self.jaw['dr error']:.2f} % with {self.settings['refine']} steps.\n")
-        mean = (f"Mean face on held-out people: L1 {self.mean_face['L1']:.2f} ×10⁻³, "
-                f"DAME {self.mean_face['DAME']:.3f} ×10⁻².\n")
+        mean = (f"Mean face on held-out people: L1 {L1_SCALE * self.mean_face['L1']:.2f} ×10⁻³, "
+                f"DAME {DAME_SCALE * self.mean_face['DAME']:.3f} ×10⁻².\n")
         return mean + "\n" + pca + "\n" + families + "\n" + jaw
 
 
@@ -184,8 +156,9 @@ def _energy_left(test, rec, mean):
 
 def _pca_curve(train, test, components):
     """Reconstructions of ``test`` (T, d) by PCA of ``train`` at each size in ``components``."""
-    mean, basis = pca_fit(train, max(components))
-    return mean, [pca_reconstruct(test, mean, basis[:k]) for k in components]
+    pca = PCA(max(components)).fit(train)
+    codes = pca.transform(test)
+    return pca.mean_, [pca.inverse_transform(codes[:, :k]) for k in components]
 
 
 def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fraction: float = 0.25,
@@ -226,8 +199,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     -----
     Meshes are aligned as the pipeline aligns them: ``align`` (to the template, one scale for the
     whole set) on the training meshes, and the held-out meshes into that frame with
-    ``Alignment.align_new``, so that nothing of them leaks into the fit; L1 and DAME are in the
-    paper's units.  Whole-mesh PCA is fitted on the training
+    ``Alignment.align_new``, so that nothing of them leaks into the fit.  Whole-mesh PCA is fitted on the training
     people's meshes flattened to :math:`3n` coordinates; a held-out mesh's reconstruction is its
     projection onto the mean plus the first components.  Per band, the band of every mesh is
     taken with the eigenbasis of the training mean (:math:`\\hat P = P - \\bar P` split as in the
@@ -271,7 +243,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     mean_mesh = mean.reshape(n, 3)
 
     def scores(Q):
-        return float(l1_error(truth, Q, reduce="all") * 1e3), float(np.mean(dame(truth, Q, F)) * 1e2)
+        return float(l1_error(truth, Q, reduce="all")), float(np.mean(dame(truth, Q, F)))
 
     ref_l1, ref_dame = scores(np.broadcast_to(mean_mesh, truth.shape))
     pca_scores = np.array([scores(r.reshape(truth.shape)) for r in recs])
@@ -292,7 +264,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
         l1 = np.array([l1_error(band_truth, mean_mesh + r.reshape(band_truth.shape),
                                 reduce="all") for r in band_recs])
         dm = np.array([np.mean(dame(band_truth, mean_mesh + r.reshape(band_truth.shape), F)) for r in band_recs])
-        bands[name] = {"L1": l1 * 1e3, "DAME": dm * 1e2, "L1 share": l1 / l1_ref, "DAME share": dm / dame_ref,
+        bands[name] = {"L1": l1, "DAME": dm, "L1 share": l1 / l1_ref, "DAME share": dm / dame_ref,
                        "energy left": np.array([_energy_left(X[test], r, band_mean) for r in band_recs])}
 
     # the detail alone, on many people, split the same way

@@ -12,9 +12,17 @@ PCA of Euclidean and of standardised coordinates (the classic morphable model), 
 sets every model beside a reference, and :func:`pareto_front` and :func:`plot_tradeoff` show the
 trade-off between the two metrics.
 
+One trained model is scored by :func:`evaluate_model` beside the training mean face and PCA of its
+latent size (what ``dsm-lite evaluate RUN`` prints through :func:`evaluation_markdown`); the whole
+comparison by :func:`run_evaluation` (``dsm-lite evaluate --all``).
+
 Results are rows (:class:`ResultRow`) with the command, seed, data set, epochs and wall time that
-produced them, written as CSV and JSON (:func:`write_results`, :func:`read_results`) and rendered
+produced them, saved as CSV and JSON (:func:`save_results`, :func:`load_results`) and rendered
 as markdown for the README (:func:`markdown_table`).
+
+Every value is kept raw, in the metrics' own units (L1 in the aligned frame's units, DAME in
+radians); :data:`L1_SCALE` and :data:`DAME_SCALE` turn them into the paper's units only where they
+are shown: markdown tables, plots and printed reports.
 
 Used in: notebooks/06_evaluation.ipynb
 """
@@ -24,25 +32,33 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from dsm_lite._checks import check_int
+from dsm_lite._checks import check_int, renamed
+from dsm_lite._io import atomic_write
+from dsm_lite.linear import PCA
 from dsm_lite.metrics import dame, l1_error
 
-__all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "pca_model", "linear_references",
-           "paired_difference", "save_scores", "load_scores",
-           "ResultRow", "result_row", "write_results", "read_results", "markdown_table", "verdict",
-           "comparison_table", "pareto_front", "pareto_models",
-           "plot_tradeoff", "read_sweep", "results_markdown", "EVALUATION_MODELS",
+__all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "linear_references",
+           "paired_difference", "save_scores", "load_scores", "latent_size", "evaluate_model",
+           "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
+           "verdict", "comparison_table", "pareto_front", "pareto_models",
+           "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
 
-#: The paper's units: L1 is reported x 1e-3 and DAME x 1e-2.
+#: The paper's units, for showing raw values: L1 is reported x 1e-3 and DAME x 1e-2, so a raw L1
+#: times ``L1_SCALE`` is the paper's number, and a raw DAME times ``DAME_SCALE``.
 L1_SCALE, DAME_SCALE = 1e3, 1e2
+
+__getattr__ = renamed(__name__, {
+    "pca_model": "dsm_lite.linear.PCA(n_components).fit(X_train), then inverse_transform(transform(X))",
+    "write_results": "save_results(path, rows)",
+    "read_results": "load_results(path)",
+    "read_sweep": "load_sweep(out)",
+})
 
 
 @dataclass(frozen=True)
@@ -52,8 +68,8 @@ class Score:
     Attributes
     ----------
     l1, dame : (B,) float64 arrays
-        Per mesh, in the metrics' own units (multiply by :data:`L1_SCALE`, :data:`DAME_SCALE`
-        for the paper's).
+        Per mesh, in the metrics' own units, like every value a Score returns (multiply by
+        :data:`L1_SCALE`, :data:`DAME_SCALE` for the paper's).
     groups : (B,) int array or None
         Which person each mesh shows. Given, the standard errors are taken over the people's
         means (a cluster standard error); without it, over the meshes.
@@ -84,24 +100,30 @@ class Score:
         return len(self) if self.groups is None else len(np.unique(self.groups))
 
     def values(self, metric: str) -> np.ndarray:
-        """Per-mesh ``"l1"`` or ``"dame"`` in the paper's units."""
+        """Per-mesh ``"l1"`` or ``"dame"``."""
         if metric not in ("l1", "dame"):
             raise ValueError(f"metric must be 'l1' or 'dame', got {metric!r}")
-        return self.l1 * L1_SCALE if metric == "l1" else self.dame * DAME_SCALE
+        return self.l1 if metric == "l1" else self.dame
 
     def mean(self, metric: str) -> float:
-        """The split's mean of ``"l1"`` or ``"dame"``, in the paper's units."""
+        """The split's mean of ``"l1"`` or ``"dame"``."""
         return float(np.mean(self.values(metric)))
 
     def group_means(self, metric: str) -> np.ndarray:
-        """Each person's mean ``"l1"`` or ``"dame"`` in the paper's units, in order of the person ids
-        (the per-mesh values, without ``groups``)."""
+        """Each person's mean ``"l1"`` or ``"dame"``, in order of the person ids (the per-mesh
+        values, without ``groups``)."""
         return _group_means(self.values(metric), self.groups)
 
     def sem(self, metric: str) -> float:
         """The standard error of that mean: the sample standard deviation of the per-person means
         (of the meshes, without ``groups``) over the square root of their number."""
         return _sem(self.values(metric), self.groups)
+
+    def summary(self) -> dict:
+        """The means and their standard errors as plain floats (raw, as a JSON record holds them):
+        ``{"l1": ..., "l1_se": ..., "dame": ..., "dame_se": ...}``."""
+        return {key: value for metric in ("l1", "dame")
+                for key, value in ((metric, self.mean(metric)), (f"{metric}_se", self.sem(metric)))}
 
 
 def _group_means(values, groups):
@@ -141,7 +163,7 @@ def within_noise(a: Score, b: Score, metric: str, z: float = 2.0) -> bool:
 
 
 def paired_difference(a: Score, b: Score, metric: str) -> tuple:
-    """Mean and standard error of ``a - b`` on the same meshes, in the paper's units.
+    """Mean and standard error of ``a - b`` on the same meshes (raw).
 
     The differences are taken mesh by mesh, so what the two models share (a hard face is hard for
     both) cancels; the standard error is over people when ``a`` has ``groups``. A difference more
@@ -155,16 +177,18 @@ def paired_difference(a: Score, b: Score, metric: str) -> tuple:
     return float(np.mean(d)), _sem(d, a.groups)
 
 
-def save_scores(scores: dict, path) -> None:
-    """Write ``{split: Score}`` to the .npz file ``path``, atomically (per-mesh values, for paired comparisons)."""
+def save_scores(path, scores: dict) -> Path:
+    """Save ``{split: Score}`` as the .npz file ``path``, atomically (per-mesh values, for paired
+    comparisons); returns the path."""
+    if not isinstance(scores, dict):
+        raise TypeError(f"save_scores(path, scores) takes the path first; scores must be a dict split -> Score, "
+                        f"got {type(scores).__name__}")
     arrays = {}
     for split, s in scores.items():
         arrays |= {f"{split}/l1": s.l1, f"{split}/dame": s.dame}
         if s.groups is not None:
             arrays[f"{split}/groups"] = s.groups
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    _atomic_write(Path(path), buf.getvalue())
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def load_scores(path) -> dict:
@@ -177,13 +201,10 @@ def load_scores(path) -> dict:
                 for split in [k.split("/")[0] for k in z.files if k.endswith("/l1")]}
 
 
-def pca_model(X_train, n_components: int):
-    """A PCA reconstruction function fitted on rows ``X_train`` (T, d): ``X -> X's projection``."""
-    from dsm_lite.difficulty import pca_fit, pca_reconstruct
-    X_train = np.asarray(X_train, dtype=np.float64)
-    n = check_int(n_components, "n_components", 1, len(X_train) - 1)
-    mean, comps = pca_fit(X_train, n)
-    return lambda X: pca_reconstruct(np.asarray(X, dtype=np.float64), mean, comps)
+def _pca_reconstruction(X_train, X, n_components):
+    """Rows ``X`` (B, d) projected by PCA of ``X_train`` (T, d): mean plus the first components."""
+    pca = PCA(n_components).fit(X_train)
+    return pca.inverse_transform(pca.transform(X))
 
 
 def linear_references(pipeline, P_train, P, n_components: int) -> dict:
@@ -198,8 +219,8 @@ def linear_references(pipeline, P_train, P, n_components: int) -> dict:
     P : (B, n, 3) float array
         Aligned meshes to reconstruct.
     n_components : int
-        The latent size (64 for the paper's 8 x 8): components of each whole-mesh PCA, split
-        evenly between the bands for the two-band PCA.
+        The latent size (64 for the paper's 8 x 8), in [2, T - 1]: components of each whole-mesh
+        PCA, split evenly between the bands for the two-band PCA.
 
     Returns
     -------
@@ -213,22 +234,121 @@ def linear_references(pipeline, P_train, P, n_components: int) -> dict:
     P_train, P = np.asarray(P_train, dtype=np.float64), np.asarray(P, dtype=np.float64)
     if P_train.ndim != 3 or P.ndim != 3 or P_train.shape[1:] != P.shape[1:] or len(P_train) < 3 or len(P) == 0:
         raise ValueError(f"P_train (T >= 3, n, 3) and P (B >= 1, n, 3) must share n, got {P_train.shape} and {P.shape}")
+    n_components = check_int(n_components, "n_components", 2, len(P_train) - 1)
     flat = lambda X: X.reshape(len(X), -1)
-    out = {"pca-euclidean": pca_model(flat(P_train), n_components)(flat(P)).reshape(P.shape)}
+    out = {"pca-euclidean": _pca_reconstruction(flat(P_train), flat(P), n_components).reshape(P.shape)}
     std = make_representation("standardised_euclidean").fit(P_train)
-    rec = pca_model(flat(std.forward(P_train)), n_components)(flat(std.forward(P)))
+    rec = _pca_reconstruction(flat(std.forward(P_train)), flat(std.forward(P)), n_components)
     out["pca-standardised"] = std.inverse(rec.reshape(P.shape))
-    half = check_int(n_components, "n_components", 2) // 2
+    half = n_components // 2
     (low_t, high_t), (low, high) = pipeline.encode(P_train), pipeline.encode(P)
-    low_rec = pca_model(flat(low_t), half)(flat(low)).reshape(low.shape)
-    high_rec = pca_model(flat(high_t), n_components - half)(flat(high)).reshape(high.shape)
+    low_rec = _pca_reconstruction(flat(low_t), flat(low), half).reshape(low.shape)
+    high_rec = _pca_reconstruction(flat(high_t), flat(high), n_components - half).reshape(high.shape)
     out["pca-two-band"] = pipeline.decode(low_rec, high_rec)
     return out
 
 
+def latent_size(model) -> int:
+    """The total size of a model's latent code: every entry of its codes of one mesh (64 for the
+    paper's 8 x 8), the size of the linear reference that stands beside it."""
+    return int(sum(np.prod(code.shape[1:]) for code in model.encode(model.mean[None])))
+
+
+def _reference_size(latent, n_components, n_train):
+    """PCA's size in :func:`evaluate_model`: ``n_components``, or the ``latent`` size capped at what
+    ``n_train`` training meshes span."""
+    if n_components is None:
+        return min(int(latent), n_train - 1)
+    return check_int(n_components, "n_components", 1, n_train - 1)
+
+
+def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, n_components: int | None = None,
+                   refine: int | None = None) -> dict:
+    """Score a model's reconstructions of aligned meshes beside the mean face and PCA of its latent size.
+
+    Parameters
+    ----------
+    model : MeshModel
+    meshes : dict of str -> (B, n, 3) float array
+        Aligned meshes per split (``prepare_data(...).meshes``, and any others such as unseen
+        people); must hold ``"train"``, on which the mean face and PCA are fitted (T >= 2 meshes).
+        Splits without meshes are left out.
+    faces : (m, 3) int array
+        The triangles.
+    people : dict of str -> (B,) int array, optional
+        Which person each mesh of a split shows (``prepare_data(...).people``): that split's
+        standard errors are then taken over people (:class:`Score`).
+    n_components : int, optional
+        PCA's size, in [1, T - 1]; default: the model's :func:`latent_size`, at most T - 1.
+    refine : int, optional
+        DR refinement steps of the model's decoder (its own by default).
+
+    Returns
+    -------
+    scores : dict of str -> dict of str -> Score
+        ``{split: {"model": ..., "mean": ..., "pca": ...}}``: the model's reconstructions, the
+        training mean face as every mesh's prediction, and each mesh's projection onto the
+        training PCA (:class:`dsm_lite.linear.PCA`). :func:`evaluation_markdown` shows them;
+        ``Score.summary()`` gives each as raw floats.
+
+    Raises
+    ------
+    ValueError
+        Without a ``"train"`` split of at least two meshes, for meshes that are not (B, n, 3)
+        stacks of the model's n vertices, or an ``n_components`` out of range.
+    """
+    n = len(model.mean)
+    for split, P in meshes.items():
+        if np.ndim(P) != 3 or np.shape(P)[1:] != (n, 3):
+            raise ValueError(f"meshes[{split!r}] must be a stack (B, {n}, 3) of the model's meshes, got {np.shape(P)}")
+    train = np.asarray(meshes.get("train", np.empty((0, n, 3))), dtype=np.float64)
+    if len(train) < 2:
+        raise ValueError(f"meshes must hold a 'train' split of at least 2 meshes (the references are fitted on it), "
+                         f"got splits {sorted(meshes)} with {len(train)} training meshes")
+    pca = PCA(_reference_size(latent_size(model), n_components, len(train))).fit(train.reshape(len(train), -1))
+    people = people or {}
+    results = {}
+    for split, P in meshes.items():
+        P = np.asarray(P, dtype=np.float64)
+        if len(P) == 0:
+            continue
+        recs = {"model": model.reconstruct(P, refine=refine),
+                "mean": np.broadcast_to(pca.mean_.reshape(n, 3), P.shape),
+                "pca": pca.inverse_transform(pca.transform(P.reshape(len(P), -1))).reshape(P.shape)}
+        results[split] = {method: score(P, rec, faces, people.get(split)) for method, rec in recs.items()}
+    return results
+
+
+def evaluation_markdown(results: dict, latent: int, n_components: int | None = None) -> str:
+    """:func:`evaluate_model`'s scores as markdown, one table per split in the paper's units.
+
+    Parameters
+    ----------
+    results : dict of str -> dict of str -> Score
+        What :func:`evaluate_model` returned.
+    latent : int
+        The model's :func:`latent_size` (its rows' ``latent`` column).
+    n_components : int, optional
+        The PCA size passed to :func:`evaluate_model`, if one was.
+
+    Returns
+    -------
+    text : str
+        Per split a bold title and :func:`markdown_table` of the model, the mean face (latent 0)
+        and PCA: L1 ×10⁻³ and DAME ×10⁻², each ± its standard error, as ``dsm-lite evaluate
+        --tables`` shows the comparison.
+    """
+    size = {"model": int(latent), "mean": 0,
+            "pca": _reference_size(latent, n_components, len(results["train"]["pca"]))}
+    rows = [result_row(method, split, s, size[method]) for split, methods in results.items()
+            for method, s in methods.items()]
+    return "\n\n".join(f"**{split} split**\n\n" + markdown_table(rows, split) for split in results) + "\n"
+
+
 @dataclass
 class ResultRow:
-    """One model on one split: means and standard errors in the paper's units, and provenance.
+    """One model on one split: means and standard errors (raw, as :class:`Score` gives them), and
+    provenance.
 
     ``n_people`` is the number of people the standard errors are taken over (0 in rows written
     before they were; those errors are over the meshes).
@@ -256,15 +376,6 @@ def result_row(model: str, split: str, s: Score, latent_size: int, **provenance)
                      int(latent_size), **provenance, n_people=s.n_groups if s.groups is not None else 0)
 
 
-def _atomic_write(path: Path, data):
-    """Write ``data`` (str or bytes) to ``path`` through a temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def _with(path, suffix):
     """``path`` with ``suffix``, replacing a .json or .csv one: model names have dots of their own
     (``dsm-gamma0.4``), which :meth:`Path.with_suffix` would cut."""
@@ -273,19 +384,22 @@ def _with(path, suffix):
     return path.with_name(stem + suffix)
 
 
-def write_results(rows, path) -> None:
-    """Write rows as ``path`` with suffix .json and .csv (same stem), each atomically."""
+def save_results(path, rows) -> None:
+    """Save rows as ``path`` with suffix .json and .csv (same stem), each atomically."""
+    if isinstance(path, (list, tuple)):
+        raise TypeError("save_results(path, rows) takes the path first, got a list of rows as the path")
     rows = [asdict(r) for r in rows]
-    _atomic_write(_with(path, ".json"), json.dumps(rows, indent=1) + "\n")
+    text = json.dumps(rows, indent=1) + "\n"
+    atomic_write(_with(path, ".json"), lambda f: f.write(text.encode()))
     buf = io.StringIO()
     writer = csv.DictWriter(buf, [f.name for f in fields(ResultRow)], lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_write(_with(path, ".csv"), buf.getvalue())
+    atomic_write(_with(path, ".csv"), lambda f: f.write(buf.getvalue().encode()))
 
 
-def read_results(path) -> list:
-    """Rows written by :func:`write_results` (from the .json file)."""
+def load_results(path) -> list:
+    """Rows saved by :func:`save_results` (from the .json file)."""
     path = _with(path, ".json")
     if not path.is_file():
         raise FileNotFoundError(f"no results file {path}")
@@ -301,9 +415,14 @@ def markdown_table(rows, split: str) -> str:
     lines = ["| model | latent | epochs | L1 ×10⁻³ | DAME ×10⁻² | meshes (people) |", "|---|---:|---:|---:|---:|---:|"]
     for r in chosen:
         people = f" ({r.n_people})" if r.n_people else ""
-        lines.append(f"| {r.model} | {r.latent_size} | {r.epochs or '–'} | {r.l1:.3f} ± {r.l1_se:.3f} | "
-                     f"{r.dame:.3f} ± {r.dame_se:.3f} | {r.n_meshes}{people} |")
+        lines.append(f"| {r.model} | {r.latent_size} | {r.epochs or '–'} | {_shown(r.l1, r.l1_se, L1_SCALE)} | "
+                     f"{_shown(r.dame, r.dame_se, DAME_SCALE)} | {r.n_meshes}{people} |")
     return "\n".join(lines)
+
+
+def _shown(value, se, scale, sign=""):
+    """A raw value and its standard error in the paper's units: ``"1.234 ± 0.056"``."""
+    return f"{value * scale:{sign}.3f} ± {se * scale:.3f}"
 
 
 def verdict(difference: float, se: float, z: float = 2.0) -> str:
@@ -317,7 +436,7 @@ def comparison_table(scores: dict, reference: str, split: str, models=None) -> s
     Parameters
     ----------
     scores : dict of str -> dict of str -> Score
-        ``{model: {split: Score}}`` (:func:`read_sweep`).
+        ``{model: {split: Score}}`` (:func:`load_sweep`).
     reference : str
         The model every other is compared with.
     split : str
@@ -326,8 +445,8 @@ def comparison_table(scores: dict, reference: str, split: str, models=None) -> s
 
     Notes
     -----
-    Each cell is :func:`paired_difference` (model minus reference, in the paper's units, ± one
-    standard error over people) and its :func:`verdict`: negative and better means the model's
+    Each cell is :func:`paired_difference` (model minus reference, shown in the paper's units, ±
+    one standard error over people) and its :func:`verdict`: negative and better means the model's
     error is lower.
     """
     if reference not in scores or split not in scores[reference]:
@@ -336,9 +455,9 @@ def comparison_table(scores: dict, reference: str, split: str, models=None) -> s
     lines = [f"| {split}: model − {reference} | ΔL1 ×10⁻³ | | ΔDAME ×10⁻² | |", "|---|---:|---|---:|---|"]
     for m in models:
         cells = []
-        for metric in ("l1", "dame"):
+        for metric, scale in (("l1", L1_SCALE), ("dame", DAME_SCALE)):
             d, se = paired_difference(scores[m][split], scores[reference][split], metric)
-            cells += [f"{d:+.3f} ± {se:.3f}", verdict(d, se)]
+            cells += [_shown(d, se, scale, "+"), verdict(d, se)]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -378,7 +497,8 @@ def plot_tradeoff(rows, split: str, ax=None, label=True, log=True):
     Networks are dots (DSM variants blue, others orange) and the linear references (rows with
     ``epochs == 0``) open squares, each with bars of one standard error; the front
     (:func:`pareto_front`) is the dashed staircase and its members are ringed. ``log`` puts both
-    axes on log scales, so that far-off models do not squeeze the rest into a corner.
+    axes on log scales, so that far-off models do not squeeze the rest into a corner. The axes
+    show the paper's units.
 
     Returns
     -------
@@ -390,11 +510,11 @@ def plot_tradeoff(rows, split: str, ax=None, label=True, log=True):
     if not chosen:
         raise ValueError(f"no rows for split {split!r}; splits present: {sorted({r.split for r in rows})}")
     ax = ax or plt.subplots(figsize=(5.5, 4.2))[1]
-    xy = np.array([[r.l1, r.dame] for r in chosen])
+    xy = np.array([[r.l1 * L1_SCALE, r.dame * DAME_SCALE] for r in chosen])
     front = pareto_front(xy)
     for r, (x, y) in zip(chosen, xy):
         linear = r.epochs == 0
-        ax.errorbar(x, y, xerr=r.l1_se, yerr=r.dame_se, fmt="s" if linear else "o", ms=6, capsize=2,
+        ax.errorbar(x, y, xerr=r.l1_se * L1_SCALE, yerr=r.dame_se * DAME_SCALE, fmt="s" if linear else "o", ms=6, capsize=2,
                     color="0.45" if linear else "C0" if r.model.startswith("dsm") else "C1",
                     mfc="white" if linear else None)
     steps = xy[front][np.argsort(xy[front][:, 0])]
@@ -432,7 +552,7 @@ def _place_labels(ax, xy, names, fontsize=7):
                     ha="left" if dx > 0 else "right")
 
 
-def read_sweep(out) -> tuple:
+def load_sweep(out) -> tuple:
     """A sweep's rows and per-mesh scores, ``(rows, {model: {split: Score}})``.
 
     The linear references' rows (``out/linear.json``) come first, then those of every network of
@@ -440,8 +560,8 @@ def read_sweep(out) -> tuple:
     read.
     """
     out = Path(out)
-    rows = read_results(out / "linear")
-    rows += [r for name in EVALUATION_MODELS if (out / f"{name}.json").is_file() for r in read_results(out / name)]
+    rows = load_results(out / "linear")
+    rows += [r for name in EVALUATION_MODELS if (out / f"{name}.json").is_file() for r in load_results(out / name)]
     return rows, {name: load_scores(_scores_path(out, name)) for name in dict.fromkeys(r.model for r in rows)}
 
 
@@ -449,7 +569,7 @@ def results_markdown(out, reference: str = "pca-euclidean") -> str:
     """The README's results section for a sweep in ``out``: per split, the table of every row
     (:func:`markdown_table`) and every network's paired difference from ``reference``
     (:func:`comparison_table`)."""
-    rows, scores = read_sweep(out)
+    rows, scores = load_sweep(out)
     networks = [m for m in scores if any(r.model == m and r.epochs > 0 for r in rows)]
     parts = []
     for split in dict.fromkeys(r.split for r in rows):
@@ -540,7 +660,7 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     """
     import time
 
-    from dsm_lite.train import _latent_size, load_model, prepare_data, read_history, train
+    from dsm_lite.train import load_model, prepare_data, read_history, train
     out = Path(out)
     shared = dict(config or {})
     epochs = check_int(epochs, "epochs", 1)
@@ -563,11 +683,11 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
                 scores[name][split] = score(data.meshes[split], rec, data.faces, data.people.get(split))
         wall = time.perf_counter() - start
         for name in LINEAR_MODELS:
-            save_scores(scores[name], _scores_path(out, name))
-        write_results([result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall) | {"epochs": 0})
-                       for name in LINEAR_MODELS for split, s in scores[name].items()], linear)
+            save_scores(_scores_path(out, name), scores[name])
+        save_results(linear, [result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall) | {"epochs": 0})
+                       for name in LINEAR_MODELS for split, s in scores[name].items()])
         log(f"linear references: {len(LINEAR_MODELS) * len(splits)} rows -> {linear}")
-    rows += read_results(linear)
+    rows += load_results(linear)
     for name in names:
         path = out / f"{name}.json"
         if not (path.is_file() and _scores_path(out, name).is_file()):
@@ -576,16 +696,16 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
             start = time.perf_counter()
             model = load_model(out / name / "best.pt")
             data = prepare_data(cfg, model.pipeline, model.representation, features=False)
-            latent = _latent_size(model)
             # every epoch's time from the run's history (across interrupted calls), then the scoring's
             wall = float(np.sum(read_history(out / name)["seconds"]))
-            scores = {split: score(data.meshes[split], model.reconstruct(data.meshes[split]), data.faces,
-                                   data.people.get(split)) for split in splits}
+            results = evaluate_model(model, {split: data.meshes[split] for split in ("train", *splits)}, data.faces,
+                                     data.people)
+            scores = {split: results[split]["model"] for split in splits}
             wall += time.perf_counter() - start
-            save_scores(scores, _scores_path(out, name))
-            write_results([result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall))
-                           for split, s in scores.items()], path)
+            save_scores(_scores_path(out, name), scores)
+            save_results(path, [result_row(name, split, s, latent_size(model), **_provenance(cfg, out, epochs, wall))
+                                for split, s in scores.items()])
             log(f"{name}: scored -> {path}")
-        rows += read_results(path)
-    write_results(rows, out / "results")
+        rows += load_results(path)
+    save_results(out / "results", rows)
     return rows

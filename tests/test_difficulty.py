@@ -1,47 +1,38 @@
-"""Tests of dsm_lite.difficulty: PCA against an independent eigendecomposition, and the bundled
-data set's difficulty against the figures the method's claims need."""
+"""Tests of dsm_lite.difficulty: the mean face's error recomputed, and the bundled data set's
+difficulty against the figures the method's claims need (PCA itself: tests/test_linear.py)."""
 
 import numpy as np
 import pytest
 
-from dsm_lite.datasets import synthetic_faces
-from dsm_lite.difficulty import difficulty, family_deformations, pca_fit, pca_reconstruct
+import dsm_lite.difficulty as difficulty_module
+from dsm_lite.datasets import synthetic_faces, train_val_test_split
+from dsm_lite.difficulty import difficulty, family_deformations
+from dsm_lite.evaluation import DAME_SCALE, L1_SCALE
+from dsm_lite.mesh import align
+from dsm_lite.metrics import dame
 from dsm_lite.synthetic import DETAIL_FACTORS
 
 
-def test_pca_matches_the_covariance_eigenvectors():
-    rng = np.random.default_rng(0)
-    X = rng.normal(size=(40, 6)) @ rng.normal(size=(6, 6)) + 3.0
-    mean, W = pca_fit(X, 3)
-    np.testing.assert_allclose(mean, X.mean(axis=0))
-    values, vectors = np.linalg.eigh(np.cov(X.T))
-    top = vectors[:, ::-1][:, :3]
-    np.testing.assert_allclose(np.abs(W @ top), np.eye(3), atol=1e-8)  # same directions, up to sign
-    np.testing.assert_allclose(W @ W.T, np.eye(3), atol=1e-12)
-    # all 5 directions of 6 samples reconstruct those samples exactly; 0 give the mean
-    Y = X[:6]
-    m, W5 = pca_fit(Y, 5)
-    np.testing.assert_allclose(pca_reconstruct(Y, m, W5), Y, atol=1e-10)
-    np.testing.assert_allclose(pca_reconstruct(Y, m, W5[:0]), np.broadcast_to(m, Y.shape))
+def test_the_old_pca_functions_name_their_replacement():
+    with pytest.raises(ImportError, match=r"pca_fit was renamed: use dsm_lite.linear.PCA\(n_components\).fit\(X\)"):
+        from dsm_lite.difficulty import pca_fit  # noqa: F401
+    with pytest.raises(ImportError, match="pca_reconstruct was renamed: use dsm_lite.linear.PCA"):
+        difficulty_module.pca_reconstruct
 
 
-def test_pca_reconstruction_is_the_least_squares_fit():
-    rng = np.random.default_rng(1)
-    X, Z = rng.normal(size=(30, 8)), rng.normal(size=(5, 8))
-    mean, W = pca_fit(X, 4)
-    rec = pca_reconstruct(Z, mean, W)
-    coef, *_ = np.linalg.lstsq(W.T, (Z - mean).T, rcond=None)
-    np.testing.assert_allclose(rec, mean + (W.T @ coef).T, atol=1e-12)
-
-
-@pytest.mark.parametrize("args, match", [
-    ((np.zeros((1, 3)), 0), r"shape \(B, d\) with B >= 2"),
-    ((np.zeros((5, 3)), 5), r"n_components must be an integer in \[0, 4\], got 5"),
-    ((np.zeros((5, 3)), 1.0), "n_components must be an integer"),
-])
-def test_pca_rejects_bad_input(args, match):
-    with pytest.raises(ValueError, match=match):
-        pca_fit(*args)
+def test_the_report_keeps_raw_errors_and_shows_the_paper_s_units():
+    ds = synthetic_faces(40, 300, seed=0)
+    report = difficulty(ds, components=(1, 4), n_detail_people=20, seed=0)
+    # the mean face's error recomputed: the training people aligned, the held-out ones into their frame
+    train, _, test = train_val_test_split(ds, (0.75, 0.0, 0.25), seed=0)
+    P_train, alignment = align(ds.vertices[train], reference=ds.model.template)
+    truth = alignment.align_new(ds.vertices[test])[0]
+    guess = np.broadcast_to(P_train.mean(axis=0), truth.shape)
+    assert report.mean_face["L1"] == pytest.approx(np.abs(truth - guess).mean(), rel=1e-12)
+    assert report.mean_face["DAME"] == pytest.approx(np.mean(dame(truth, guess, ds.faces)), rel=1e-12)
+    np.testing.assert_allclose(report.pca["L1 share"], report.pca["L1"] / report.mean_face["L1"])
+    assert (f"L1 {L1_SCALE * report.mean_face['L1']:.2f} ×10⁻³, DAME {DAME_SCALE * report.mean_face['DAME']:.3f} ×10⁻²"
+            in report.markdown())
 
 
 def test_difficulty_rejects_loaded_folders_and_bad_settings():

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from dsm_lite.datasets import synthetic_faces
+import dsm_lite.evaluation as evaluation
 from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, comparison_table, linear_references,
-                                 load_scores, markdown_table, paired_difference, pareto_front, pareto_models,
-                                 pca_model, plot_tradeoff, read_results, read_sweep, result_row, save_scores, score, verdict,
-                                 within_noise, write_results)
+                                 load_results, load_scores, load_sweep, markdown_table, paired_difference, pareto_front,
+                                 pareto_models, plot_tradeoff, result_row, save_results, save_scores, score, verdict,
+                                 within_noise)
+from dsm_lite.linear import PCA
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align
 from dsm_lite.metrics import dame, l1_error
@@ -28,9 +30,10 @@ def test_score_keeps_per_mesh_values_and_their_standard_error(faces):
     s = score(test, rec, F)
     np.testing.assert_allclose(s.l1, l1_error(test, rec))
     np.testing.assert_allclose(s.dame, dame(test, rec, F))
-    assert s.mean("l1") == pytest.approx(L1_SCALE * np.mean(l1_error(test, rec)))
-    values = DAME_SCALE * np.asarray(dame(test, rec, F))
-    assert s.sem("dame") == pytest.approx(np.std(values, ddof=1) / np.sqrt(len(values)))
+    assert s.mean("l1") == pytest.approx(np.mean(l1_error(test, rec)), rel=1e-12)      # raw, not the paper's units
+    values = np.asarray(dame(test, rec, F))
+    assert s.sem("dame") == pytest.approx(np.std(values, ddof=1) / np.sqrt(len(values)), rel=1e-12)
+    assert s.summary() == {"l1": s.mean("l1"), "l1_se": s.sem("l1"), "dame": s.mean("dame"), "dame_se": s.sem("dame")}
     assert len(s) == len(test)
     with pytest.raises(ValueError, match="metric must be 'l1' or 'dame', got 'L2'"):
         s.mean("L2")
@@ -41,10 +44,10 @@ def test_score_keeps_per_mesh_values_and_their_standard_error(faces):
 def test_grouped_standard_error_is_over_the_people_means():
     # two people, three meshes each: the error is that of two means, not of six values
     s = Score(np.array([1, 2, 3, 5, 6, 7]) * 1e-3, np.ones(6) * 1e-2, groups=np.array([4, 4, 4, 9, 9, 9]))
-    assert s.mean("l1") == pytest.approx(4.0) and s.n_groups == 2
-    assert s.sem("l1") == pytest.approx(np.std([2.0, 6.0], ddof=1) / np.sqrt(2))     # = 2
+    assert s.mean("l1") == pytest.approx(4e-3) and s.n_groups == 2
+    assert s.sem("l1") == pytest.approx(np.std([2e-3, 6e-3], ddof=1) / np.sqrt(2))     # = 2e-3
     ungrouped = Score(s.l1, s.dame)
-    assert ungrouped.sem("l1") == pytest.approx(np.std([1, 2, 3, 5, 6, 7], ddof=1) / np.sqrt(6))
+    assert ungrouped.sem("l1") == pytest.approx(np.std([1, 2, 3, 5, 6, 7], ddof=1) / np.sqrt(6) * 1e-3)
     assert s.sem("l1") > ungrouped.sem("l1")          # correlated meshes: the per-mesh error was too small
     assert result_row("m", "test", s, 8).n_people == 2 and result_row("m", "test", ungrouped, 8).n_people == 0
     with pytest.raises(ValueError, match=r"Score.groups must be a 1-D array as long as l1 \(6\), got shape \(5,\)"):
@@ -58,8 +61,8 @@ def test_paired_difference_cancels_what_two_models_share():
     a = Score(hardness * 1.10, hardness, people)
     b = Score(hardness, hardness * 1.2, people)
     d, se = paired_difference(a, b, "l1")
-    assert d == pytest.approx(L1_SCALE * 0.1 * hardness.mean())
-    per_person = np.array([0.1 * L1_SCALE * hardness[people == p].mean() for p in range(12)])
+    assert d == pytest.approx(0.1 * hardness.mean())
+    per_person = np.array([0.1 * hardness[people == p].mean() for p in range(12)])
     assert se == pytest.approx(np.std(per_person, ddof=1) / np.sqrt(12))
     assert within_noise(a, b, "l1")                     # unpaired, the 10 % is lost in the spread
     assert abs(d) > 2 * se                              # paired, it is plain
@@ -73,13 +76,24 @@ def test_paired_difference_cancels_what_two_models_share():
 def test_scores_round_trip_through_npz(tmp_path):
     scores = {"train": Score(np.array([1e-3, 2e-3]), np.array([1e-2, 3e-2]), np.array([0, 1])),
               "test": Score(np.array([4e-3]), np.array([5e-2]))}
-    save_scores(scores, tmp_path / "m.scores.npz")
+    save_scores(tmp_path / "m.scores.npz", scores)
     back = load_scores(tmp_path / "m.scores.npz")
     assert list(back) == ["train", "test"] and back == scores
     assert back["test"].groups is None
     assert not list(tmp_path.glob("*.tmp"))
     with pytest.raises(FileNotFoundError, match="no scores file"):
         load_scores(tmp_path / "other.scores.npz")
+    with pytest.raises(TypeError, match=r"save_scores\(path, scores\) takes the path first"):
+        save_scores(scores, tmp_path / "swapped.scores.npz")
+
+
+def test_old_names_raise_naming_the_new_ones():
+    for old, new in (("write_results", r"save_results\(path, rows\)"), ("read_results", r"load_results\(path\)"),
+                     ("read_sweep", r"load_sweep\(out\)"), ("pca_model", r"dsm_lite.linear.PCA\(n_components\)")):
+        with pytest.raises(ImportError, match=f"dsm_lite.evaluation.{old} was renamed: use {new}"):
+            getattr(evaluation, old)
+    with pytest.raises(AttributeError, match="has no attribute 'nonsense'"):
+        evaluation.nonsense
 
 
 def test_within_noise_separates_different_and_equal_scores():
@@ -91,19 +105,6 @@ def test_within_noise_separates_different_and_equal_scores():
     assert not within_noise(a, c, "l1") and not within_noise(a, c, "dame")
 
 
-def test_pca_model_matches_a_projection_onto_the_top_components():
-    rng = np.random.default_rng(2)
-    X = rng.standard_normal((40, 6)) @ np.diag([5, 4, 3, 0.1, 0.1, 0.1]) + 2.0
-    rec = pca_model(X, 3)
-    mean = X.mean(0)
-    _, _, Vt = np.linalg.svd(X - mean)
-    expected = mean + (X - mean) @ Vt[:3].T @ Vt[:3]
-    np.testing.assert_allclose(rec(X), expected, atol=1e-10)
-    np.testing.assert_allclose(pca_model(X, 39)(X), X, atol=1e-9)   # every direction kept: exact
-    with pytest.raises(ValueError, match=r"n_components must be an integer in \[1, 39\], got 40"):
-        pca_model(X, 40)
-
-
 @pytest.mark.slow
 def test_linear_references_against_hand_built_models(faces):
     train, test, F = faces
@@ -111,14 +112,21 @@ def test_linear_references_against_hand_built_models(faces):
     refs = linear_references(pipeline, train, test, 8)
     assert set(refs) == {"pca-euclidean", "pca-standardised", "pca-two-band"}
     flat = lambda X: X.reshape(len(X), -1)
-    np.testing.assert_allclose(refs["pca-euclidean"], pca_model(flat(train), 8)(flat(test)).reshape(test.shape))
+
+    def projection(X_train, X, k):       # onto the mean plus the top k right singular vectors
+        mean = X_train.mean(0)
+        Vt = np.linalg.svd(X_train - mean, full_matrices=False)[2][:k]
+        return (mean + (X - mean) @ Vt.T @ Vt).reshape(X.shape)
+
+    np.testing.assert_allclose(refs["pca-euclidean"], projection(flat(train), flat(test), 8).reshape(test.shape),
+                               atol=1e-12)
     sd = train.std(axis=0)
     mu = train.mean(axis=0)
-    by_hand = pca_model(flat((train - mu) / sd), 8)(flat((test - mu) / sd)).reshape(test.shape) * sd + mu
+    by_hand = projection(flat((train - mu) / sd), flat((test - mu) / sd), 8).reshape(test.shape) * sd + mu
     np.testing.assert_allclose(refs["pca-standardised"], by_hand, atol=1e-9)
     (low_t, high_t), (low, high) = pipeline.encode(train), pipeline.encode(test)
-    two_band = pipeline.decode(pca_model(flat(low_t), 4)(flat(low)).reshape(low.shape),
-                               pca_model(flat(high_t), 4)(flat(high)).reshape(high.shape))
+    two_band = pipeline.decode(projection(flat(low_t), flat(low), 4).reshape(low.shape),
+                               projection(flat(high_t), flat(high), 4).reshape(high.shape))
     np.testing.assert_allclose(refs["pca-two-band"], two_band, atol=1e-12)
     # on the training meshes, more components fit better
     fit = lambda k: score(train, linear_references(pipeline, train, train, k)["pca-two-band"], F).mean("l1")
@@ -127,6 +135,8 @@ def test_linear_references_against_hand_built_models(faces):
         assert score(test, rec, F).mean("l1") < score(test, np.broadcast_to(mu, test.shape), F).mean("l1")
     with pytest.raises(ValueError, match="must share n"):
         linear_references(pipeline, train, test[:, :10], 8)
+    with pytest.raises(ValueError, match=r"n_components must be an integer in \[2, 23\], got 24"):
+        linear_references(pipeline, train, test, 24)
 
 
 def test_results_round_trip_through_json_and_csv(tmp_path):
@@ -134,12 +144,13 @@ def test_results_round_trip_through_json_and_csv(tmp_path):
     rows = [result_row("dsm", "test", s, 64, command="dsm-lite train", seed=3, dataset="synthetic_faces()", epochs=5,
                        wall_seconds=12.5),
             result_row("pca-euclidean", "test", s, 64)]
-    write_results(rows, tmp_path / "results")
-    assert read_results(tmp_path / "results") == rows
+    save_results(tmp_path / "results", rows)
+    assert load_results(tmp_path / "results") == rows
     assert json.loads((tmp_path / "results.json").read_text())[0]["command"] == "dsm-lite train"
     csv_lines = (tmp_path / "results.csv").read_text().splitlines()
     assert csv_lines[0].startswith("model,split,n_meshes,l1,l1_se") and len(csv_lines) == 3
-    assert rows[0].l1 == pytest.approx(2.0) and rows[0].dame_se == pytest.approx(np.std([1, 1, 4], ddof=1) / np.sqrt(3))
+    # rows hold raw values; the table shows them in the paper's units
+    assert rows[0].l1 == pytest.approx(2e-3) and rows[0].dame_se == pytest.approx(np.std([1, 1, 4], ddof=1) / np.sqrt(3) * 1e-2)
     table = markdown_table(rows, "test")
     assert "| dsm | 64 | 5 | 2.000 ± 0.577 | 2.000 ± 1.000 | 3 |" in table
     assert "| pca-euclidean | 64 | – |" in table
@@ -148,12 +159,56 @@ def test_results_round_trip_through_json_and_csv(tmp_path):
     with pytest.raises(ValueError, match="no rows for split 'train'"):
         markdown_table(rows, "train")
     with pytest.raises(FileNotFoundError, match="no results file"):
-        read_results(tmp_path / "missing")
+        load_results(tmp_path / "missing")
     assert isinstance(rows[1], ResultRow)
     # a model name with a dot of its own keeps it, with or without the suffix given
-    write_results(rows, tmp_path / "dsm-gamma0.4")
+    save_results(tmp_path / "dsm-gamma0.4", rows)
     assert (tmp_path / "dsm-gamma0.4.json").is_file() and (tmp_path / "dsm-gamma0.4.csv").is_file()
-    assert read_results(tmp_path / "dsm-gamma0.4") == read_results(tmp_path / "dsm-gamma0.4.json") == rows
+    assert load_results(tmp_path / "dsm-gamma0.4") == load_results(tmp_path / "dsm-gamma0.4.json") == rows
+    with pytest.raises(TypeError, match=r"save_results\(path, rows\) takes the path first"):
+        save_results(rows, tmp_path / "swapped")
+
+
+@pytest.mark.slow
+def test_evaluate_model_scores_recomputed_by_hand(tmp_path):
+    from conftest import train_tiny
+
+    from dsm_lite.evaluation import evaluate_model, evaluation_markdown, latent_size
+    from dsm_lite.train import prepare_data
+    model, cfg = train_tiny(tmp_path / "run")
+    data = prepare_data(cfg, model.pipeline, model.representation, features=False)
+    assert latent_size(model) == cfg.n_latent * cfg.channels[-1] * 2 == 64
+    results = evaluate_model(model, data.meshes, data.faces, data.people)
+    train = data.meshes["train"]
+    assert set(results) == set(data.meshes) and len(train) - 1 == 15     # PCA capped at 15, not 64
+    flat = train.reshape(len(train), -1)
+    mean = flat.mean(0)
+    top = np.linalg.svd(flat - mean, full_matrices=False)[2][:15]
+    for split, P in data.meshes.items():
+        expected = {"model": model.reconstruct(P), "mean": np.broadcast_to(mean.reshape(-1, 3), P.shape),
+                    "pca": (mean + (P.reshape(len(P), -1) - mean) @ top.T @ top).reshape(P.shape)}
+        people = data.people[split]
+        for method, R in expected.items():
+            s = results[split][method]
+            l1 = np.abs(P - R).mean(axis=(1, 2))               # L1: the mean absolute coordinate difference
+            np.testing.assert_allclose(s.l1, l1, rtol=1e-9)
+            np.testing.assert_allclose(s.dame, [dame(P[i], R[i], data.faces) for i in range(len(P))], rtol=1e-9)
+            per_person = [l1[people == p].mean() for p in np.unique(people)]
+            assert s.sem("l1") == pytest.approx(np.std(per_person, ddof=1) / np.sqrt(len(per_person)), rel=1e-9)
+    assert results["train"]["pca"].mean("l1") < results["train"]["mean"].mean("l1")
+    text = evaluation_markdown(results, latent_size(model))
+    s = results["test"]["model"]
+    assert (f"| model | 64 | – | {L1_SCALE * s.mean('l1'):.3f} ± {L1_SCALE * s.sem('l1'):.3f} | "
+            f"{DAME_SCALE * s.mean('dame'):.3f} ± {DAME_SCALE * s.sem('dame'):.3f} | {len(s)} ({s.n_groups}) |") in text
+    assert "| mean | 0 | – |" in text and "| pca | 15 | – |" in text and text.index("**train split**") < text.index("**test split**")
+    five = evaluate_model(model, {"train": train, "test": data.meshes["test"]}, data.faces, n_components=5)
+    assert five["test"]["pca"].groups is None and "| pca | 5 | – |" in evaluation_markdown(five, 64, 5)
+    with pytest.raises(ValueError, match=r"n_components must be an integer in \[1, 15\], got 16"):
+        evaluate_model(model, data.meshes, data.faces, n_components=16)
+    with pytest.raises(ValueError, match=r"meshes must hold a 'train' split of at least 2 meshes .* \['test'\]"):
+        evaluate_model(model, {"test": data.meshes["test"]}, data.faces)
+    with pytest.raises(ValueError, match=r"meshes\['test'\] must be a stack \(B, 600, 3\) .* got \(4, 500, 3\)"):
+        evaluate_model(model, {"train": train, "test": data.meshes["test"][:4, :500]}, data.faces)
 
 
 TINY = dict(n_vertices=600, n_expressions=2, split=(0.6, 0.2, 0.2), n_levels=3, channels=(8, 8, 8, 4), n_basis=4,
@@ -171,7 +226,7 @@ def test_run_evaluation_trains_scores_and_resumes(tmp_path):
     assert names == {(m, s) for m in ("pca-euclidean", "pca-standardised", "pca-two-band", "dsm-k10", "vgae-dr")
                      for s in ("train", "test")}
     assert (tmp_path / "dsm-k10" / "best.pt").is_file() and (tmp_path / "vgae-dr.csv").is_file()
-    assert read_results(tmp_path / "results") == rows
+    assert load_results(tmp_path / "results") == rows
     dsm = [r for r in rows if r.model == "dsm-k10"][0]
     assert dsm.epochs == 1 and dsm.latent_size == 64 and dsm.command.startswith("dsm-lite evaluate --all")
     from dsm_lite.train import read_history
@@ -232,15 +287,15 @@ def test_plot_tradeoff_rings_the_front(tmp_path):
 def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     scores = {"test": Score(np.array([1e-3, 3e-3]), np.array([1e-2, 2e-2]), np.array([0, 1]))}
     for name in ("pca-euclidean", "vgae-dr", "dsm-gamma0.4"):
-        save_scores(scores, tmp_path / f"{name}.scores.npz")
-    write_results([result_row("pca-euclidean", "test", scores["test"], 8)], tmp_path / "linear")
+        save_scores(tmp_path / f"{name}.scores.npz", scores)
+    save_results(tmp_path / "linear", [result_row("pca-euclidean", "test", scores["test"], 8)])
     for name in ("vgae-dr", "dsm-gamma0.4"):
-        write_results([result_row(name, "test", scores["test"], 8, epochs=3)], tmp_path / name)
-    rows, back = read_sweep(tmp_path)     # a sweep still running: the networks scored so far, in the sweep's order
+        save_results(tmp_path / name, [result_row(name, "test", scores["test"], 8, epochs=3)])
+    rows, back = load_sweep(tmp_path)     # a sweep still running: the networks scored so far, in the sweep's order
     assert [r.model for r in rows] == ["pca-euclidean", "dsm-gamma0.4", "vgae-dr"]
     assert back == {"pca-euclidean": scores, "dsm-gamma0.4": scores, "vgae-dr": scores}
     with pytest.raises(FileNotFoundError, match="no results file"):
-        read_sweep(tmp_path / "empty")
+        load_sweep(tmp_path / "empty")
 
 
 def test_results_markdown_and_the_cli_print_the_same_tables(tmp_path, capsys):
@@ -250,9 +305,10 @@ def test_results_markdown_and_the_cli_print_the_same_tables(tmp_path, capsys):
     for name, factor in (("pca-euclidean", 1.0), ("dsm", 2.0)):
         scores = {split: Score(np.linspace(1, 2, 6) * 1e-3 * factor, np.linspace(1, 3, 6) * 1e-2, people)
                   for split in ("train", "test")}
-        save_scores(scores, tmp_path / f"{name}.scores.npz")
-        write_results([result_row(name, split, s, 8, epochs=0 if name.startswith("pca") else 4)
-                       for split, s in scores.items()], tmp_path / ("linear" if name.startswith("pca") else name))
+        save_scores(tmp_path / f"{name}.scores.npz", scores)
+        save_results(tmp_path / ("linear" if name.startswith("pca") else name),
+                     [result_row(name, split, s, 8, epochs=0 if name.startswith("pca") else 4)
+                      for split, s in scores.items()])
     text = results_markdown(tmp_path)
     assert text.index("**train split**") < text.index("**test split**")
     assert "| dsm | 8 | 4 | 3.000 ± " in text and "| test: model − pca-euclidean |" in text
@@ -275,8 +331,8 @@ def test_the_readme_tables_are_the_results_files():
 
 def test_group_means_and_pareto_models():
     s = Score(np.array([1, 3, 5, 7]) * 1e-3, np.ones(4) * 1e-2, groups=np.array([2, 2, 0, 0]))
-    assert s.group_means("l1").tolist() == [6.0, 2.0]             # in order of the person ids
-    assert Score(s.l1, s.dame).group_means("l1").tolist() == [1.0, 3.0, 5.0, 7.0]
+    np.testing.assert_allclose(s.group_means("l1"), [6e-3, 2e-3])             # in order of the person ids
+    np.testing.assert_allclose(Score(s.l1, s.dame).group_means("l1"), [1e-3, 3e-3, 5e-3, 7e-3])
     one = lambda l1, d: Score(np.array([l1]) * 1e-3, np.array([d]) * 1e-2)
     rows = [result_row(m, "test", one(*v), 8) for m, v in (("a", (1, 3)), ("b", (3, 1)), ("c", (4, 4)))]
     assert pareto_models(rows, "test") == ["a", "b"]
