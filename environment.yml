@@ -12,6 +12,7 @@ dependencies:
   - matplotlib>=3.8
   - tqdm>=4.66
   - threadpoolctl>=3.1
+  - psutil>=5.9
   - jupyterlab>=4.0,<5
   - ipywidgets>=8.0,<9
   - pythreejs=2.4.2

@@ -1,7 +1,11 @@
-"""Peak resident memory of a process and its worker processes (Linux ``/proc``), for benchmarks and tests.
+"""Peak resident memory of a process and its worker processes, for benchmarks and tests (psutil:
+Linux, macOS and Windows).
 
-``resource.getrusage(...).ru_maxrss`` is no use here: a process started by ``fork`` and ``exec``
-keeps its parent's high-water mark, and ``RUSAGE_CHILDREN`` gives the largest child, not the sum.
+A process's own peak is the high-water mark of its own address space. On Linux that is ``VmHWM``
+(psutil reports no peak there), not ``resource.getrusage(...).ru_maxrss``: a process started by
+``fork`` and ``exec`` keeps its parent's mark in ``ru_maxrss``, and ``RUSAGE_CHILDREN`` gives the
+largest child, not the sum. A process tree's memory is the sum of the resident sets of the process
+and its descendants, sampled on a thread.
 """
 
 from __future__ import annotations
@@ -10,38 +14,50 @@ import os
 import threading
 from pathlib import Path
 
-_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+import psutil
 
 
 def own_peak_mb() -> float:
-    """This process's peak resident memory since it started (``VmHWM``), in MB (1e6 bytes)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) * 1024 / 1e6
-    raise OSError("/proc/self/status has no VmHWM line")
+    """This process's peak resident memory since it started, in MB (1e6 bytes).
+
+    Returns
+    -------
+    peak : float
+        Linux: ``VmHWM`` of ``/proc/self/status``. Windows: psutil's peak working set
+        (``memory_info().peak_wset``). macOS and the BSDs: ``ru_maxrss`` of ``RUSAGE_SELF``, which
+        macOS gives in bytes and the BSDs in kilobytes.
+
+    Raises
+    ------
+    OSError
+        On Linux, if ``/proc/self/status`` has no ``VmHWM`` line.
+    """
+    if psutil.LINUX:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024 / 1e6
+        raise OSError("/proc/self/status has no VmHWM line")
+    if psutil.WINDOWS:
+        return psutil.Process().memory_info().peak_wset / 1e6
+    import resource                          # POSIX only: not importable on Windows
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1e6 if psutil.MACOS else peak * 1024 / 1e6
 
 
 def _tree_rss(root: int) -> int:
-    """Resident bytes of process ``root`` and all its descendants, now."""
-    parent, rss = {}, {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
+    """Resident bytes of process ``root`` and all its descendants, now; 0 once ``root`` has exited."""
+    try:
+        process = psutil.Process(root)
+        tree = [process, *process.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0
+    total = 0
+    for member in tree:
         try:
-            stat = (entry / "stat").read_text()
-            pages = int((entry / "statm").read_text().split()[1])
-        except (OSError, ValueError, IndexError):
-            continue                        # gone between the listing and the read
-        parent[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
-        rss[int(entry.name)] = pages * _PAGE
-    total, stack = 0, [root]
-    children = {}
-    for pid, ppid in parent.items():
-        children.setdefault(ppid, []).append(pid)
-    while stack:
-        pid = stack.pop()
-        total += rss.get(pid, 0)
-        stack.extend(children.get(pid, ()))
+            total += member.memory_info().rss
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue                         # gone between the listing and the read
     return total
 
 
@@ -49,8 +65,8 @@ class TreeMemory:
     """Sample the summed resident memory of a process and its descendants on a thread.
 
     Use as a context manager; ``peak_mb`` is the largest sum seen (MB), sampled every ``interval``
-    seconds, so a spike shorter than that may be missed. ``pid``: the process (this one by
-    default); :meth:`watch` switches to another, e.g. a subprocess just started.
+    seconds and once more on exit, so a spike shorter than that may be missed. ``pid``: the
+    process to watch, this one by default, or e.g. a subprocess just started.
     """
 
     def __init__(self, interval: float = 0.02, pid: int | None = None):
