@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dsm_lite._checks import check_int
+from dsm_lite.linear import Ridge
 from dsm_lite.spectral import SpectralBasis
 
 __all__ = ["DETAIL_SMOOTHING", "RIDGE_PENALTY", "band_descriptors", "factor_targets", "FactorProbe", "FactorProbes", "fit_probes",
@@ -125,22 +126,14 @@ class FactorProbe:
         The factor.
     band : {"low", "high"}
         Which descriptor of :func:`band_descriptors` it reads.
-    centre, scale : (d,) float64 arrays
-        The training descriptors' mean and standard deviation (each column standardised).
-    weights : (d,) float64 array
-        Coefficients on the standardised descriptor.
-    intercept : float
-    penalty : float
-        The ridge penalty :math:`\\lambda` used (absolute).
+    ridge : dsm_lite.linear.Ridge
+        The fitted regression: ``ridge.coef_`` (d,) on the descriptor's columns,
+        ``ridge.intercept_``, and ``ridge.alpha_``, the absolute penalty :math:`\\lambda` used.
     """
 
     name: str
     band: str
-    centre: np.ndarray
-    scale: np.ndarray
-    weights: np.ndarray
-    intercept: float
-    penalty: float
+    ridge: Ridge
 
     @classmethod
     def fit(cls, name: str, band: str, X, y, penalty: float = RIDGE_PENALTY) -> "FactorProbe":
@@ -148,38 +141,34 @@ class FactorProbe:
 
         Notes
         -----
-        Each column of ``X`` is standardised; with the centred result :math:`X = U S V^\\top`,
-        the weights are :math:`V \\,\\mathrm{diag}\\bigl(s / (s^2 + \\lambda)\\bigr)\\, U^\\top (y - \\bar y)`
-        with :math:`\\lambda` = ``penalty`` times the mean of :math:`s^2` (:data:`RIDGE_PENALTY`).
+        ``Ridge(penalty, standardise=True, relative=True)``: each column of ``X`` is standardised
+        and :math:`\\lambda` is ``penalty`` times the mean squared singular value of the result
+        (:data:`RIDGE_PENALTY`; the formula in :class:`dsm_lite.linear.Ridge`).
         """
-        X, y = np.asarray(X, dtype=np.float64), np.asarray(y, dtype=np.float64)
-        if X.ndim != 2 or y.shape != (len(X),) or len(X) < 3:
-            raise ValueError(f"X must be (B, d) with B >= 3 and y (B,), got {X.shape} and {y.shape}")
-        if not (np.isfinite(X).all() and np.isfinite(y).all()):
-            raise ValueError(f"descriptors and values of {name!r} must be finite")
-        if not (np.isfinite(penalty) and penalty > 0):
+        if isinstance(penalty, bool) or not isinstance(penalty, (int, float, np.integer, np.floating)) or not (
+                np.isfinite(penalty) and penalty > 0):
             raise ValueError(f"penalty must be a positive number, got {penalty!r}")
-        centre, scale = X.mean(axis=0), X.std(axis=0)
-        scale = np.where(scale > 0, scale, 1.0)
-        y_mean = y.mean()
-        U, s, Vt = np.linalg.svd((X - centre) / scale, full_matrices=False)
-        lam = float(penalty) * np.mean(s ** 2)
-        weights = Vt.T @ (s / (s ** 2 + lam) * (U.T @ (y - y_mean)))
-        return cls(name, band, centre, scale, weights, float(y_mean), lam)
+        try:
+            ridge = Ridge(penalty, standardise=True, relative=True).fit(X, y)
+        except ValueError as err:
+            raise ValueError(f"probe {name!r}: {err}") from None
+        return cls(name, band, ridge)
 
     def predict(self, X):
         """Predicted values (B,) for descriptors (B, d) of this probe's band."""
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != self.centre.size:
-            raise ValueError(f"{self.name!r} reads {self.band}-band descriptors (B, {self.centre.size}), "
-                             f"got {X.shape}")
-        return ((X - self.centre) / self.scale) @ self.weights + self.intercept
+        return self.ridge.predict(self._descriptors(X))
 
     def score(self, X, y) -> float:
         """Coefficient of determination R² on (held-out) descriptors and values: 1 is exact, 0 is
-        no better than predicting their own mean."""
-        y = np.asarray(y, dtype=np.float64)
-        return float(1.0 - np.sum((y - self.predict(X)) ** 2) / np.sum((y - y.mean()) ** 2))
+        no better than predicting their own mean (:meth:`dsm_lite.linear.Ridge.score`)."""
+        return self.ridge.score(self._descriptors(X), y)
+
+    def _descriptors(self, X):
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.ridge.coef_.size:
+            raise ValueError(f"{self.name!r} reads {self.band}-band descriptors (B, {self.ridge.coef_.size}), "
+                             f"got {X.shape}")
+        return X
 
 
 class FactorProbes:

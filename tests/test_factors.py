@@ -1,4 +1,4 @@
-"""Factor probes: descriptors against loops, ridge against its normal equations, reading held-out faces,
+"""Factor probes: descriptors against loops, the probe's ridge against its normal equations, reading held-out faces,
 regenerating faces with a factor changed, and band swaps through a model."""
 
 import numpy as np
@@ -70,8 +70,8 @@ def test_ridge_solves_its_normal_equations_and_recovers_a_linear_law():
     Xs = (X - X.mean(0)) / X.std(0)
     lam = 0.05 * np.mean(np.linalg.svd(Xs, compute_uv=False) ** 2)
     oracle = np.linalg.solve(Xs.T @ Xs + lam * np.eye(12), Xs.T @ (y - y.mean()))
-    np.testing.assert_allclose(probe.weights, oracle, rtol=1e-10)
-    assert probe.penalty == pytest.approx(lam)
+    np.testing.assert_allclose(probe.ridge.coef_ * X.std(0), oracle, rtol=1e-10)   # coef_ in the columns' units
+    assert probe.ridge.alpha_ == pytest.approx(lam)
     exact = FactorProbe.fit("y", "low", X, y, penalty=1e-12)
     np.testing.assert_allclose(exact.predict(X[:5]), y[:5], rtol=1e-8)
     assert exact.score(X, y) == pytest.approx(1.0)
@@ -80,6 +80,14 @@ def test_ridge_solves_its_normal_equations_and_recovers_a_linear_law():
         FactorProbe.fit("y", "low", X, y, penalty=-1)
     with pytest.raises(ValueError, match=r"reads low-band descriptors \(B, 12\), got \(3, 4\)"):
         exact.predict(np.zeros((3, 4)))
+    with pytest.raises(ValueError, match=r"reads low-band descriptors \(B, 12\), got \(3, 4\)"):
+        exact.score(np.zeros((3, 4)), np.zeros(3))
+    with pytest.raises(ValueError, match=r"probe 'age': y must be 200 finite values \(B,\) .* got shape \(5,\)"):
+        FactorProbe.fit("age", "low", X, y[:5])
+    bad = X.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="probe 'age': X must be finite, got 1 NaN"):
+        FactorProbe.fit("age", "low", bad, y)
 
 
 def test_targets_are_the_drawn_factors_and_the_shown_depths(faces):
@@ -148,8 +156,8 @@ def model(tmp_path_factory):
 @pytest.mark.slow
 def test_band_swap_takes_one_code_from_the_other_faces(model):
     from dsm_lite.editing import decode, encode
-    from dsm_lite.train import unseen_faces
-    ds = unseen_faces(model, 4)
+    from dsm_lite.pretrained import unseen_dataset
+    ds = unseen_dataset(model, 4)
     P, Q = model.align(ds.vertices), model.align(ds.with_factors(age=1.0).vertices)
     swapped = band_swap(model, P, Q)
     (lp, hp), (lq, hq) = encode(model, P), encode(model, Q)
@@ -165,8 +173,8 @@ def test_band_swap_takes_one_code_from_the_other_faces(model):
 @pytest.mark.slow
 def test_swap_response_and_leakage_measure_the_swapped_faces(model):
     from dsm_lite.editing import band_change_ratio
-    from dsm_lite.train import unseen_faces
-    ds = unseen_faces(model, 4)
+    from dsm_lite.pretrained import unseen_dataset
+    ds = unseen_dataset(model, 4)
     P, Q = model.align(ds.vertices), model.align(ds.with_factors(brow_raise=1.0).vertices)
     probes = fit_probes(model.basis, model.pipeline.mean, P, {"a": np.arange(4.0), "forehead_lines": np.ones(4) + np.arange(4)})
     swapped = band_swap(model, P, Q)
