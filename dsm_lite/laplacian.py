@@ -154,9 +154,7 @@ def vertex_areas(V, F, kind="voronoi", *, validate=True):
         ``"voronoi"``: mixed Voronoi areas (Meyer et al. 2003). ``"barycentric"``: a third of
         each incident face's area.
     validate : bool
-        Check the mesh (:func:`dsm_lite.mesh.validate_mesh`, one mesh). ``False`` is for callers
-        that have checked it already, at their own entry point, and pass ``V`` as float64 and
-        ``F`` as int64 arrays.
+        Check the mesh first, as in :func:`cotan_laplacian`.
 
     Returns
     -------
