@@ -611,7 +611,7 @@ def test_switching_face_or_model_redraws_both_meshes_and_keeps_the_amounts(demo,
         np.testing.assert_allclose(attrs[0].array, editor.positions().astype(np.float32))
         np.testing.assert_allclose(attrs[1].array, editor.reconstruction().astype(np.float32))
         assert np.abs(demo.viewer.vertices - previous).max(axis=(1, 2)).min() > 1e-5, "both meshes changed"
-    np.testing.assert_array_equal(editor.start(), editor.faces[0])
+    np.testing.assert_array_equal(editor.start(), editor.meshes[0])
 
 
 @pytest.mark.slow
