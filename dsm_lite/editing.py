@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dsm_lite._checks import check_int
+from dsm_lite._checks import check_int, refuse_renamed_keywords
+from dsm_lite.evaluation import DAME_SCALE
+from dsm_lite.linear import PCA
 from dsm_lite.mesh import as_real_array, validate_vertices
 from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
@@ -128,7 +130,8 @@ def reconstruction_frame(model: MeshModel, P, index, refine=None):
         The face, its reconstruction, and the reconstruction again (to carry the map).
     scalars : (3, n) float64 array
         Zero on the first two; on the third the per-vertex DAME of the reconstruction against the
-        face, x 1e2 (:func:`dsm_lite.metrics.dame_vertex_map`).
+        face in the paper's units, x :data:`~dsm_lite.evaluation.DAME_SCALE`
+        (:func:`dsm_lite.metrics.dame_vertex_map`): what the live view colours.
 
     Used in: notebooks/04_vgae_training.ipynb (the live view's callback).
     """
@@ -138,7 +141,7 @@ def reconstruction_frame(model: MeshModel, P, index, refine=None):
         raise ValueError(f"index must be in [0, {len(P) - 1}], got {index!r}")
     face = P[i]
     rec = model.reconstruct(face[None], refine=refine)[0]
-    damage = dame_vertex_map(face, rec, model.faces) * 1e2
+    damage = dame_vertex_map(face, rec, model.faces) * DAME_SCALE
     zeros = np.zeros_like(damage)
     return np.stack([face, rec, rec]), np.stack([zeros, zeros, damage])
 
@@ -212,13 +215,12 @@ def code_directions(model: MeshModel, P, n_directions: int | None = None) -> dic
 
 
 def _principal_directions(band, codes, n_directions):
-    from dsm_lite.difficulty import pca_fit
     X = codes.reshape(len(codes), -1)
     most = min(len(X) - 1, X.shape[1])
     n_directions = most if n_directions is None else check_int(n_directions, "n_directions", 1, most)
-    mean, comps = pca_fit(X, n_directions)
-    std = np.sqrt(((X - mean) @ comps.T).var(axis=0, ddof=1))
-    return BandDirections(band, mean.reshape(codes.shape[1:]), comps.reshape((-1,) + codes.shape[1:]), std)
+    pca = PCA(n_directions).fit(X)
+    return BandDirections(band, pca.mean_.reshape(codes.shape[1:]), pca.components_.reshape((-1,) + codes.shape[1:]),
+                          np.sqrt(pca.explained_variance_))
 
 
 def latent_unit(z, vertex: int, channel: int):
@@ -251,8 +253,8 @@ def interpolate_codes(codes_1, codes_2, alpha, beta):
     """``Z(α, β)``: the low band's code ``(1 - β) Z₁ˡ + β Z₂ˡ``, the high band's ``(1 - α) Z₁ʰ + α Z₂ʰ``.
 
     ``codes_1``, ``codes_2`` are ``(z_low, z_high)`` pairs of single codes (n_latent, c); ``alpha``
-    weighs the high band (detail) and ``beta`` the low band (shape), as in DESIGN.md 3.8. Weights
-    outside [0, 1] extrapolate.
+    weighs the high band (detail) and ``beta`` the low band (shape), as
+    notebooks/07_interpolation_and_conditioning.ipynb sets out. Weights outside [0, 1] extrapolate.
     """
     (l1, h1), (l2, h2) = codes_1, codes_2
     alpha, beta = float(alpha), float(beta)
@@ -378,7 +380,7 @@ class FaceEditor:
 
     The state behind :func:`dsm_lite.viewer.band_editor`, kept here as plain arrays so that the
     tests drive it without a browser. Each band's code of the starting face is moved along the
-    first ``n_directions`` principal directions of that band's codes over ``training_faces``
+    first ``n_directions`` principal directions of that band's codes over ``training_meshes``
     (:func:`band_directions`), by amounts in standard deviations of the codes along each.
 
     Parameters
@@ -386,9 +388,9 @@ class FaceEditor:
     models : dict of str -> MeshModel
         The models to switch between (for example the shipped ones, :func:`load_pretrained`),
         sharing one connectivity: equal ``model.faces`` and vertex count n. The first is selected.
-    faces : (B, n, 3) float array
+    meshes : (B, n, 3) float array
         Aligned starting faces to choose from (in the models' frame, like ``prepare_data``'s).
-    training_faces : (T, n, 3) float array
+    training_meshes : (T, n, 3) float array
         Aligned meshes (the training split, as a rule) whose codes give the principal directions,
         computed once per model and band on the model's first selection; T >= 2.
     n_directions : int
@@ -404,12 +406,18 @@ class FaceEditor:
     Attributes
     ----------
     models : dict of str -> MeshModel
-    faces : (B, n, 3) float64 array
-    training_faces : (T, n, 3) float64 array
+    meshes : (B, n, 3) float64 array
+    training_meshes : (T, n, 3) float64 array
     n_directions : int
     refine : int or None
     anderson : int
     face_names : list of B str
+
+    Raises
+    ------
+    TypeError
+        For the keywords of earlier versions, ``faces`` and ``training_faces`` (now ``meshes`` and
+        ``training_meshes``: ``faces`` is the triangles everywhere else), naming the new one.
 
     Notes
     -----
@@ -429,7 +437,11 @@ class FaceEditor:
     Used in: notebooks/05_multifrequency_editing.ipynb
     """
 
-    def __init__(self, models, faces, training_faces, n_directions=3, refine=None, face_names=None, anderson=0):
+    def __init__(self, models, meshes=None, training_meshes=None, n_directions=3, refine=None, face_names=None,
+                 anderson=0, **renamed_keywords):
+        refuse_renamed_keywords(renamed_keywords, {"faces": "meshes", "training_faces": "training_meshes"}, "FaceEditor")
+        if meshes is None or training_meshes is None:
+            raise TypeError("FaceEditor needs meshes (the starting faces) and training_meshes (for the directions)")
         if not isinstance(models, dict) or not models:
             raise ValueError(f"models must be a non-empty dict name -> MeshModel, got {models!r}")
         for name, model in models.items():
@@ -447,15 +459,15 @@ class FaceEditor:
                 raise ValueError(f"models must share one connectivity (model.faces and the vertex count), but "
                                  f"{names[0]!r} and {name!r} differ: {detail}")
         self.models = dict(models)
-        self.faces = self._meshes(faces, "faces", n, 1)
-        self.training_faces = self._meshes(training_faces, "training_faces", n, 2)
-        self.n_directions = check_int(n_directions, "n_directions", 1, len(self.training_faces) - 1)
+        self.meshes = self._meshes(meshes, "meshes", n, 1)
+        self.training_meshes = self._meshes(training_meshes, "training_meshes", n, 2)
+        self.n_directions = check_int(n_directions, "n_directions", 1, len(self.training_meshes) - 1)
         self.refine = None if refine is None else check_int(refine, "refine", 0)
         self.anderson = check_int(anderson, "anderson", 0)
         if face_names is None:
-            face_names = [f"face {i}" for i in range(len(self.faces))]
-        elif isinstance(face_names, str) or len(face_names) != len(self.faces):
-            raise ValueError(f"face_names must hold one name per face ({len(self.faces)}), got {face_names!r}")
+            face_names = [f"face {i}" for i in range(len(self.meshes))]
+        elif isinstance(face_names, str) or len(face_names) != len(self.meshes):
+            raise ValueError(f"face_names must hold one name per face ({len(self.meshes)}), got {face_names!r}")
         self.face_names = [str(name) for name in face_names]
         self._directions = {}   # (model name, band) -> BandDirections
         self._start = {}        # (model name, face index) -> (z_low, z_high, reconstruction)
@@ -489,7 +501,7 @@ class FaceEditor:
 
     @property
     def face_index(self) -> int:
-        """Which of ``faces`` is the starting face."""
+        """Which of ``meshes`` is the starting face."""
         return self._face_index
 
     @property
@@ -514,24 +526,24 @@ class FaceEditor:
         model : str, optional
             One of :attr:`model_names`; default: keep the selected one.
         face : int, optional
-            Index into ``faces``; default: keep the selected one.
+            Index into ``meshes``; default: keep the selected one.
 
         Notes
         -----
         The first selection of a model computes its principal directions (one encoding of
-        ``training_faces``); the first of a (model, face) pair encodes the face and decodes its
+        ``training_meshes``); the first of a (model, face) pair encodes the face and decodes its
         reconstruction. Nothing changes if either raises.
         """
         name = self._model_name if model is None else model
         if name not in self.models:
             raise ValueError(f"model must be one of {self.model_names}, got {model!r}")
-        index = self._face_index if face is None else check_int(face, "face", 0, len(self.faces) - 1)
+        index = self._face_index if face is None else check_int(face, "face", 0, len(self.meshes) - 1)
         chosen = self.models[name]
         if (name, BANDS[0]) not in self._directions:
-            both = code_directions(chosen, self.training_faces, self.n_directions)
+            both = code_directions(chosen, self.training_meshes, self.n_directions)
             self._directions.update({(name, band): d for band, d in both.items()})
         if (name, index) not in self._start:
-            z_low, z_high = encode(chosen, self.faces[index])
+            z_low, z_high = encode(chosen, self.meshes[index])
             self._start[(name, index)] = (z_low, z_high, decode(chosen, z_low, z_high, refine=self.refine,
                                                                   anderson=self.anderson))
         self._model_name, self._face_index, self._edited = name, index, None
@@ -566,7 +578,7 @@ class FaceEditor:
 
     def start(self) -> np.ndarray:
         """(n, 3) float64 array: the starting face (aligned frame), as given."""
-        return self.faces[self._face_index].copy()
+        return self.meshes[self._face_index].copy()
 
     def reconstruction(self) -> np.ndarray:
         """(n, 3) float64 array: the selected model's reconstruction of the starting face (all amounts zero)."""

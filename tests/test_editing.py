@@ -321,10 +321,10 @@ def test_face_editor_refuses_bad_input_by_name(model, partial_model, editor, tes
          rf"'a' and 'c' differ: {n} vertices and {n_faces} triangles against {n} and {n_faces - 1}"),
         (dict(models={}), r"models must be a non-empty dict"),
         (dict(models={"a": m, "b": "dsm-gamma1.0"}), r"models\['b'\] must be a MeshModel, got str"),
-        (dict(faces=test[0]),
-         rf"faces must be a stack of at least 1 aligned meshes \(B, {n}, 3\) .* got shape \({n}, 3\)"),
-        (dict(faces=test[:, :-5]), rf"faces must be a stack .* got shape \(4, {n - 5}, 3\)"),
-        (dict(training_faces=train_meshes[:1]), r"training_faces must be a stack of at least 2"),
+        (dict(meshes=test[0]),
+         rf"meshes must be a stack of at least 1 aligned meshes \(B, {n}, 3\) .* got shape \({n}, 3\)"),
+        (dict(meshes=test[:, :-5]), rf"meshes must be a stack .* got shape \(4, {n - 5}, 3\)"),
+        (dict(training_meshes=train_meshes[:1]), r"training_meshes must be a stack of at least 2"),
         (dict(n_directions=0), r"n_directions must be an integer in \[1, 15\], got 0"),
         (dict(n_directions=16), r"n_directions must be an integer in \[1, 15\], got 16"),
         (dict(refine=-1), r"refine must be an integer >= 0, got -1"),
@@ -332,7 +332,14 @@ def test_face_editor_refuses_bad_input_by_name(model, partial_model, editor, tes
     ]
     for change, message in cases:
         with pytest.raises(ValueError, match=message):
-            FaceEditor(**{"models": {"a": m}, "faces": test, "training_faces": train_meshes, **change})
+            FaceEditor(**{"models": {"a": m}, "meshes": test, "training_meshes": train_meshes, **change})
+    for old, new in (("faces", "meshes"), ("training_faces", "training_meshes")):   # the old keywords, named
+        with pytest.raises(TypeError, match=f"FaceEditor: the keyword '{old}' was renamed '{new}'"):
+            FaceEditor({"a": m}, **{"meshes": test, "training_meshes": train_meshes, old: test})
+    with pytest.raises(TypeError, match="FaceEditor got an unexpected keyword argument 'mesh'"):
+        FaceEditor({"a": m}, test, train_meshes, mesh=test)
+    with pytest.raises(TypeError, match="FaceEditor: the keyword 'faces' was renamed 'meshes'"):
+        FaceEditor({"a": m}, faces=test, training_faces=train_meshes)
 
     editor.set_amounts(low=[1.0, 0.0, 0.0])
     before = editor.positions()
