@@ -29,9 +29,12 @@ import torch
 
 import dsm_lite.dr as dr_module
 from dsm_lite.dr import DEFAULT_REFINE
-from dsm_lite.editing import EDITOR_ANDERSON, EDITOR_REFINE, decode, edit_band, encode, latent_unit, load_pretrained
+from dsm_lite.editing import EDITOR_ANDERSON, EDITOR_REFINE, decode, edit_band, encode, latent_unit
+from dsm_lite.pretrained import load_pretrained
 from dsm_lite.model import MeshModel
-from dsm_lite.train import TrainConfig, build_net, prepare_data
+from dsm_lite.config import TrainConfig
+from dsm_lite.model import build_network
+from dsm_lite.train import prepare_data
 
 #: Anderson memory of the accelerated rows: on the 3,500-vertex faces' high band memory 3 and 2
 #: give the same error up to 3 steps, and memory 3 about a tenth less at 4 steps.
@@ -45,7 +48,7 @@ def model_at(n_vertices):
         return model, faces, "shipped dsm-gamma1.0"
     cfg = TrainConfig(model="dsm", n_meshes=20, n_expressions=2, n_vertices=n_vertices, split=(0.5, 0.25, 0.25))
     data = prepare_data(cfg, features=False)
-    model = MeshModel(build_net(cfg, data.pipeline).eval(), data.pipeline, data.alignment, None, cfg.to_dict())
+    model = MeshModel(build_network(cfg, data.pipeline).eval(), data.pipeline, data.alignment, None, cfg.to_dict())
     return model, data.meshes["test"], "untrained, same configuration"
 
 

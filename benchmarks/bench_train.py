@@ -101,10 +101,12 @@ def main():
             rows.append((f"{what}, {n:,} vertices", slow, fast))
             print(f"  {rows[-1][0]}: two-einsum {slow:.3f} s, fast {fast:.3f} s", flush=True)
 
-    from dsm_lite.train import TrainConfig, prepare_data, build_net, _batches
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.train import _batches, prepare_data
+    from dsm_lite.model import build_network
     cfg = TrainConfig(threads=args.threads)
     data = prepare_data(cfg)
-    net = build_net(cfg, data.pipeline).train()
+    net = build_network(cfg, data.pipeline).train()
     opt = torch.optim.Adam(net.parameters(), cfg.lr)
     feats = data.features["train"]
     t = time.perf_counter()

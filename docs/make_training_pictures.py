@@ -10,10 +10,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from dsm_lite.editing import PRETRAINED, PRETRAINED_DIR
-from dsm_lite.train import plot_history, read_checkpoint
+from dsm_lite.pretrained import PRETRAINED, PRETRAINED_DIR
+from dsm_lite.train import plot_history
+from dsm_lite.checkpoint import load_checkpoint
 
-shipped = {name: read_checkpoint(PRETRAINED_DIR / f"{name}.pt") for name in PRETRAINED}
+shipped = {name: load_checkpoint(PRETRAINED_DIR / f"{name}.pt") for name in PRETRAINED}
 
 fig, axes = plt.subplots(1, len(shipped), figsize=(15, 3.8))
 for ax, (name, state) in zip(axes, shipped.items()):

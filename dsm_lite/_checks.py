@@ -36,3 +36,34 @@ def check_int(value, name: str, low: int | None = None, high: int | None = None)
     if (low is not None and value < low) or (high is not None and value > high):
         raise ValueError(f"{name} must be {wanted}, got {value!r}")
     return int(value)
+
+
+def renamed(module: str, names: dict):
+    """A module ``__getattr__`` for public names that were renamed or moved.
+
+    ``names`` maps each old name to what replaced it (``"save_results(path, rows)"``,
+    ``"dsm_lite.checkpoint.load_model"``). Asking for an old name, as ``module.old`` or
+    ``from module import old``, raises an :class:`ImportError` that names the replacement (an
+    ``AttributeError`` would be turned into Python's generic "cannot import name" by the import
+    statement); any other unknown name raises the usual ``AttributeError``.
+    """
+    def __getattr__(name):
+        if name in names:
+            raise ImportError(f"{module}.{name} was renamed: use {names[name]}")
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+    return __getattr__
+
+
+def refuse_renamed_keywords(kwargs: dict, names: dict, where: str) -> None:
+    """Refuse keyword arguments under old spellings: ``names`` maps each old keyword to the new one.
+
+    Raises
+    ------
+    TypeError
+        "``where``: the keyword ``old`` was renamed ``new``", for the first old keyword in ``kwargs``;
+        or the usual unexpected-keyword message for any other leftover keyword.
+    """
+    for key in kwargs:
+        if key in names:
+            raise TypeError(f"{where}: the keyword {key!r} was renamed {names[key]!r}")
+        raise TypeError(f"{where} got an unexpected keyword argument {key!r}")

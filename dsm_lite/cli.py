@@ -23,80 +23,31 @@ import os
 import sys
 from pathlib import Path
 
-# dsm_lite.train (and torch) is imported inside the functions: worker processes that the feature
+# dsm_lite.config (and torch) is imported inside the functions: worker processes that the feature
 # store spawns import this module again as their __main__, and should not pay for torch.
-
-_HELP = {
-    "model": "'dsm' (two conditioned VGAEs, low and high band) or 'baseline' (one whole-mesh VGAE)",
-    "gamma": "DSM conditioning factor in [0, 1]: 1 = full mutual conditioning, 0 = none",
-    "representation": "baseline features: euclidean, standardised_euclidean or normalised_dr",
-    "n_meshes": "meshes in the synthetic data set (people x expressions)",
-    "n_expressions": "expressions per person (the first is neutral)",
-    "n_vertices": "template resolution",
-    "data_seed": "seed of the synthetic data set",
-    "data": "a folder of OBJ/PLY/OFF meshes to train on instead of the synthetic faces (DSM only)",
-    "pattern": "glob pattern of the data's files (subfolders are people)",
-    "features": "folder of the data's feature store (default: DATA/.dsm_lite_features)",
-    "workers": "processes that build the feature store (0 = one per core, at most 8)",
-    "chunk": "meshes per step while building the feature store",
-    "split_seed": "seed of the by-person train/validation/test split",
-    "split": "shares of the people in train, validation, test",
-    "k": "eigenvectors in the low band (default: 4%% of the vertices)",
-    "refine": "DR refinement steps when decoding meshes",
-    "epochs": "total epochs (with --resume: train on until this many)",
-    "batch_size": "meshes per step",
-    "lr": "Adam learning rate",
-    "lr_decay": "learning-rate decay per epoch (0.01 = 1%%)",
-    "betas": "Adam betas",
-    "channels": "encoder channels, the last the latent channels per band",
-    "n_basis": "matrices in each layer's weight basis",
-    "stride": "hierarchy stride (hops between centres)",
-    "radius": "pool neighbourhood radius (hops)",
-    "n_levels": "pooling levels",
-    "n_latent": "latent vertices (the last level's centres)",
-    "seed": "seed of weights, shuffling and sampling",
-    "noise": "random draws from torch's stream, or per mesh (the same run on any number of processes)",
-    "device": "auto, cpu or cuda",
-    "threads": "torch CPU threads (0 = torch's default)",
-}
 
 
 def _add_config_options(parser):
-    from dsm_lite.train import TrainConfig
+    """One option per :class:`~dsm_lite.config.TrainConfig` field, its help from the field's own."""
+    from dsm_lite.config import TrainConfig
     for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
         default = f.default
-        kwargs = {"help": f"{_HELP.get(f.name, '')} (default: {default})", "default": None}
+        kwargs = {"help": f"{f.metadata['help']} (default: {default})".replace("%", "%%"), "default": None}
         if isinstance(default, tuple):
             kwargs.update(nargs="+" if f.name == "channels" else len(default), type=type(default[0]))
-        elif default is None:
-            kwargs.update(type=str if f.name in ("data", "features") else int)
         else:
-            kwargs.update(type=type(default))
-        parser.add_argument(flag, **kwargs)
+            kwargs.update(type=f.metadata["type"] or type(default))
+        parser.add_argument("--" + f.name.replace("_", "-"), **kwargs)
 
 
 def _config_from(args, base=None):
-    from dsm_lite.train import TrainConfig
+    from dsm_lite.config import TrainConfig
     values = dict(base or {})
     for f in dataclasses.fields(TrainConfig):
         given = getattr(args, f.name)
         if given is not None:
             values[f.name] = tuple(given) if isinstance(given, list) else given
     return TrainConfig.from_dict(values)
-
-
-def _flags(cfg):
-    """The command-line flags that reproduce ``cfg`` (only the settings that differ from the defaults)."""
-    from dsm_lite.train import TrainConfig
-    default = TrainConfig()
-    flags = []
-    for f in dataclasses.fields(TrainConfig):
-        value, base = getattr(cfg, f.name), getattr(default, f.name)
-        if value != base:
-            shown = " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
-            flags.append(f"--{f.name.replace('_', '-')} {shown}")
-    return flags
 
 
 def _without_nproc(argv):
@@ -125,14 +76,24 @@ def _torchrun(nproc, argv, parser):
     return subprocess.call(command)
 
 
+def _stored_config(out):
+    """The settings of the run in ``out`` (its ``config.json``, which every epoch's checkpoint agrees
+    with), or None where there is no run."""
+    if not (out / "last.pt").is_file():
+        return None
+    if (out / "config.json").is_file():
+        return json.loads((out / "config.json").read_text())
+    from dsm_lite.checkpoint import load_checkpoint
+    return load_checkpoint(out / "last.pt")["config"]
+
+
 def main(argv=None):
-    from dsm_lite.train import TrainConfig, evaluate, load_model, prepare_data, read_checkpoint, ship, train
     parser = argparse.ArgumentParser(prog="dsm-lite", allow_abbrev=False, description="Deep Spectral Meshes, taught and "
-                                     "reproduced: train and evaluate models on the synthetic faces.")
+                                     "reproduced: train and evaluate models on the synthetic faces or a folder of meshes.")
     sub = parser.add_subparsers(dest="command", required=True)
     p_train = sub.add_parser("train", allow_abbrev=False, help="train a model (or continue a run with --resume)",
-                             description="Train DSM or the baseline on the synthetic faces, writing "
-                             "checkpoints (last.pt, best.pt), history.csv and losses.png to --out.")
+                             description="Train DSM or the baseline on the synthetic faces (or a folder of meshes, "
+                             "--data), writing checkpoints (last.pt, best.pt), history.csv and losses.png to --out.")
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--resume", action="store_true",
                          help="continue the run in --out from its last checkpoint (settings are "
@@ -151,10 +112,11 @@ def main(argv=None):
     p_feat.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_options(p_feat)
     p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",
-                            description="Reconstruct the run's train/validation/test meshes and print "
-                            "L1 and DAME beside the mean face and PCA of the same latent size.")
+                            description="Reconstruct the run's train/validation/test meshes and print L1 and "
+                            "DAME, each with its standard error over people, beside the mean face and PCA of the "
+                            "same latent size (the units and tables of --all).")
     p_eval.add_argument("run", nargs="?", help="a run directory (its best.pt) or a checkpoint file")
-    p_eval.add_argument("--json", help="also write the metrics to this file")
+    p_eval.add_argument("--json", help="also write the scores (raw units, with standard errors) to this file")
     p_eval.add_argument("--all", action="store_true",
                         help="train and score the whole comparison (dsm_lite.evaluation.EVALUATION_MODELS and "
                              "the linear references) into --out, resuming where a previous call stopped")
@@ -176,11 +138,9 @@ def main(argv=None):
     if args.command == "train" and args.nproc is not None:
         return _torchrun(args.nproc, argv, parser)
     if args.command == "train":
+        from dsm_lite.train import train
         out = Path(args.out)
-        base = None
-        if args.resume and (out / "last.pt").is_file():
-            base = read_checkpoint(out / "last.pt")["config"]
-        cfg = _config_from(args, base)
+        cfg = _config_from(args, _stored_config(out) if args.resume else None)
         train(cfg, out, resume=args.resume, progress=not args.quiet)
         return 0
     if args.command == "features":
@@ -194,18 +154,7 @@ def main(argv=None):
               f"({counts}), k = {store.pipeline.k}, {size / 1e6:.0f} MB")
         return 0
     if args.command == "ship":
-        from dsm_lite.editing import PRETRAINED_DIR
-        if read_checkpoint(Path(args.run) / "best.pt")["config"].get("data"):
-            parser.error("ship exports models trained on the synthetic faces (it measures them on unseen synthetic "
-                         "people); a run on a folder is used from its best.pt (load_model, dsm-lite evaluate)")
-        dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
-        cfg = TrainConfig.from_dict(read_checkpoint(Path(args.run) / "best.pt")["config"])
-        command = "dsm-lite train " + " ".join(_flags(cfg)) + f" --out {args.run} && dsm-lite ship {args.run} {args.name}"
-        metrics = ship(args.run, dest, command=command)
-        test = metrics["test"]["model"]
-        print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * 1e3:.3f}e-3, "
-              f"DAME {test['dame'] * 1e2:.3f}e-2")
-        return 0
+        return _ship(args, parser)
     if args.tables:
         from dsm_lite.evaluation import results_markdown
         print(results_markdown(args.out), end="")
@@ -218,21 +167,37 @@ def main(argv=None):
         return 0
     if args.run is None:
         parser.error("evaluate needs a run (or --all)")
-    path = Path(args.run)
+    return _evaluate(Path(args.run), args.json)
+
+
+def _ship(args, parser):
+    from dsm_lite.evaluation import DAME_SCALE, L1_SCALE
+    from dsm_lite.pretrained import PRETRAINED_DIR, ship
+    dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
+    try:
+        metrics = ship(args.run, dest)
+    except ValueError as err:
+        parser.error(str(err))
+    test = metrics["test"]["model"]
+    print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * L1_SCALE:.3f}e-3, "
+          f"DAME {test['dame'] * DAME_SCALE:.3f}e-2")
+    return 0
+
+
+def _evaluate(path, json_path):
+    """``dsm-lite evaluate RUN``: the run's splits scored by :func:`dsm_lite.evaluation.evaluate_model`."""
+    from dsm_lite.checkpoint import load_model
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.evaluation import evaluate_model, evaluation_markdown, latent_size
+    from dsm_lite.train import prepare_data
     path = path / "best.pt" if path.is_dir() else path
     model = load_model(path)
-    cfg = TrainConfig.from_dict(model.config)
-    data = prepare_data(cfg, model.pipeline, model.representation, features=False)
-    metrics = evaluate(model, data.meshes, data.faces)
-    print(f"{path}: L1 x 1e-3 / DAME x 1e-2 (PCA with {metrics['pca_components']} components)")
-    print(f"{'split':8s} {'model':>16s} {'mean face':>16s} {'PCA':>16s}")
-    for split in ("train", "val", "test"):
-        if split in metrics:
-            row = metrics[split]
-            cells = [f"{row[m]['l1'] * 1e3:7.3f} / {row[m]['dame'] * 1e2:6.3f}" for m in ("model", "mean", "pca")]
-            print(f"{split:8s} " + " ".join(f"{c:>16s}" for c in cells))
-    if args.json:
-        Path(args.json).write_text(json.dumps(metrics, indent=2) + "\n")
+    data = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation, features=False)
+    scores = evaluate_model(model, data.meshes, data.faces, data.people)
+    print(f"{path}\n\n" + evaluation_markdown(scores, latent_size(model)), end="")
+    if json_path:
+        record = {split: {method: s.summary() for method, s in row.items()} for split, row in scores.items()}
+        Path(json_path).write_text(json.dumps(record, indent=2) + "\n")
     return 0
 
 

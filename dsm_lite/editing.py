@@ -13,51 +13,25 @@ Used in: notebooks/04_vgae_training.ipynb, 05_multifrequency_editing.ipynb, 07_i
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from dsm_lite._checks import check_int, refuse_renamed_keywords
+from dsm_lite._checks import check_int, refuse_renamed_keywords, renamed
 from dsm_lite.evaluation import DAME_SCALE
 from dsm_lite.linear import PCA
 from dsm_lite.mesh import as_real_array, validate_vertices
 from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
-from dsm_lite.train import load_model
 
-__all__ = ["PRETRAINED", "PRETRAINED_DIR", "EDITOR_REFINE", "EDITOR_ANDERSON", "load_pretrained", "encode", "decode", "reconstruction_frame",
+__all__ = ["EDITOR_REFINE", "EDITOR_ANDERSON", "encode", "decode", "reconstruction_frame",
            "BANDS", "BandDirections", "band_directions", "code_directions", "latent_unit", "edit_band", "interpolate_codes",
            "interpolation_grid", "vertex_interpolation", "band_leakage", "band_change_ratio", "FaceEditor"]
 
-#: Where the shipped models live (inside the package, so they install with it).
-PRETRAINED_DIR = Path(__file__).parent / "pretrained"
-#: The shipped models: DSM with full and partial conditioning, and the standardised-Euclidean baseline.
-PRETRAINED = ("dsm-gamma1.0", "dsm-gamma0.4", "baseline-euclidean-std")
 #: DR refinement of the live editor (notebooks 05 and 07): 3 steps with Anderson mixing of memory 3
 #: (``DeformationRepresentation.decode``'s ``anderson``) instead of the pipeline's 5 plain steps.
 #: On the test faces' high band it leaves 2.15 % error against 1.98 % for 5 plain steps (and
 #: 3.50 % for 3 plain ones) and costs two steps less; ``benchmarks/bench_editing.py`` times it.
 EDITOR_REFINE, EDITOR_ANDERSON = 3, 3
-
-
-def load_pretrained(name: str) -> MeshModel:
-    """A shipped model by name (see :data:`PRETRAINED`), or any checkpoint by path.
-
-    Raises
-    ------
-    FileNotFoundError
-        For an unknown name (listing the shipped ones) or a missing file.
-    """
-    if name in PRETRAINED:
-        path = PRETRAINED_DIR / f"{name}.pt"
-        if not path.is_file():
-            raise FileNotFoundError(f"the shipped model {name!r} is not in {PRETRAINED_DIR} (train and "
-                                    f"ship it as README.md's 'Shipped models' section says)")
-        return load_model(path)
-    path = Path(name)
-    if path.suffix == ".pt" or path.is_dir() or path.exists():
-        return load_model(path / "best.pt" if path.is_dir() else path)
-    raise FileNotFoundError(f"{name!r} is neither a shipped model {PRETRAINED} nor a checkpoint path")
 
 
 def encode(model: MeshModel, P, aligned: bool = True):
@@ -386,7 +360,7 @@ class FaceEditor:
     Parameters
     ----------
     models : dict of str -> MeshModel
-        The models to switch between (for example the shipped ones, :func:`load_pretrained`),
+        The models to switch between (for example the shipped ones, :func:`dsm_lite.pretrained.load_pretrained`),
         sharing one connectivity: equal ``model.faces`` and vertex count n. The first is selected.
     meshes : (B, n, 3) float array
         Aligned starting faces to choose from (in the models' frame, like ``prepare_data``'s).
@@ -611,3 +585,7 @@ class FaceEditor:
         """
         distance = np.linalg.norm(self._edit() - self._start[(self._model_name, self._face_index)][2], axis=1)
         return distance / self.model.alignment.scale if raw else distance
+
+
+__getattr__ = renamed(__name__, {name: f"dsm_lite.pretrained.{name}"
+                                 for name in ("load_pretrained", "PRETRAINED", "PRETRAINED_DIR")})

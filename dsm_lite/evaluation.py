@@ -262,8 +262,8 @@ def _reference_size(latent, n_components, n_train):
     return check_int(n_components, "n_components", 1, n_train - 1)
 
 
-def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, n_components: int | None = None,
-                   refine: int | None = None) -> dict:
+def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, splits=None,
+                   n_components: int | None = None, refine: int | None = None) -> dict:
     """Score a model's reconstructions of aligned meshes beside the mean face and PCA of its latent size.
 
     Parameters
@@ -278,6 +278,9 @@ def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, n_
     people : dict of str -> (B,) int array, optional
         Which person each mesh of a split shows (``prepare_data(...).people``): that split's
         standard errors are then taken over people (:class:`Score`).
+    splits : sequence of str, optional
+        The splits to score (every split of ``meshes`` by default); ``"train"`` fits the
+        references either way.
     n_components : int, optional
         PCA's size, in [1, T - 1]; default: the model's :func:`latent_size`, at most T - 1.
     refine : int, optional
@@ -306,10 +309,13 @@ def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, n_
         raise ValueError(f"meshes must hold a 'train' split of at least 2 meshes (the references are fitted on it), "
                          f"got splits {sorted(meshes)} with {len(train)} training meshes")
     pca = PCA(_reference_size(latent_size(model), n_components, len(train))).fit(train.reshape(len(train), -1))
+    unknown = sorted(set(splits or ()) - set(meshes))
+    if unknown:
+        raise ValueError(f"splits {unknown} are not among the meshes given ({sorted(meshes)})")
     people = people or {}
     results = {}
-    for split, P in meshes.items():
-        P = np.asarray(P, dtype=np.float64)
+    for split in (meshes if splits is None else splits):
+        P = np.asarray(meshes[split], dtype=np.float64)
         if len(P) == 0:
             continue
         recs = {"model": model.reconstruct(P, refine=refine),

@@ -111,8 +111,10 @@ class Representation:
 
     Every representation has ``fit(P_train) -> self`` (statistics of the training meshes),
     ``forward(P) -> features`` mapping meshes (..., n, 3) to features (..., n, n_channels),
-    ``inverse(features) -> P`` back, and ``state_dict()`` / ``load_state_dict(state)`` for persistence.
-    Until fitted (or loaded) ``forward`` and ``inverse`` raise ``RuntimeError``; they raise
+    ``inverse(features, refine=None, anderson=0) -> P`` back (the DR representations refine their
+    inverse; the Euclidean ones have nothing to refine and take the same arguments, so that every
+    representation is inverted alike), ``feature_scale`` (what one feature unit is in raw units),
+    and ``state_dict()`` / ``load_state_dict(state)`` for persistence. Until fitted (or loaded) ``forward`` and ``inverse`` raise ``RuntimeError``; they raise
     ``ValueError`` for arrays of the wrong shape or vertex count, or with NaN or infinities.
 
     Attributes
@@ -123,10 +125,15 @@ class Representation:
         Features per vertex: 3 for Euclidean coordinates, 9 for DR.
     n_vertices : int or None
         Vertex count of the data it was fitted on; None before :meth:`fit`.
+    keeps_translation : bool
+        Whether the features hold the meshes' translation (the Euclidean ones do; DR's one-ring
+        gradients do not, so DR cannot represent a pipeline's low band).
     """
 
     name = None
     n_channels = 3
+    #: Whether the features hold the meshes' translation (DR's one-ring gradients do not).
+    keeps_translation = True
 
     def __init__(self):
         self.n_vertices = None
@@ -158,6 +165,16 @@ class Representation:
     def _features(self, features):
         self._require_fitted()
         return _check_stack(features, self.n_vertices, self.n_channels, "features")
+
+    @property
+    def feature_scale(self):
+        """(c,) or (n, c) float64 array: one feature unit in the representation's raw units.
+
+        The de-normalisation scale by which the networks' L1 losses multiply feature errors
+        (:class:`dsm_lite.model.DSMNet`): ones here, the standard deviations of
+        :class:`StandardisedEuclidean`, the half ranges of :class:`NormalisedDR`.
+        """
+        return np.ones(self.n_channels)
 
     def fit(self, P_train):
         """Learn the representation's statistics from training meshes.
@@ -217,8 +234,9 @@ class Euclidean(Representation):
         """Features of meshes ``P`` (..., n, 3): a float64 copy of ``P``."""
         return self._meshes(P).copy()
 
-    def inverse(self, features):
-        """Meshes from ``features`` (..., n, 3): a float64 copy of them."""
+    def inverse(self, features, refine=None, anderson=0):
+        """Meshes from ``features`` (..., n, 3): a float64 copy of them (``refine`` and
+        ``anderson`` are accepted as every representation takes them, and have nothing to refine)."""
         return self._features(features).copy()
 
 
@@ -270,9 +288,15 @@ class StandardisedEuclidean(Representation):
         """Standardised features (..., n, 3) of meshes ``P`` (..., n, 3)."""
         return (self._meshes(P) - self.mean) / self.scale
 
-    def inverse(self, features):
-        """Meshes (..., n, 3) from standardised ``features`` (..., n, 3)."""
+    def inverse(self, features, refine=None, anderson=0):
+        """Meshes (..., n, 3) from standardised ``features`` (..., n, 3) (``refine`` and ``anderson``
+        as :meth:`Euclidean.inverse`: nothing to refine)."""
         return self._features(features) * self.scale + self.mean
+
+    @property
+    def feature_scale(self):
+        """``scale`` (n, 3): a feature unit is one floored standard deviation."""
+        return self.scale
 
     def state_dict(self):
         return {**super().state_dict(), "mean": self.mean, "std": self.std}
@@ -320,6 +344,7 @@ class DRFeatures(Representation):
 
     name = "dr"
     n_channels = N_FEATURES
+    keeps_translation = False
 
     def __init__(self, dr, refine=DEFAULT_REFINE, weights=None):
         super().__init__()
@@ -433,6 +458,11 @@ class NormalisedDR(DRFeatures):
         self._require_fitted()
         return (_check_stack(raw, self.n_vertices, N_FEATURES, "raw") - self.centre) / self.half_range
 
+    @property
+    def feature_scale(self):
+        """``half_range`` (9,): a feature unit is half a channel's training range."""
+        return self.half_range
+
     def denormalise(self, features):
         """Raw DR features (..., n, 9) from normalised ``features`` (..., n, 9)."""
         return self._features(features) * self.half_range + self.centre
@@ -460,6 +490,10 @@ class NormalisedDR(DRFeatures):
     def _state_keys(self):
         return super()._state_keys() + ["minimum", "maximum"]
 
+
+#: What :meth:`BandPipeline.state_arrays` always holds (beside the representations' states).
+_STATE_KEYS = ("version", "mean", "faces", "eigenvalues", "eigenvectors", "mass", "n_components",
+               "refine", "normal_weight", "low", "high")
 
 #: Representation classes by name.
 REPRESENTATIONS = {cls.name: cls for cls in (Euclidean, StandardisedEuclidean, DRFeatures, NormalisedDR)}
@@ -565,7 +599,7 @@ class BandPipeline:
             if not rep.fitted or rep.n_vertices != n:
                 raise ValueError(f"the {band}-band representation must be fitted on meshes of {n} "
                                  f"vertices, got {rep!r}")
-        if isinstance(low_rep, DRFeatures):
+        if not low_rep.keeps_translation:
             raise ValueError(f"the low band needs a Euclidean representation (it holds the mesh's "
                              f"translation, which DR cannot encode), got {low_rep.name!r}")
         self.basis, self.dr = basis, dr
@@ -756,10 +790,7 @@ class BandPipeline:
             With the mean's mass-weighted centroid when the representation is DR.
         """
         F_high = _check_stack(F_high, self.n_vertices, self.high_rep.n_channels, "F_high")
-        if isinstance(self.high_rep, DRFeatures):
-            return self.high_rep.inverse(F_high, refine=self.refine if refine is None else refine,
-                                         anderson=anderson)
-        return self.high_rep.inverse(F_high)
+        return self.high_rep.inverse(F_high, refine=self.refine if refine is None else refine, anderson=anderson)
 
     def assemble(self, P_low, P_high):
         """The final mesh :math:`P' = (I - X) P'_\\text{high} + X P'_\\text{low}`.
@@ -876,12 +907,33 @@ class BandPipeline:
             from the stored ones (naming the first differing face).
         """
         path = Path(path)
-        keys = ("version", "mean", "faces", "eigenvalues", "eigenvectors", "mass", "n_components",
-                "refine", "normal_weight", "low", "high")
-        arrays = read_saved(path, keys, "a saved BandPipeline", _FILE_VERSION, "no saved pipeline at")
+        arrays = read_saved(path, _STATE_KEYS, "a saved BandPipeline", _FILE_VERSION, "no saved pipeline at")
+        return cls.from_state_arrays(arrays, faces, where=f"the connectivity saved in {path}")
+
+    @classmethod
+    def from_state_arrays(cls, arrays: dict, faces=None, where: str = "the pipeline's connectivity"):
+        """The pipeline that :meth:`state_arrays` described (what :meth:`load` reads from a file).
+
+        Parameters
+        ----------
+        arrays : dict of str -> numpy array
+            As returned by :meth:`state_arrays`.
+        faces : (m, 3) int array, optional
+            If given, must equal the stored faces exactly.
+        where : str
+            What the stored faces are, for the message when ``faces`` differ.
+
+        Raises
+        ------
+        ValueError
+            If ``arrays`` lacks one of the keys (naming them) or ``faces`` differ.
+        """
+        missing = [key for key in _STATE_KEYS if key not in arrays]
+        if missing:
+            raise ValueError(f"a pipeline's state lacks {missing}")
         mean, stored_faces = arrays["mean"], arrays["faces"]
         if faces is not None:
-            check_same_faces(faces, stored_faces, f"the connectivity saved in {path}")
+            check_same_faces(faces, stored_faces, where)
         basis = SpectralBasis(arrays["eigenvalues"], arrays["eigenvectors"], arrays["mass"], mean,
                               stored_faces, int(arrays["n_components"]))
         dr = DeformationRepresentation(mean, stored_faces, normal_weight=float(arrays["normal_weight"]))

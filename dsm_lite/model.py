@@ -3,6 +3,24 @@
 Networks work on feature tensors (B, n, c); :class:`MeshModel` wraps a trained network with its
 fitted feature pipeline and alignment, so that meshes go in and meshes come out.
 
+The two networks share one interface, which the trainer and :class:`MeshModel` call without asking
+which network they hold:
+
+==============================================  =============================================
+``Net.build(cfg, hierarchy, pipeline, rep)``    the untrained network of a :class:`~dsm_lite.config.TrainConfig`
+``Net.fit_representation(cfg, pipeline, P)``    the representation of its inputs (None: the pipeline's bands)
+``Net.inputs(pipeline, rep, P)``                its input tensors for aligned meshes (a tuple)
+``net(*inputs, noise=None)``                    outputs and codes (a dict); ``noise``: the step's draws
+``net.noise_shapes()``                          per-mesh shapes of those draws
+``net.losses(inputs, outputs)``                 the optimisers' losses and their parts (a dict)
+``net.bands()``                                 the parts each optimiser updates, by loss name
+``net.codes(*inputs)``                          the codes' means as (z_low, z_high)
+``net.decode(z_low, z_high)``                   normalised features from codes (a tuple)
+``Net.meshes(pipeline, rep, outputs, ...)``     meshes from those features
+==============================================  =============================================
+
+:data:`NETWORKS` maps a config's ``model`` name to its class.
+
 Used in: notebooks/04_vgae_training.ipynb
 """
 
@@ -12,12 +30,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from dsm_lite.features import BandPipeline, DRFeatures, Representation
+from dsm_lite.features import BandPipeline, Representation, make_representation
 from dsm_lite.mesh import Alignment
-from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VGAE, Hierarchy, kl_divergence
-from dsm_lite.nn.vgae import check_batch
+from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VGAE, Hierarchy, build_hierarchy, check_batch, kl_divergence
 
-__all__ = ["KL_WEIGHT", "DSMNet", "WholeMeshNet", "MeshModel", "conditioning", "network_inputs"]
+__all__ = ["KL_WEIGHT", "NETWORKS", "DSMNet", "WholeMeshNet", "MeshModel", "build_network", "conditioning"]
 
 #: phi, the KL weight of both losses (paper: 1e-6). The L1 term is a *mean* over vertices,
 #: channels and meshes and the KL a mean over latent entries, so phi weighs two averages.
@@ -58,9 +75,10 @@ class DSMNet(nn.Module):
     ----------
     hierarchy : Hierarchy
     low_scale : (n, 3) array
-        De-standardisation scale of the low-band features (``StandardisedEuclidean.scale``).
+        De-standardisation scale of the low-band features (``feature_scale`` of the low band's
+        representation).
     high_scale : (c,) or (n, c) array
-        De-normalisation scale of the high-band features (``NormalisedDR.half_range``).
+        De-normalisation scale of the high-band features (``NormalisedDR.feature_scale``).
     gamma : float
         Conditioning factor in [0, 1].
     channels, n_basis
@@ -85,7 +103,10 @@ class DSMNet(nn.Module):
     its own gradients.
     """
 
-    kind = "dsm"
+    #: Its inputs are the pipeline's two bands, which a feature store (:mod:`dsm_lite.store`) holds.
+    reads_band_features = True
+    #: The L1 parts of :meth:`losses`, each in its band's de-normalised units.
+    l1_names = ("l1_low", "l1_high")
 
     def __init__(self, hierarchy: Hierarchy, low_scale, high_scale, gamma: float = 1.0,
                  channels=PAPER_CHANNELS, n_basis: int = PAPER_BASIS, high_channels: int = 9):
@@ -99,13 +120,34 @@ class DSMNet(nn.Module):
         self.register_buffer("low_scale", torch.as_tensor(np.asarray(low_scale), dtype=torch.float32))
         self.register_buffer("high_scale", torch.as_tensor(np.asarray(high_scale), dtype=torch.float32))
 
+    @classmethod
+    def build(cls, cfg, hierarchy: Hierarchy, pipeline: BandPipeline, representation=None) -> "DSMNet":
+        """The untrained network of a config (its ``gamma``, ``channels``, ``n_basis``)."""
+        return cls(hierarchy, pipeline.low_rep.feature_scale, pipeline.high_rep.feature_scale, gamma=cfg.gamma,
+                   channels=cfg.channels, n_basis=cfg.n_basis, high_channels=pipeline.high_rep.n_channels)
+
+    @staticmethod
+    def fit_representation(cfg, pipeline: BandPipeline, P_train):
+        """None: DSM reads the pipeline's two bands, not a representation of the whole mesh."""
+        return None
+
+    @staticmethod
+    def inputs(pipeline: BandPipeline, representation, P):
+        """(F_low, F_high), float32 tensors (B, n, 3) and (B, n, 9), of aligned meshes ``P`` (B, n, 3)."""
+        return tuple(_to_tensor(f) for f in pipeline.encode(P))
+
+    @staticmethod
+    def meshes(pipeline: BandPipeline, representation, outputs, refine=None, anderson=0):
+        """Meshes (B, n, 3) from normalised band features (F_low', F_high'): ``pipeline.decode``."""
+        return pipeline.decode(*(_to_array(o) for o in outputs), refine=refine, anderson=anderson)
+
     def bands(self):
-        """The two bands' networks by name, each updated by its own optimiser."""
+        """The two bands' networks by loss name, each updated by its own optimiser."""
         return {"low": self.low, "high": self.high}
 
-    def encode(self, F_low, F_high):
-        """(mu_low, log_sigma_low, mu_high, log_sigma_high), each (B, n_latent, channels[-1])."""
-        return (*self.low.encode(F_low), *self.high.encode(F_high))
+    def codes(self, F_low, F_high):
+        """(z_low, z_high), the codes' means, each (B, n_latent, channels[-1])."""
+        return self.low.encode(F_low)[0], self.high.encode(F_high)[0]
 
     def decode(self, z_low, z_high):
         """Normalised features (F_low', F_high') from the codes z_low, z_high (B, n_latent, c) each.
@@ -135,10 +177,12 @@ class DSMNet(nn.Module):
         ``noise`` optionally holds the training step's random draws, each (B, n_latent, c):
         ``eps_low``/``eps_high`` standard normal (the codes' samples), ``keep_low``/``keep_high``
         uniform on [0, 1) (the conditioning dropout of each code, :func:`conditioning`). Without
-        it torch's global stream draws them.
+        it torch's global stream draws them. The inputs are not checked: this is the training
+        step, fed by the trainer's own features (:meth:`codes` is the checked entry point).
         """
         noise = noise or {}
-        mu_l, ls_l, mu_h, ls_h = self.encode(F_low, F_high)
+        mu_l, ls_l = self.low.encode_unchecked(F_low)
+        mu_h, ls_h = self.high.encode_unchecked(F_high)
         z_l = VGAE.sample(mu_l, ls_l, noise.get("eps_low")) if self.training else mu_l
         z_h = VGAE.sample(mu_h, ls_h, noise.get("eps_high")) if self.training else mu_h
         other_h = conditioning(z_h.detach(), self.gamma, self.training, noise.get("keep_high"))
@@ -158,10 +202,6 @@ class DSMNet(nn.Module):
         return {"low": l1_low + KL_WEIGHT * kl_low, "high": l1_high + KL_WEIGHT * kl_high,
                 "l1_low": l1_low, "l1_high": l1_high, "kl_low": kl_low, "kl_high": kl_high}
 
-    def split_code(self, mu_low, mu_high):
-        """The two codes as (z_low, z_high), each (B, n_latent, channels[-1])."""
-        return mu_low, mu_high
-
 
 class WholeMeshNet(nn.Module):
     """The baseline: one VGAE of the same design on features of the whole mesh.
@@ -174,7 +214,8 @@ class WholeMeshNet(nn.Module):
     frequency meaning.
     """
 
-    kind = "baseline"
+    reads_band_features = False
+    l1_names = ("l1",)
 
     def __init__(self, hierarchy: Hierarchy, scale, in_channels: int = 3, channels=PAPER_CHANNELS,
                  n_basis: int = PAPER_BASIS):
@@ -184,19 +225,44 @@ class WholeMeshNet(nn.Module):
         self.half = channels[-1]
         self.register_buffer("scale", torch.as_tensor(np.asarray(scale), dtype=torch.float32))
 
+    @classmethod
+    def build(cls, cfg, hierarchy: Hierarchy, pipeline: BandPipeline, representation: Representation) -> "WholeMeshNet":
+        """The untrained network of a config, on the features of ``representation``."""
+        return cls(hierarchy, representation.feature_scale, representation.n_channels, cfg.channels, cfg.n_basis)
+
+    @staticmethod
+    def fit_representation(cfg, pipeline: BandPipeline, P_train) -> Representation:
+        """The config's whole-mesh ``representation``, fitted on the aligned training meshes (B, n, 3)
+        (the DR ones on the pipeline's mean, with its refinement and mass weights)."""
+        return make_representation(cfg.representation, dr=pipeline.dr, refine=cfg.refine,
+                                   weights=pipeline.basis.mass).fit(P_train)
+
+    @staticmethod
+    def inputs(pipeline, representation: Representation, P):
+        """(F,), a float32 tensor (B, n, c), of aligned meshes ``P`` (B, n, 3)."""
+        return (_to_tensor(representation.forward(P)),)
+
+    @staticmethod
+    def meshes(pipeline, representation: Representation, outputs, refine=None, anderson=0):
+        """Meshes (B, n, 3) from normalised features (F',): ``representation.inverse``."""
+        (F,) = outputs
+        return representation.inverse(_to_array(F), refine=refine, anderson=anderson)
+
     def bands(self):
         """The one network, under the name of its optimiser."""
         return {"whole": self.net}
 
-    def encode(self, F):
-        """(mu, log_sigma), each (B, n_latent, 2 * channels[-1]), of features F (B, n, c)."""
-        return self.net.encode(F)
+    def codes(self, F):
+        """(z_low, z_high): the code's mean (B, n_latent, 2 c) as two halves of channels, each
+        (B, n_latent, c)."""
+        mu = self.net.encode(F)[0]
+        return mu[..., :self.half], mu[..., self.half:]
 
     def decode(self, z_low, z_high):
-        """Normalised features (B, n, c) from the code's two halves z_low, z_high (B, n_latent, channels[-1])."""
+        """Normalised features (F',), (B, n, c), from the code's two halves z_low, z_high (B, n_latent, channels[-1])."""
         z_low = check_batch(z_low, self.net.n_latent, self.half, "z_low")
         z_high = check_batch(z_high, self.net.n_latent, self.half, "z_high")
-        return self.net.decode_unchecked(torch.cat([z_low, z_high], dim=-1))
+        return (self.net.decode_unchecked(torch.cat([z_low, z_high], dim=-1)),)
 
     def noise_shapes(self):
         """Per-mesh shape of the random draws of one training step: the code's normal draws."""
@@ -204,34 +270,43 @@ class WholeMeshNet(nn.Module):
 
     def forward(self, F, noise=None):
         """Reconstruction and code: a dict with out, mu, log_sigma. ``noise`` optionally holds
-        ``eps`` (B, n_latent, 2 c), the code's standard-normal draws (torch's stream without it)."""
-        out, mu, log_sigma = self.net(F, (noise or {}).get("eps"))
-        return {"out": out, "mu": mu, "log_sigma": log_sigma}
+        ``eps`` (B, n_latent, 2 c), the code's standard-normal draws (torch's stream without it).
+        Unchecked, as :meth:`DSMNet.forward`."""
+        mu, log_sigma = self.net.encode_unchecked(F)
+        z = VGAE.sample(mu, log_sigma, (noise or {}).get("eps")) if self.training else mu
+        return {"out": self.net.decode_unchecked(z), "mu": mu, "log_sigma": log_sigma}
 
     def losses(self, batch, out):
+        """The loss {"whole": L} and its parts (class docstring)."""
         (F,) = batch
         l1 = _l1(F, out["out"], self.scale)
         kl = kl_divergence(out["mu"], out["log_sigma"])
         return {"whole": l1 + KL_WEIGHT * kl, "l1": l1, "kl": kl}
 
-    def split_code(self, mu):
-        """The code (B, n_latent, 2 c) as two halves of channels (z_low, z_high), each (B, n_latent, c)."""
-        return mu[..., :self.half], mu[..., self.half:]
+
+#: The networks by the name a :class:`~dsm_lite.config.TrainConfig`'s ``model`` gives.
+NETWORKS = {"dsm": DSMNet, "baseline": WholeMeshNet}
+
+
+def build_network(cfg, pipeline: BandPipeline, representation: Representation | None = None):
+    """The untrained network of a :class:`~dsm_lite.config.TrainConfig` (``NETWORKS[cfg.model]``), on
+    the hierarchy of the pipeline's template (``cfg.n_levels``, ``stride``, ``radius``, ``n_latent``).
+
+    The weights come from ``cfg.seed``; torch's global random stream is left as it was.
+    """
+    hierarchy = build_hierarchy(pipeline.faces, pipeline.n_vertices, cfg.n_levels, stride=cfg.stride,
+                                radius=cfg.radius, n_latent=cfg.n_latent)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        return NETWORKS[cfg.model].build(cfg, hierarchy, pipeline, representation)
 
 
 def _to_tensor(x):
     return torch.as_tensor(np.asarray(x, dtype=np.float32))
 
 
-def network_inputs(kind: str, pipeline: BandPipeline, representation, P):
-    """The network's input tensors for aligned meshes ``P`` (B, n, 3), float32, as a tuple.
-
-    DSM: (F_low, F_high) from the band pipeline; the baseline: (F,) from its whole-mesh
-    representation.
-    """
-    if kind == "dsm":
-        return tuple(_to_tensor(f) for f in pipeline.encode(P))
-    return (_to_tensor(representation.forward(P)),)
+def _to_array(t):
+    return t.detach().double().numpy()
 
 
 class MeshModel:
@@ -271,11 +346,13 @@ class MeshModel:
 
     @property
     def faces(self):
+        """The template's triangles (m, 3)."""
         return self.pipeline.faces
 
     @property
     def kind(self):
-        return self.net.kind
+        """The config's ``model`` name ("dsm", "baseline"), for display."""
+        return self.config.get("model")
 
     def align(self, P_raw):
         """Raw meshes (B, n, 3) or (n, 3) into the model's aligned frame (its training mean and scale)."""
@@ -283,32 +360,23 @@ class MeshModel:
 
     def features(self, P):
         """Network inputs of aligned meshes (B, n, 3), as float32 tensors (a tuple)."""
-        return network_inputs(self.kind, self.pipeline, self.representation, P)
+        return self.net.inputs(self.pipeline, self.representation, P)
 
     def meshes(self, outputs, refine=None, anderson=0):
         """Meshes (B, n, 3) from the network's normalised feature outputs (a tuple of tensors);
         ``refine`` and ``anderson`` set the DR inverse's refinement (the pipeline's steps and plain
         mixing by default)."""
-        arrays = [o.detach().double().numpy() for o in outputs]
-        if self.kind == "dsm":
-            return self.pipeline.decode(*arrays, refine=refine, anderson=anderson)
-        rep = self.representation
-        if isinstance(rep, DRFeatures):
-            return rep.inverse(arrays[0], refine=self.pipeline.refine if refine is None else refine, anderson=anderson)
-        return rep.inverse(arrays[0])
+        return self.net.meshes(self.pipeline, self.representation, outputs, refine, anderson)
 
     @torch.no_grad()
     def encode(self, P):
         """(z_low, z_high) numpy arrays (B, n_latent, channels[-1]): the codes' means."""
-        mus = self.net.encode(*self.features(P))
-        mus = mus[0::2]                                   # drop the log sigmas
-        return tuple(m.numpy().astype(np.float64) for m in self.net.split_code(*mus))
+        return tuple(_to_array(z) for z in self.net.codes(*self.features(P)))
 
     @torch.no_grad()
     def decode(self, z_low, z_high, refine=None, anderson=0):
         """Meshes (B, n, 3) from codes (B, n_latent, channels[-1]) each."""
-        out = self.net.decode(_to_tensor(z_low), _to_tensor(z_high))
-        return self.meshes(out if isinstance(out, tuple) else (out,), refine, anderson)
+        return self.meshes(self.net.decode(_to_tensor(z_low), _to_tensor(z_high)), refine, anderson)
 
     def reconstruct(self, P, refine=None, anderson=0):
         """Encode and decode aligned meshes (B, n, 3) through the codes' means."""

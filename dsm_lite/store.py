@@ -33,12 +33,13 @@ import multiprocessing
 import os
 import shutil
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from dsm_lite._checks import check_int
+from dsm_lite._checks import check_int, refuse_renamed_keywords
 from dsm_lite._io import atomic_savez, atomic_write
 from dsm_lite.datasets import mesh_files, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
@@ -47,8 +48,8 @@ from dsm_lite.mesh import (Alignment, check_same_faces, kabsch, load_mesh, mirro
                            validate_mesh, warn_mirrored)
 from dsm_lite.spectral import SpectralBasis, default_k
 
-__all__ = ["FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store",
-           "pipeline_hash", "STORE_FORMAT", "STORE_VERSION"]
+__all__ = ["FeatureSettings", "FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store",
+           "people_of", "pipeline_hash", "STORE_FORMAT", "STORE_VERSION"]
 
 STORE_FORMAT = "dsm_lite.features"
 #: Written first into a store being built: only a folder holding it is ever deleted and rebuilt.
@@ -59,6 +60,66 @@ SPLITS = ("train", "val", "test")
 
 class StoreMismatch(ValueError):
     """A feature store built from other files, other settings or another pipeline than asked."""
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """What a feature store's contents depend on besides its files: checked once, recorded in its
+    manifest (``settings``), and shared with :class:`dsm_lite.config.TrainConfig`
+    (``TrainConfig.feature_settings``).
+
+    Attributes
+    ----------
+    pattern : str
+        Glob pattern of the data's files, relative to the data folder.
+    k : int or None
+        Eigenvectors in the low band (:func:`~dsm_lite.spectral.default_k`, 4 % of n, if None).
+    refine : int
+        The pipeline's DR refinement steps.
+    split : (float, float, float)
+        Shares of the people in training, validation and test.
+    split_seed : int
+        Seed of :func:`~dsm_lite.datasets.train_val_test_split`.
+
+    Raises
+    ------
+    ValueError
+        Naming the setting and its value.
+    """
+
+    pattern: str = "**/*"
+    k: int | None = None
+    refine: int = DEFAULT_REFINE
+    split: tuple = (0.85, 0.05, 0.10)
+    split_seed: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.pattern, str) or not self.pattern:
+            raise ValueError(f"pattern must be a glob pattern, got {self.pattern!r}")
+        if self.k is not None:
+            check_int(self.k, "k", 1)
+        check_int(self.refine, "refine", 0)
+        check_int(self.split_seed, "split_seed", 0)
+        try:
+            split = tuple(float(f) for f in self.split)
+        except (TypeError, ValueError):
+            split = ()
+        if len(split) != 3 or min(split) < 0 or abs(sum(split) - 1) > 1e-9:
+            raise ValueError(f"split must be three non-negative shares summing to 1, got {self.split!r}")
+        object.__setattr__(self, "split", split)
+
+    def resolved(self, n_vertices: int) -> "FeatureSettings":
+        """These settings with ``k`` given (its default for ``n_vertices`` if None)."""
+        return replace(self, k=default_k(n_vertices) if self.k is None else self.k)
+
+    def to_dict(self) -> dict:
+        """The settings as the manifest records them (JSON: the split as a list)."""
+        return {**asdict(self), "split": list(self.split)}
+
+
+#: The keywords that :func:`open_store` and :func:`build_store` took before :class:`FeatureSettings`.
+_SETTINGS_KEYWORDS = {name: f"settings=FeatureSettings({name}=...)" for name in ("pattern", "k", "refine", "split",
+                                                                                   "split_seed")}
 
 
 # --------------------------------------------------------------------------------------------
@@ -182,14 +243,8 @@ class FeatureStore:
         return self.alignment.scale * Q @ np.swapaxes(self.alignment.rotations[rows], -1, -2)
 
 
-def _settings(k, refine, split, split_seed, pattern):
-    return {"pattern": pattern, "k": k, "refine": int(refine), "split": [float(f) for f in split],
-            "split_seed": int(split_seed)}
-
-
-def open_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, split=(0.85, 0.05, 0.10),
-               split_seed=0, pipeline=None, workers=0, chunk=64, verify=True, progress=True,
-               log=print) -> FeatureStore:
+def open_store(store, data, settings: FeatureSettings = FeatureSettings(), *, pipeline=None, workers=0, chunk=64,
+               verify=True, progress=True, log=print, **renamed) -> FeatureStore:
     """The feature store of a folder of meshes: reused if it matches, built if there is none.
 
     Parameters
@@ -199,14 +254,8 @@ def open_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, sp
     data : str or os.PathLike
         The folder of OBJ/PLY/OFF meshes (one connectivity; subfolders are people, see
         :func:`people_of`).
-    pattern : str
-        Glob pattern of the files, relative to ``data``.
-    k : int, optional
-        Eigenvectors in the low band (4 % of n by default).
-    refine : int
-        The pipeline's DR refinement steps.
-    split, split_seed
-        As :func:`dsm_lite.datasets.train_val_test_split`, over people.
+    settings : FeatureSettings
+        The files' pattern, ``k``, the refinement and the split by people.
     pipeline : BandPipeline, optional
         A fitted pipeline (from a checkpoint being resumed) the store must have been built with,
         or, for a new store, is used instead of fitting one.
@@ -225,14 +274,20 @@ def open_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, sp
         If ``store`` holds a complete store of other files (naming the first added, missing or
         changed one), other settings, or another pipeline than ``pipeline``.
     """
+    refuse_renamed_keywords(renamed, _SETTINGS_KEYWORDS, "open_store")
     store, data = Path(store), Path(data)
-    files = mesh_files(data, pattern)
+    files = mesh_files(data, settings.pattern)
     with _locked(store):
         manifest_path = store / "manifest.json"
         if manifest_path.is_file():
             manifest = json.loads(manifest_path.read_text())
-            _check_manifest(manifest, store, data, files, k, refine, split, split_seed, pattern, pipeline,
-                            verify, workers, chunk, progress)
+            fix = f"remove {store} to build it again, or give another store folder (--features)"
+            _check_settings(manifest, store, settings, fix)
+            _check_files(manifest, store, data, files, fix)
+            if verify:
+                with _Workers(workers) as pool:
+                    _check_digests(manifest, store, data, pool, chunk, progress, fix)
+            _check_pipeline(manifest, store, pipeline, fix)
             return _load_store(store, manifest)
         if store.exists() and any(store.iterdir()):
             if not (store / MARKER).is_file():
@@ -240,8 +295,7 @@ def open_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, sp
                                  "for the store (--features)")
             log(f"{store} holds an unfinished feature store (no manifest): building it again")
             shutil.rmtree(store)
-        return build_store(store, data, pattern=pattern, k=k, refine=refine, split=split, split_seed=split_seed,
-                           pipeline=pipeline, workers=workers, chunk=chunk, progress=progress)
+        return build_store(store, data, settings, pipeline=pipeline, workers=workers, chunk=chunk, progress=progress)
 
 
 @contextmanager
@@ -271,17 +325,17 @@ def _load_store(store, manifest):
     return FeatureStore(store, manifest, pipeline, alignment)
 
 
-def _check_manifest(manifest, store, data, files, k, refine, split, split_seed, pattern, pipeline, verify,
-                    workers, chunk, progress):
+def _check_settings(manifest, store, settings, fix):
     if manifest.get("format") != STORE_FORMAT or manifest.get("version") != STORE_VERSION:
         raise StoreMismatch(f"{store} is not a dsm_lite feature store of version {STORE_VERSION} "
                             f"(format {manifest.get('format')!r}, version {manifest.get('version')!r})")
-    fix = f"remove {store} to build it again, or give another store folder (--features)"
-    stored = manifest["settings"]
-    asked = _settings(default_k(manifest["n_vertices"]) if k is None else k, refine, split, split_seed, pattern)
+    stored, asked = manifest["settings"], settings.resolved(manifest["n_vertices"]).to_dict()
     diff = {key: (stored[key], asked[key]) for key in asked if stored[key] != asked[key]}
     if diff:
         raise StoreMismatch(f"{store} was built with other settings (stored, asked): {diff}; {fix}")
+
+
+def _check_files(manifest, store, data, files, fix):
     names = [f["name"] for f in manifest["files"]]
     if names != files:
         added, missing = sorted(set(files) - set(names)), sorted(set(names) - set(files))
@@ -293,13 +347,17 @@ def _check_manifest(manifest, store, data, files, k, refine, split, split_seed, 
         if size != f["size"]:
             raise StoreMismatch(f"{data / f['name']} changed since {store} was built (size {f['size']} -> "
                                 f"{size} bytes); {fix}")
-    if verify:
-        with _Workers(workers) as pool:
-            digests = pool.map(_digest, [data / f["name"] for f in manifest["files"]], progress, "verify files",
-                               chunksize=chunk, unit="file")
-        for f, digest in zip(manifest["files"], digests):
-            if digest != f["blake2b"]:
-                raise StoreMismatch(f"{data / f['name']} changed since {store} was built (its contents differ); {fix}")
+
+
+def _check_digests(manifest, store, data, pool, chunk, progress, fix):
+    digests = pool.map(_digest, [data / f["name"] for f in manifest["files"]], progress, "verify files",
+                       chunksize=chunk, unit="file")
+    for f, digest in zip(manifest["files"], digests):
+        if digest != f["blake2b"]:
+            raise StoreMismatch(f"{data / f['name']} changed since {store} was built (its contents differ); {fix}")
+
+
+def _check_pipeline(manifest, store, pipeline, fix):
     if pipeline is not None and pipeline_hash(pipeline) != manifest["pipeline_sha256"]:
         raise StoreMismatch(f"{store} was built with another pipeline than the one given (hash "
                             f"{manifest['pipeline_sha256'][:12]}... against {pipeline_hash(pipeline)[:12]}...); {fix}")
@@ -348,7 +406,38 @@ class _Workers:
         return list(self.imap(fn, items, progress, desc, chunksize, unit))
 
 
-def _load_task(task):
+class LoadTask(NamedTuple):
+    """Read files ``names`` of ``folder`` into rows ``start:`` of the staging array ``staging``."""
+    folder: str
+    names: list
+    start: int
+    staging: str
+    n_vertices: int
+    faces: np.ndarray
+
+
+class FitTask(NamedTuple):
+    """Bands and raw DR features of the meshes ``rows`` into rows ``out_start:`` of ``out_name``."""
+    store: str
+    rows: np.ndarray
+    out_name: str
+    out_start: int
+    rotations: np.ndarray
+    scale: float
+    is_train: bool
+
+
+class EncodeTask(NamedTuple):
+    """Final features of the meshes ``rows`` into rows ``start:`` of a split's two arrays."""
+    store: str
+    rows: np.ndarray
+    split: str
+    start: int
+    rotations: np.ndarray
+    scale: float
+
+
+def _load_task(task: LoadTask):
     """Load a chunk of files, check them against the first file's faces, write them centred."""
     folder, names, start, staging, n, faces = task
     digests, centroids, sizes, block = [], [], [], []
@@ -379,7 +468,7 @@ def _init_worker():
     threadpool_limits(1)           # the processes share the cores: one BLAS thread each
 
 
-def _fit_task(task):
+def _fit_task(task: FitTask):
     """Bands and raw DR features of a chunk: writes the DR features, returns the training statistics."""
     store, rows, out_name, out_start, rotations, scale, is_train = task
     basis, dr, mean = _worker_basis(store)
@@ -416,7 +505,7 @@ def _worker_pipeline(store):
     return _WORKER[key]
 
 
-def _encode_task(task):
+def _encode_task(task: EncodeTask):
     """A chunk's final float32 features, from its aligned meshes and its raw DR features."""
     store, rows, split, start, rotations, scale = task
     pipeline = _worker_pipeline(store)
@@ -491,8 +580,8 @@ def _procrustes(staging, train, sizes, chunk, max_iter=100, tol=1e-13):
     return np.concatenate(rotations), scale, scale * total / len(train), iteration
 
 
-def build_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, split=(0.85, 0.05, 0.10), split_seed=0,
-                pipeline=None, workers=0, chunk=64, progress=True) -> FeatureStore:
+def build_store(store, data, settings: FeatureSettings = FeatureSettings(), *, pipeline=None, workers=0, chunk=64,
+                progress=True, **renamed) -> FeatureStore:
     """Build the feature store of a folder of meshes (see the module's docstring and :func:`open_store`).
 
     Returns
@@ -505,91 +594,121 @@ def build_store(store, data, *, pattern="**/*", k=None, refine=DEFAULT_REFINE, s
         For a file whose connectivity differs from the first file's (naming it), bad settings, or
         ``store`` already holding something.
     """
+    refuse_renamed_keywords(renamed, _SETTINGS_KEYWORDS, "build_store")
     store, data = Path(store), Path(data)
     chunk = check_int(chunk, "chunk", 1)
     workers = _n_workers(workers)
-    files = mesh_files(data, pattern)
+    files = mesh_files(data, settings.pattern)
     if store.exists() and any(store.iterdir()):
         raise ValueError(f"{store} is not empty; give an empty or new folder for the feature store")
     store.mkdir(parents=True, exist_ok=True)
     (store / MARKER).write_text("a dsm_lite feature store; see manifest.json\n")
     _WORKER.clear()                  # (when the work runs in this process) nothing of an earlier store
-    V0, F0 = load_mesh(data / files[0])
-    n = V0.shape[0]
-    people = people_of(files)
-    parts = dict(zip(SPLITS, train_val_test_split(people, split, seed=split_seed)))
-    staging = store / "centred.npy"
-    _new_array(staging, (len(files), n, 3), np.float64)
-
-    # 1. load
-    tasks = [(str(data), files[i:i + chunk], i, str(staging), n, F0) for i in range(0, len(files), chunk)]
     with _Workers(workers) as pool:
-        return _build(store, data, files, tasks, pool, n, F0, people, parts, staging, k, refine, split, split_seed,
-                      pattern, pipeline, chunk, progress)
+        build = _Build(store, data, files, settings, chunk, pool, progress)
+        alignment = build.align(*build.load())
+        pipeline = build.fit(alignment, pipeline)
+        build.encode(alignment)
+        return FeatureStore(store, build.write_manifest(pipeline), pipeline, alignment)
 
 
-def _build(store, data, files, tasks, pool, n, F0, people, parts, staging, k, refine, split, split_seed, pattern,
-           pipeline, chunk, progress):
-    from tqdm.auto import tqdm
-    loaded = pool.map(_load_task, tasks, progress, "load meshes")
-    digests = [d for part in loaded for d in part[0]]
-    centroids = np.concatenate([part[1] for part in loaded])
-    sizes = np.concatenate([part[2] for part in loaded])
-    if (sizes == 0).any():
-        raise ValueError(f"{files[int(np.argmax(sizes == 0))]} has all its vertices at one point; nothing to align")
+class _Build:
+    """The four steps of :func:`build_store`, over one store folder, its files and a worker pool."""
 
-    # 2. align: the training meshes by Procrustes, the others to their mean
-    train = parts["train"]
-    R_train, scale, mean, iterations = _procrustes(staging, train, sizes[train], chunk)
-    rotations = np.zeros((len(files), 3, 3))
-    rotations[train] = R_train
-    others = np.concatenate([parts["val"], parts["test"]])
-    for rows in tqdm(_chunks(others, chunk), desc="align", disable=not progress or not len(others)):
-        rotations[rows] = kabsch(_rows(staging, rows), mean[None] / scale)
-    alignment = Alignment(rotations, centroids, scale, mean, iterations)
-    atomic_savez(store / "alignment.npz", rotations=rotations, centroids=centroids, scale=np.float64(scale),
-                 mean=mean, n_iterations=np.int64(iterations))
+    def __init__(self, store, data, files, settings, chunk, pool, progress):
+        self.store, self.data, self.files, self.chunk, self.pool, self.progress = store, data, files, chunk, pool, progress
+        self.V0, self.F0 = load_mesh(data / files[0])
+        self.settings = settings.resolved(self.V0.shape[0])
+        self.people = people_of(files)
+        self.parts = dict(zip(SPLITS, train_val_test_split(self.people, settings.split, seed=settings.split_seed)))
+        self.staging = store / "centred.npy"
+        self.digests = None
 
-    # 3. fit: the eigenbasis of the mean, then the training statistics of both bands
-    mean, faces = validate_mesh(mean, F0, check_winding=True)
-    if pipeline is None:
-        basis = SpectralBasis.from_mesh(mean, faces, default_k(n) if k is None else k)
-        basis.save(store / "basis.npz")
-    else:
-        pipeline.check_faces(faces)
-        basis = pipeline.basis
-        pipeline.save(store / "pipeline.npz")
-    for name, rows in parts.items():
-        _new_array(store / f"{name}.low.npy", (len(rows), n, 3), np.float32)
-        _new_array(store / f"{name}.high.npy", (len(rows), n, N_FEATURES), np.float32)
-    tasks = [(str(store), rows, f"{name}.high.npy", start, rotations[rows], scale, name == "train")
-             for name, index in parts.items() for start, rows in zip(range(0, len(index), chunk), _chunks(index, chunk))]
-    moments = _Moments()
-    for stats in pool.imap(_fit_task, tasks, progress, "fit bands"):
-        if stats is not None:               # merged as they come: nothing kept per chunk
-            moments.add(*stats)
-    if pipeline is None:
-        low_rep = make_representation("standardised_euclidean").load_state_dict(
-            {"n_vertices": np.int64(n), "mean": moments.mean, "std": moments.std})
-        dr = DeformationRepresentation(mean, faces)
-        high_rep = make_representation("normalised_dr", dr=dr, refine=refine, weights=basis.mass).load_state_dict(
-            {"n_vertices": np.int64(n), "minimum": moments.minimum, "maximum": moments.maximum})
-        pipeline = BandPipeline(mean, faces, basis, dr, low_rep, high_rep, refine)
-    pipeline.save(store / "pipeline.npz")
+    @property
+    def n_vertices(self):
+        return self.V0.shape[0]
 
-    # 4. encode
-    tasks = [(str(store), rows, name, start, rotations[rows], scale)
-             for name, index in parts.items() for start, rows in zip(range(0, len(index), chunk), _chunks(index, chunk))]
-    pool.map(_encode_task, tasks, progress, "encode features")
-    (store / "basis.npz").unlink(missing_ok=True)
+    def _tasks(self):
+        """(split, start, rows) of every chunk of every split."""
+        return [(name, start, rows) for name, index in self.parts.items()
+                for start, rows in zip(range(0, len(index), self.chunk), _chunks(index, self.chunk))]
 
-    manifest = {
-        "format": STORE_FORMAT, "version": STORE_VERSION, "n_vertices": n, "n_meshes": len(files),
-        "settings": _settings(pipeline.k, pipeline.refine, split, split_seed, pattern),
-        "pipeline_sha256": pipeline_hash(pipeline), "data": str(data.resolve()),
-        "files": [{"name": f, "size": size, "blake2b": d} for f, (d, size) in zip(files, digests)],
-        "people": people.tolist(), "splits": {name: rows.tolist() for name, rows in parts.items()},
-        "chunk": chunk, "workers": pool.n,
-    }
-    atomic_write(store / "manifest.json", lambda f: f.write((json.dumps(manifest, indent=1) + "\n").encode()))
-    return FeatureStore(store, manifest, pipeline, alignment)
+    def load(self):
+        """1. Every file read, checked, hashed and centred into the staging array: (centroids, sizes)."""
+        _new_array(self.staging, (len(self.files), self.n_vertices, 3), np.float64)
+        tasks = [LoadTask(str(self.data), self.files[i:i + self.chunk], i, str(self.staging), self.n_vertices, self.F0)
+                 for i in range(0, len(self.files), self.chunk)]
+        loaded = self.pool.map(_load_task, tasks, self.progress, "load meshes")
+        self.digests = [d for part in loaded for d in part[0]]
+        centroids = np.concatenate([part[1] for part in loaded])
+        sizes = np.concatenate([part[2] for part in loaded])
+        if (sizes == 0).any():
+            raise ValueError(f"{self.files[int(np.argmax(sizes == 0))]} has all its vertices at one point; "
+                             "nothing to align")
+        return centroids, sizes
+
+    def align(self, centroids, sizes) -> Alignment:
+        """2. The training meshes by generalised Procrustes, the others to their mean."""
+        from tqdm.auto import tqdm
+        train = self.parts["train"]
+        R_train, scale, mean, iterations = _procrustes(self.staging, train, sizes[train], self.chunk)
+        rotations = np.zeros((len(self.files), 3, 3))
+        rotations[train] = R_train
+        others = np.concatenate([self.parts["val"], self.parts["test"]])
+        for rows in tqdm(_chunks(others, self.chunk), desc="align", disable=not self.progress or not len(others)):
+            rotations[rows] = kabsch(_rows(self.staging, rows), mean[None] / scale)
+        atomic_savez(self.store / "alignment.npz", rotations=rotations, centroids=centroids, scale=np.float64(scale),
+                     mean=mean, n_iterations=np.int64(iterations))
+        return Alignment(rotations, centroids, scale, mean, iterations)
+
+    def fit(self, alignment: Alignment, pipeline: BandPipeline | None) -> BandPipeline:
+        """3. The eigenbasis of the mean (or the given pipeline's), then both bands' training statistics."""
+        mean, faces = validate_mesh(alignment.mean, self.F0, check_winding=True)
+        if pipeline is None:
+            basis = SpectralBasis.from_mesh(mean, faces, self.settings.k)
+            basis.save(self.store / "basis.npz")
+        else:
+            pipeline.check_faces(faces)
+            basis = pipeline.basis
+            pipeline.save(self.store / "pipeline.npz")
+        n = self.n_vertices
+        for name, rows in self.parts.items():
+            _new_array(self.store / f"{name}.low.npy", (len(rows), n, 3), np.float32)
+            _new_array(self.store / f"{name}.high.npy", (len(rows), n, N_FEATURES), np.float32)
+        tasks = [FitTask(str(self.store), rows, f"{name}.high.npy", start, alignment.rotations[rows], alignment.scale,
+                         name == "train") for name, start, rows in self._tasks()]
+        moments = _Moments()
+        for stats in self.pool.imap(_fit_task, tasks, self.progress, "fit bands"):
+            if stats is not None:               # merged as they come: nothing kept per chunk
+                moments.add(*stats)
+        if pipeline is None:
+            low_rep = make_representation("standardised_euclidean").load_state_dict(
+                {"n_vertices": np.int64(n), "mean": moments.mean, "std": moments.std})
+            dr = DeformationRepresentation(mean, faces)
+            high_rep = make_representation("normalised_dr", dr=dr, refine=self.settings.refine,
+                                           weights=basis.mass).load_state_dict(
+                {"n_vertices": np.int64(n), "minimum": moments.minimum, "maximum": moments.maximum})
+            pipeline = BandPipeline(mean, faces, basis, dr, low_rep, high_rep, self.settings.refine)
+        pipeline.save(self.store / "pipeline.npz")
+        return pipeline
+
+    def encode(self, alignment: Alignment):
+        """4. Every chunk's final float32 features."""
+        tasks = [EncodeTask(str(self.store), rows, name, start, alignment.rotations[rows], alignment.scale)
+                 for name, start, rows in self._tasks()]
+        self.pool.map(_encode_task, tasks, self.progress, "encode features")
+        (self.store / "basis.npz").unlink(missing_ok=True)
+
+    def write_manifest(self, pipeline: BandPipeline) -> dict:
+        """The manifest, written last: only a complete store has one."""
+        settings = replace(self.settings, k=pipeline.k, refine=pipeline.refine)
+        manifest = {
+            "format": STORE_FORMAT, "version": STORE_VERSION, "n_vertices": self.n_vertices,
+            "n_meshes": len(self.files), "settings": settings.to_dict(),
+            "pipeline_sha256": pipeline_hash(pipeline), "data": str(self.data.resolve()),
+            "files": [{"name": f, "size": size, "blake2b": d} for f, (d, size) in zip(self.files, self.digests)],
+            "people": self.people.tolist(), "splits": {name: rows.tolist() for name, rows in self.parts.items()},
+            "chunk": self.chunk, "workers": self.pool.n,
+        }
+        atomic_write(self.store / "manifest.json", lambda f: f.write((json.dumps(manifest, indent=1) + "\n").encode()))
+        return manifest

@@ -75,8 +75,9 @@ TINY_RUN = dict(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0
 
 def train_tiny(out, **overrides):
     """Train :data:`TINY_RUN` (with ``overrides``) into ``out``; returns (loaded model, config)."""
-    from dsm_lite.editing import load_pretrained
-    from dsm_lite.train import TrainConfig, train
+    from dsm_lite.pretrained import load_pretrained
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.train import train
     cfg = TrainConfig(**{**TINY_RUN, **overrides})
     train(cfg, out, progress=False)
     return load_pretrained(str(out)), cfg

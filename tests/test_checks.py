@@ -23,3 +23,21 @@ def test_integers_pass_and_come_back_as_int():
 def test_everything_else_is_refused_with_the_value(value, low, high, match):
     with pytest.raises(ValueError, match=match):
         check_int(value, "k", low, high)
+
+
+def test_a_renamed_name_raises_an_error_naming_its_replacement():
+    from dsm_lite._checks import renamed
+    getter = renamed("dsm_lite.example", {"old": "new(path, x)"})
+    with pytest.raises(ImportError, match=r"dsm_lite\.example\.old was renamed: use new\(path, x\)"):
+        getter("old")
+    with pytest.raises(AttributeError, match="has no attribute 'other'"):
+        getter("other")
+
+
+def test_renamed_keywords_are_refused_by_name():
+    from dsm_lite._checks import refuse_renamed_keywords
+    refuse_renamed_keywords({}, {"faces": "meshes"}, "f()")
+    with pytest.raises(TypeError, match="f\\(\\): the keyword 'faces' was renamed 'meshes'"):
+        refuse_renamed_keywords({"faces": 1}, {"faces": "meshes"}, "f()")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
+        refuse_renamed_keywords({"colour": 1}, {"faces": "meshes"}, "f()")

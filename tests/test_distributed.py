@@ -11,7 +11,9 @@ import torch
 from conftest import write_folder
 
 from dsm_lite import distributed
-from dsm_lite.train import TrainConfig, read_checkpoint, train
+from dsm_lite.config import TrainConfig
+from dsm_lite.checkpoint import load_checkpoint
+from dsm_lite.train import train
 
 # 15 people x 3 expressions, all in training: batches of 16 give three steps (16, 16, 13 meshes),
 # the last split 7 / 6 between two ranks
@@ -35,7 +37,7 @@ def _command(cfg, out, nproc, *extra):
 def _run(cfg, out, nproc=2, *extra):
     done = subprocess.run(_command(cfg, out, nproc, *extra), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return read_checkpoint(out / "last.pt")
+    return load_checkpoint(out / "last.pt")
 
 
 def _max_difference(a, b):
@@ -68,7 +70,7 @@ def test_a_single_process_run_sets_up_no_process_group(tmp_path, monkeypatch):
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     train(TrainConfig(**TINY), tmp_path / "run", progress=False)
     assert not (torch.distributed.is_available() and torch.distributed.is_initialized())
-    state = read_checkpoint(tmp_path / "run" / "last.pt")
+    state = load_checkpoint(tmp_path / "run" / "last.pt")
     assert len(state["rank_rngs"]) == 1 and torch.equal(state["rank_rngs"][0]["cpu"], state["rng"])
 
 
@@ -116,7 +118,7 @@ def test_two_process_run_killed_and_resumed_ends_where_an_uninterrupted_one_does
         time.sleep(0.02)
     os.killpg(job.pid, signal.SIGKILL)                 # torchrun and both workers, mid-run
     job.wait()
-    stopped_at = read_checkpoint(killed / "last.pt")["epoch"]
+    stopped_at = load_checkpoint(killed / "last.pt")["epoch"]
     assert stopped_at < cfg.epochs - 1, "the run finished before it could be interrupted"
     resumed = _run(cfg, killed, 2, "--resume")
     assert resumed["epoch"] == straight["epoch"] == cfg.epochs - 1
@@ -137,6 +139,6 @@ def test_a_stream_run_resumes_only_on_as_many_processes(tmp_path):
     _run(TrainConfig(**{**per_mesh, "epochs": 1}), tmp_path / "per_mesh", 2)
     train(TrainConfig(**per_mesh), tmp_path / "per_mesh", resume=True, progress=False)
     train(TrainConfig(**per_mesh), tmp_path / "alone", progress=False)
-    moved, alone = (read_checkpoint(tmp_path / name / "last.pt") for name in ("per_mesh", "alone"))
+    moved, alone = (load_checkpoint(tmp_path / name / "last.pt") for name in ("per_mesh", "alone"))
     assert moved["epoch"] == alone["epoch"] == 1
     assert _max_difference(moved["net"], alone["net"]) < 1e-5

@@ -229,8 +229,8 @@ def test_run_evaluation_trains_scores_and_resumes(tmp_path):
     assert load_results(tmp_path / "results") == rows
     dsm = [r for r in rows if r.model == "dsm-k10"][0]
     assert dsm.epochs == 1 and dsm.latent_size == 64 and dsm.command.startswith("dsm-lite evaluate --all")
-    from dsm_lite.train import read_history
-    assert dsm.wall_seconds >= round(float(np.sum(read_history(tmp_path / "dsm-k10")["seconds"])), 1) > 0
+    from dsm_lite.checkpoint import load_history
+    assert dsm.wall_seconds >= round(float(np.sum(load_history(tmp_path / "dsm-k10")["seconds"])), 1) > 0
     assert all(np.isfinite([r.l1, r.dame, r.l1_se, r.dame_se]).all() for r in rows)
     for name in ("pca-euclidean", "pca-two-band", "dsm-k10", "vgae-dr"):   # per-mesh scores, errors over people
         scores = load_scores(tmp_path / f"{name}.scores.npz")

@@ -53,7 +53,7 @@ def test_with_gamma_zero_a_decoder_never_reads_the_other_code_at_test_time_eithe
     F_low, F_high = inputs(hierarchy)
     _, F_high_other = inputs(hierarchy, seed=2)
     assert torch.equal(net(F_low, F_high)["out_low"], net(F_low, F_high_other)["out_low"])
-    mu_l, _, mu_h, _ = net.encode(F_low, F_high)
+    mu_l, mu_h = net.codes(F_low, F_high)
     low, _ = net.decode(mu_l, torch.randn_like(mu_h))
     torch.testing.assert_close(low, net.decode(mu_l, mu_h)[0])
 
@@ -91,7 +91,8 @@ def test_each_loss_reaches_only_its_own_band(hierarchy):
 
 
 def test_each_optimiser_changes_only_its_own_network(hierarchy):
-    from dsm_lite.train import TrainConfig, _optimisers
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.train import _optimisers
     net = make(hierarchy, 1.0).train()
     opts, _ = _optimisers(TrainConfig(lr=1e-2), net)
     before = {k: v.clone() for k, v in net.state_dict().items()}
@@ -132,11 +133,14 @@ def test_baseline_latent_equals_dsm_codes_together(hierarchy):
     torch.manual_seed(0)
     n = hierarchy.sizes[0]
     base = WholeMeshNet(hierarchy, np.ones((n, 3)), 3, CHANNELS, 4)
-    mu, _ = base.encode(torch.randn(2, n, 3))
-    dsm_mu = make(hierarchy, 1.0).encode(*inputs(hierarchy))
-    assert mu[0].numel() == dsm_mu[0][0].numel() + dsm_mu[2][0].numel()
-    z_low, z_high = base.split_code(mu)
-    torch.testing.assert_close(base.decode(z_low, z_high), base.net.decode(mu))
+    F = torch.randn(2, n, 3)
+    mu, _ = base.net.encode(F)
+    dsm_low, dsm_high = make(hierarchy, 1.0).codes(*inputs(hierarchy))
+    assert mu[0].numel() == dsm_low[0].numel() + dsm_high[0].numel()
+    z_low, z_high = base.codes(F)
+    torch.testing.assert_close(torch.cat([z_low, z_high], dim=-1), mu)        # the code's two halves of channels
+    (out,) = base.decode(z_low, z_high)
+    torch.testing.assert_close(out, base.net.decode(mu))
 
 
 def test_gamma_out_of_range_is_named(hierarchy):

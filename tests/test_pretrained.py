@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from dsm_lite.editing import PRETRAINED, PRETRAINED_DIR, load_pretrained
-from dsm_lite.train import TrainConfig, evaluate, prepare_data, unseen_meshes
+from dsm_lite.config import TrainConfig
+from dsm_lite.pretrained import PRETRAINED, PRETRAINED_DIR, load_pretrained, shipped_metrics
 
 MAX_BYTES = 20_000_000
 
@@ -19,9 +19,7 @@ def test_a_shipped_model_reproduces_its_recorded_metrics(name):
     recorded = json.loads(path.with_suffix(".json").read_text())
     model = load_pretrained(name)
     assert model.kind == ("baseline" if name.startswith("baseline") else "dsm")
-    cfg = TrainConfig.from_dict(model.config)
-    data = prepare_data(cfg, model.pipeline, model.representation, features=False)
-    metrics = evaluate(model, {**data.meshes, "unseen": unseen_meshes(model)}, data.faces, splits=["test", "unseen"])
+    metrics = shipped_metrics(model, TrainConfig.from_dict(model.config), splits=("test", "unseen"))
     for split in ("test", "unseen"):
         for method in ("model", "mean", "pca"):
             for key in ("l1", "dame"):

@@ -13,8 +13,10 @@ from conftest import write_folder
 from dsm_lite.datasets import load_mesh_folder, train_val_test_split
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align, save_mesh
-from dsm_lite.store import StoreMismatch, build_store, open_store, people_of, pipeline_hash
-from dsm_lite.train import TrainConfig, prepare_data, read_checkpoint, train
+from dsm_lite.store import FeatureSettings, StoreMismatch, build_store, open_store, people_of, pipeline_hash
+from dsm_lite.config import TrainConfig
+from dsm_lite.train import prepare_data, train
+from dsm_lite.checkpoint import load_checkpoint
 
 SPLIT = (0.6, 0.2, 0.2)
 
@@ -43,7 +45,7 @@ def _read(feature):
 @pytest.mark.parametrize("workers", [1, 2])
 def test_store_holds_the_in_memory_pipelines_features(folder, tmp_path, workers):
     """Chunks of 5 meshes (the 12 training meshes in 3 chunks), over 1 and 2 worker processes."""
-    store = build_store(tmp_path / "store", folder, split=SPLIT, workers=workers, chunk=5, progress=False)
+    store = build_store(tmp_path / "store", folder, FeatureSettings(split=SPLIT), workers=workers, chunk=5, progress=False)
     parts, pipeline, alignment = _in_memory(folder)
     assert np.abs(store.pipeline.mean - pipeline.mean).max() < 1e-12          # chunked Procrustes = align
     assert np.abs(store.pipeline.low_rep.std - pipeline.low_rep.std).max() < 1e-12   # merged moments
@@ -68,17 +70,17 @@ def test_people_are_the_first_folders():
 
 @pytest.fixture()
 def built(folder, tmp_path):
-    store = build_store(tmp_path / "store", folder, split=SPLIT, workers=1, chunk=8, progress=False)
+    store = build_store(tmp_path / "store", folder, FeatureSettings(split=SPLIT), workers=1, chunk=8, progress=False)
     return store, tmp_path / "store"
 
 
 def test_a_matching_store_is_reused_not_rebuilt(folder, built):
     store, path = built
     stamp = (path / "train.low.npy").stat().st_mtime_ns
-    again = open_store(path, folder, split=SPLIT, workers=1, progress=False)
+    again = open_store(path, folder, FeatureSettings(split=SPLIT), workers=1, progress=False)
     assert (path / "train.low.npy").stat().st_mtime_ns == stamp
     assert again.manifest == store.manifest and pipeline_hash(again.pipeline) == pipeline_hash(store.pipeline)
-    open_store(path, folder, split=SPLIT, pipeline=store.pipeline, workers=1, progress=False)
+    open_store(path, folder, FeatureSettings(split=SPLIT), pipeline=store.pipeline, workers=1, progress=False)
 
 
 def _copy(folder, dest):
@@ -90,32 +92,32 @@ def _copy(folder, dest):
 def test_changed_files_are_refused_naming_the_file(folder, tmp_path):
     data = _copy(folder, tmp_path / "data")
     store = tmp_path / "store"
-    build_store(store, data, split=SPLIT, workers=1, progress=False)
+    build_store(store, data, FeatureSettings(split=SPLIT), workers=1, progress=False)
     victim = sorted(data.glob("**/*.ply"))[5]
     name = victim.relative_to(data).as_posix()
     raw = bytearray(victim.read_bytes())
     raw[-40] ^= 0xFF                                  # same size, other contents
     victim.write_bytes(bytes(raw))
     with pytest.raises(StoreMismatch, match=f"{name} changed .*contents differ"):
-        open_store(store, data, split=SPLIT, workers=1, progress=False)
+        open_store(store, data, FeatureSettings(split=SPLIT), workers=1, progress=False)
     victim.unlink()
     with pytest.raises(StoreMismatch, match=f"1 file\\(s\\) gone .* the first '{name}'"):
-        open_store(store, data, split=SPLIT, workers=1, progress=False)
+        open_store(store, data, FeatureSettings(split=SPLIT), workers=1, progress=False)
     (data / "extra.ply").write_bytes((data / sorted(p.relative_to(data).as_posix() for p in data.glob("**/*.ply"))[0])
                                      .read_bytes())
     with pytest.raises(StoreMismatch, match="new file"):
-        open_store(store, data, split=SPLIT, workers=1, progress=False)
+        open_store(store, data, FeatureSettings(split=SPLIT), workers=1, progress=False)
 
 
 def test_other_settings_or_another_pipeline_are_refused(folder, built):
     store, path = built
     with pytest.raises(StoreMismatch, match="other settings .*'k': \\(24, 12\\)"):
-        open_store(path, folder, split=SPLIT, k=12, workers=1, progress=False)
+        open_store(path, folder, FeatureSettings(split=SPLIT, k=12), workers=1, progress=False)
     with pytest.raises(StoreMismatch, match="other settings .*split_seed"):
-        open_store(path, folder, split=SPLIT, split_seed=1, workers=1, progress=False)
+        open_store(path, folder, FeatureSettings(split=SPLIT, split_seed=1), workers=1, progress=False)
     _, other, _ = _in_memory(folder, k=12)
     with pytest.raises(StoreMismatch, match="another pipeline"):
-        open_store(path, folder, split=SPLIT, k=24, pipeline=other, workers=1, progress=False)
+        open_store(path, folder, FeatureSettings(split=SPLIT, k=24), pipeline=other, workers=1, progress=False)
 
 
 def test_a_file_of_another_connectivity_is_refused(tmp_path):
@@ -123,7 +125,7 @@ def test_a_file_of_another_connectivity_is_refused(tmp_path):
     ds = write_folder(data, n_meshes=6, n_expressions=2)
     save_mesh(data / "zz.ply", ds.vertices[0], ds.faces[:, [0, 2, 1]])
     with pytest.raises(ValueError, match="zz.ply: .*one connectivity"):
-        build_store(tmp_path / "store", data, split=(0.5, 0.25, 0.25), workers=1, progress=False)
+        build_store(tmp_path / "store", data, FeatureSettings(split=(0.5, 0.25, 0.25)), workers=1, progress=False)
 
 
 def test_an_unfinished_store_is_built_again(folder, tmp_path):
@@ -131,14 +133,14 @@ def test_an_unfinished_store_is_built_again(folder, tmp_path):
     path.mkdir()
     (path / ".dsm_lite_store").write_text("")
     (path / "centred.npy").write_bytes(b"half a file")
-    store = open_store(path, folder, split=SPLIT, workers=1, progress=False, log=lambda *a: None)
+    store = open_store(path, folder, FeatureSettings(split=SPLIT), workers=1, progress=False, log=lambda *a: None)
     assert (path / "manifest.json").is_file() and len(store.index("train")) == 12
 
 
 def test_a_folder_that_is_not_a_store_is_never_deleted(folder, tmp_path):
     (tmp_path / "thesis.txt").write_text("years of work")
     with pytest.raises(ValueError, match="not empty and holds no feature store"):
-        open_store(tmp_path, folder, split=SPLIT, workers=1, progress=False)
+        open_store(tmp_path, folder, FeatureSettings(split=SPLIT), workers=1, progress=False)
     assert (tmp_path / "thesis.txt").read_text() == "years of work"
 
 
@@ -167,7 +169,7 @@ def test_training_on_a_folder_reads_the_store_and_resumes(folder, tmp_path):
     train(TrainConfig(**{**cfg.to_dict(), "epochs": 1}), tmp_path / "run", progress=False)
     train(cfg, tmp_path / "run", resume=True, progress=False)
     straight = train(cfg, tmp_path / "straight", progress=False)
-    a, b = (read_checkpoint(tmp_path / run / "last.pt")["net"] for run in ("run", "straight"))
+    a, b = (load_checkpoint(tmp_path / run / "last.pt")["net"] for run in ("run", "straight"))
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert straight.info["epoch"] in (0, 1)
     evaluated = prepare_data(cfg, straight.pipeline, features=False)
@@ -209,3 +211,18 @@ def test_peak_memory_follows_the_chunk_not_the_data_set(tmp_path):
     assert tree < 40, peaks            # sampled
     manifest = json.loads((tmp_path / "store400" / "manifest.json").read_text())
     assert manifest["n_meshes"] == 400
+
+
+def test_settings_are_checked_once_and_old_keywords_name_the_settings_object(folder, tmp_path):
+    from dsm_lite.store import FeatureSettings
+    with pytest.raises(ValueError, match=r"split must be three non-negative shares summing to 1, got \(0.5, 0.5\)"):
+        FeatureSettings(split=(0.5, 0.5))
+    with pytest.raises(ValueError, match="k must be an integer >= 1, got 0"):
+        FeatureSettings(k=0)
+    with pytest.raises(ValueError, match="pattern must be a glob pattern, got ''"):
+        FeatureSettings(pattern="")
+    assert FeatureSettings(k=None).resolved(1000).k == 40 and FeatureSettings(k=7).resolved(1000).k == 7
+    with pytest.raises(TypeError, match=r"open_store: the keyword 'split' was renamed 'settings=FeatureSettings\(split=...\)'"):
+        open_store(tmp_path / "s", folder, split=SPLIT)
+    with pytest.raises(TypeError, match="build_store: the keyword 'k' was renamed"):
+        build_store(tmp_path / "s", folder, k=3)

@@ -10,8 +10,9 @@ import dsm_lite.train as train_mod
 from dsm_lite.cli import main
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.model import MeshModel
-from dsm_lite.train import (CheckpointError, TrainConfig, evaluate, load_model, plot_history, prepare_data,
-                            read_history, train)
+from dsm_lite.checkpoint import CheckpointError, load_history, load_model
+from dsm_lite.config import TrainConfig
+from dsm_lite.train import plot_history, prepare_data, train
 
 # a tiny model on a small mesh: 12 people x 2 expressions, 600 vertices, three levels
 TINY = dict(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
@@ -32,7 +33,7 @@ def run(tmp_path_factory):
 @pytest.mark.slow
 def test_a_few_epochs_improve_the_validation_loss(run):
     out, _ = run
-    h = read_history(out)
+    h = load_history(out)
     assert h["val_l1_low"][-1] < 0.9 * h["val_l1_low"][0]      # measured: 15 % lower after 8 epochs
     assert h["val_l1_high"][-1] < 0.5 * h["val_l1_high"][0]    # measured: 3x lower
     assert h["train_l1_low"][-1] < 0.6 * h["train_l1_low"][0]
@@ -42,7 +43,7 @@ def test_a_few_epochs_improve_the_validation_loss(run):
 @pytest.mark.slow
 def test_best_checkpoint_is_the_lowest_validation_loss(run):
     out, model = run
-    h = read_history(out)
+    h = load_history(out)
     total = h["val_l1_low"] + h["val_l1_high"]
     assert model.info["epoch"] == int(np.argmin(total))
 
@@ -82,7 +83,7 @@ def test_killed_and_resumed_equals_uninterrupted(tmp_path, monkeypatch):
         for key, moments in sa["optimisers"][name]["state"].items():
             for m, value in moments.items():
                 assert torch.equal(value, sb["optimisers"][name]["state"][key][m]), (name, key, m)
-    ha, hb = read_history(tmp_path / "straight"), read_history(tmp_path / "killed")
+    ha, hb = load_history(tmp_path / "straight"), load_history(tmp_path / "killed")
     assert set(ha) == set(hb)
     for key in ha:
         if key != "seconds":
@@ -130,7 +131,7 @@ def test_a_diverging_network_stops_with_a_floating_point_error(tmp_path):
 
 def test_the_history_records_each_epoch_s_own_learning_rate(run):
     out, _ = run
-    h = read_history(out)
+    h = load_history(out)
     np.testing.assert_allclose(h["lr"], 1e-2 * 0.99 ** h["epoch"])
 
 
@@ -159,13 +160,45 @@ def test_checkpoints_refuse_corrupt_truncated_and_foreign_files(run, tmp_path):
         load_model(out / "best.pt", faces=other.faces)
 
 
+_FRESH_PROCESS = """
+import sys, numpy as np
+from dsm_lite.checkpoint import load_model
+model = load_model(sys.argv[1])
+np.save(sys.argv[3], model.reconstruct(np.load(sys.argv[2])))
+"""
+
+
 @pytest.mark.slow
-def test_a_loaded_model_reconstructs_as_the_trained_one_and_refuses_bad_meshes(run):
+def test_a_checkpoint_rebuilds_the_model_in_a_fresh_process_and_holds_what_training_fitted(run, tmp_path):
+    import subprocess
+    import sys
+    from dsm_lite.datasets import train_val_test_split
+    from dsm_lite.mesh import align
     out, model = run
-    data = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation)
-    again = load_model(out / "best.pt", faces=data.faces)
-    P = data.meshes["test"]
-    np.testing.assert_allclose(again.reconstruct(P), model.reconstruct(P), atol=1e-12)
+    cfg = TrainConfig.from_dict(model.config)
+    # what training fitted, recomputed here from the data set: the aligned training mean
+    ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
+                         n_expressions=cfg.n_expressions)
+    train_index, _, test_index = train_val_test_split(ds, cfg.split, seed=cfg.split_seed)
+    P_train, alignment = align(ds.vertices[train_index])
+    np.testing.assert_allclose(model.mean, P_train.mean(axis=0), atol=1e-12)
+    assert model.alignment.scale == pytest.approx(alignment.scale, rel=1e-12)
+    # the parameters are the checkpoint's own tensors, bit for bit
+    stored = torch.load(out / "best.pt", weights_only=True)["best"]["net"]
+    assert stored.keys() == model.net.state_dict().keys()
+    assert all(torch.equal(stored[k], v) for k, v in model.net.state_dict().items())
+    # and another process, which shares nothing with this one, reconstructs the same meshes
+    P = alignment.align_new(ds.vertices[test_index])[0]
+    np.save(tmp_path / "P.npy", P)
+    subprocess.run([sys.executable, "-c", _FRESH_PROCESS, str(out / "best.pt"), str(tmp_path / "P.npy"),
+                    str(tmp_path / "rec.npy")], check=True)
+    np.testing.assert_allclose(model.reconstruct(P), np.load(tmp_path / "rec.npy"), atol=1e-12)
+
+
+@pytest.mark.slow
+def test_a_loaded_model_refuses_bad_meshes(run):
+    out, model = run
+    P = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation, features=False).meshes["test"]
     z_low, z_high = model.encode(P)
     assert z_low.shape == z_high.shape == (len(P), 8, 4)
     bad = P.copy()
@@ -179,38 +212,29 @@ def test_a_loaded_model_reconstructs_as_the_trained_one_and_refuses_bad_meshes(r
 
 
 @pytest.mark.slow
-def test_evaluate_reports_model_mean_and_pca_per_split(run):
+def test_prepared_data_without_features_holds_the_same_meshes(run):
     out, model = run
-    data = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation)
-    metrics = evaluate(model, data.meshes, data.faces)
-    assert metrics["pca_components"] == len(data.meshes["train"]) - 1 == 15   # not 64: 16 meshes
-    for split in ("train", "val", "test"):
-        assert set(metrics[split]) == {"model", "mean", "pca"}
-        assert metrics[split]["mean"]["l1"] > 0
-    assert metrics["train"]["pca"]["l1"] < metrics["train"]["mean"]["l1"]
-    bare = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation, features=False)
-    assert bare.features == {}
+    cfg = TrainConfig.from_dict(model.config)
+    data = prepare_data(cfg, model.pipeline, model.representation)
+    bare = prepare_data(cfg, model.pipeline, model.representation, features=False)
+    assert bare.features == {} and set(data.features) == {"train", "val", "test"}
     for split in data.meshes:
         np.testing.assert_array_equal(bare.meshes[split], data.meshes[split])
-    only_test = evaluate(model, bare.meshes, bare.faces, splits=["test"])
-    assert set(only_test) == {"test", "pca_components"} and only_test["test"] == metrics["test"]
-    with pytest.raises(ValueError, match=r"splits \['tset'\]"):
-        evaluate(model, bare.meshes, bare.faces, splits=["tset"])
 
 
 @pytest.mark.slow
 def test_a_loaded_model_carries_its_history_and_plots_it(run):
     out, model = run
     loaded = load_model(out / "best.pt")
-    from_csv = read_history(out)
-    for other in (read_history(loaded), read_history(out / "last.pt")):
+    from_csv = load_history(out)
+    for other in (load_history(loaded), load_history(out / "last.pt")):
         assert other.keys() == from_csv.keys()
         for key in from_csv:
             np.testing.assert_allclose(other[key], from_csv[key], rtol=1e-12)
     ax = plot_history(loaded, title="shipped")
     assert ax.get_title() == "shipped" and len(ax.lines) == 4     # train and val L1 of both bands
     with pytest.raises(ValueError, match="no training history"):
-        read_history(MeshModel(loaded.net, loaded.pipeline, loaded.alignment, loaded.representation, loaded.config))
+        load_history(MeshModel(loaded.net, loaded.pipeline, loaded.alignment, loaded.representation, loaded.config))
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -242,9 +266,12 @@ def test_cli_trains_resumes_and_evaluates(tmp_path, capsys):
             "--channels", "8", "8", "8", "4", "--n-basis", "4", "--refine", "0", "--epochs", "1", "--threads", "1"]
     assert main(args) == 0
     assert main(["train", "--out", str(tmp_path / "r"), "--resume", "--epochs", "2", "--quiet"]) == 0
-    assert len(read_history(tmp_path / "r")["epoch"]) == 2
+    assert len(load_history(tmp_path / "r")["epoch"]) == 2
     assert main(["evaluate", str(tmp_path / "r"), "--json", str(tmp_path / "m.json")]) == 0
-    assert "PCA" in capsys.readouterr().out and json.loads((tmp_path / "m.json").read_text())["test"]
+    text = capsys.readouterr().out
+    assert "L1 ×10⁻³" in text and "| pca |" in text and "± " in text
+    record = json.loads((tmp_path / "m.json").read_text())
+    assert set(record["test"]) == {"model", "mean", "pca"} and set(record["test"]["model"]) == {"l1", "l1_se", "dame", "dame_se"}
     assert main(["ship", str(tmp_path / "r"), "tiny", "--to", str(tmp_path / "shipped")]) == 0
     meta = json.loads((tmp_path / "shipped" / "tiny.json").read_text())["meta"]
     assert "--model baseline" in meta["command"] and "--n-vertices 600" in meta["command"]
@@ -253,16 +280,15 @@ def test_cli_trains_resumes_and_evaluates(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_shipped_file_is_small_and_reproduces_its_recorded_metrics(run, tmp_path):
-    from dsm_lite.editing import decode, encode, load_pretrained
-    from dsm_lite.train import ship, unseen_meshes
+    from dsm_lite.editing import decode, encode
+    from dsm_lite.pretrained import load_pretrained, ship, shipped_metrics
     out, model = run
     metrics = ship(out, tmp_path / "m.pt", command="test")
     assert (tmp_path / "m.pt").stat().st_size < 0.6 * (out / "best.pt").stat().st_size
     shipped = load_pretrained(str(tmp_path / "m.pt"))
     assert json.loads((tmp_path / "m.json").read_text())["metrics"]["test"] == shipped.info["metrics"]["test"]
-    data = prepare_data(TrainConfig.from_dict(shipped.config), shipped.pipeline, shipped.representation)
-    again = evaluate(shipped, {**data.meshes, "unseen": unseen_meshes(shipped)}, data.faces)
-    assert again == metrics
+    assert shipped_metrics(shipped, TrainConfig.from_dict(shipped.config)) == metrics
+    data = prepare_data(TrainConfig.from_dict(shipped.config), shipped.pipeline, shipped.representation, features=False)
     P = data.meshes["test"]
     np.testing.assert_allclose(shipped.reconstruct(P), model.reconstruct(P), atol=2e-3)   # float16
     z = encode(shipped, P)

@@ -2,7 +2,7 @@
 
 from dsm_lite.nn.hierarchy import Hierarchy, Level, adjacency, build_hierarchy, connectivity_hash
 from dsm_lite.nn.layers import MeshBlock, VcConv, gather
-from dsm_lite.nn.vgae import PAPER_BASIS, PAPER_CHANNELS, VGAE, kl_divergence
+from dsm_lite.nn.vgae import PAPER_BASIS, PAPER_CHANNELS, VGAE, check_batch, kl_divergence
 
 __all__ = ["Hierarchy", "Level", "adjacency", "build_hierarchy", "connectivity_hash", "MeshBlock",
-           "VcConv", "gather", "PAPER_BASIS", "PAPER_CHANNELS", "VGAE", "kl_divergence"]
+           "VcConv", "gather", "PAPER_BASIS", "PAPER_CHANNELS", "VGAE", "check_batch", "kl_divergence"]

@@ -12,7 +12,7 @@ from dsm_lite._checks import check_int
 from dsm_lite.nn.hierarchy import Hierarchy
 from dsm_lite.nn.layers import MeshBlock
 
-__all__ = ["VGAE", "kl_divergence", "PAPER_CHANNELS", "PAPER_BASIS"]
+__all__ = ["VGAE", "kl_divergence", "check_batch", "PAPER_CHANNELS", "PAPER_BASIS"]
 
 #: The paper's channels after the input: five encoder layers, the last giving the latent code.
 PAPER_CHANNELS = (32, 64, 128, 128, 4)
@@ -118,7 +118,12 @@ class VGAE(nn.Module):
 
     def encode(self, features):
         """(mu, log_sigma), each (B, n_latent, channels[-1]), of features (B, n, in_channels)."""
-        x = check_batch(features, self.n_vertices, self.in_channels, "features").transpose(0, 1)
+        return self.encode_unchecked(check_batch(features, self.n_vertices, self.in_channels, "features"))
+
+    def encode_unchecked(self, features):
+        """:meth:`encode` without the input check, for the training step (whose features the
+        trainer made itself: no check and no host synchronisation in the step)."""
+        x = features.transpose(0, 1)
         for block in self.encoder:
             x = block(x)
         return self.mu_head(x).transpose(0, 1), self.log_sigma_head(x).transpose(0, 1)

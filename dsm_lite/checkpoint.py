@@ -1,0 +1,318 @@
+"""Checkpoints and the other files of a run: save, load, build a model from one, export it for shipping.
+
+A run directory holds ``last.pt`` (everything needed to continue: parameters, optimiser and
+schedule state, every process's random stream, the loss history), ``best.pt`` (the parameters of
+the lowest validation loss), ``history.csv``, ``losses.png`` and ``config.json``. Checkpoints are
+dicts of tensors, numbers and strings, written atomically and read with
+``torch.load(..., weights_only=True)``, so loading one can never run code:
+
+==================  =====================================================================
+``format``          :data:`CHECKPOINT_FORMAT`; ``version``: :data:`CHECKPOINT_VERSION`
+``config``          the :class:`~dsm_lite.config.TrainConfig` as a dict
+``faces_hash``      :func:`~dsm_lite.nn.connectivity_hash` of the template
+``pipeline``        the fitted :class:`~dsm_lite.features.BandPipeline`: its state arrays as
+                    ``.npz`` bytes (uint8 tensor); shipped files hold ``pipeline_compact``
+                    instead (no eigenvectors: rebuilt on load and checked)
+``representation``  the baseline's whole-mesh representation (name and state) or None
+``alignment``       the aligned frame's scale and mean
+``net``             parameters (``last.pt``; shipped files: float16, padded slots left out)
+``best``            epoch, validation score and parameters of the best epoch so far
+``history``         one dict per epoch (what ``history.csv`` holds)
+``optimisers``, ``schedulers``, ``rank_rngs``   the rest of the training state
+``meta``, ``metrics``   shipped files: provenance and the recorded evaluation
+==================  =====================================================================
+
+A command reads a checkpoint once (:func:`load_checkpoint`) and builds what it needs from the
+dict (:func:`model_from_checkpoint`, :func:`shipped_checkpoint`).
+
+Used in: notebooks/04_vgae_training.ipynb
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dsm_lite._checks import renamed
+from dsm_lite._io import atomic_write
+from dsm_lite.config import TrainConfig
+from dsm_lite.dr import DeformationRepresentation
+from dsm_lite.features import BandPipeline, make_representation
+from dsm_lite.mesh import Alignment
+from dsm_lite.model import MeshModel, build_network
+from dsm_lite.nn import VcConv, connectivity_hash
+from dsm_lite.spectral import SpectralBasis
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
+           "run_state", "model_from_checkpoint", "load_model", "shipped_checkpoint", "save_shipped", "export_model",
+           "pipeline_state", "pipeline_from_state", "representation_state", "representation_from_state",
+           "save_history", "load_history"]
+
+CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, corrupt, truncated, or for other data."""
+
+
+# --------------------------------------------------------------------------------------------
+# files
+
+
+def save_checkpoint(path, state: dict) -> Path:
+    """Write a checkpoint dict atomically (temporary file, then rename)."""
+    def write(f):
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        f.write(buffer.getvalue())
+    return atomic_write(path, write)
+
+
+def load_checkpoint(path) -> dict:
+    """A checkpoint's dict, read without unpickling code.
+
+    Raises
+    ------
+    FileNotFoundError
+        For no file at ``path``.
+    CheckpointError
+        For a file that is not a dsm_lite checkpoint of this version (corrupt, truncated, foreign).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:   # torch raises several types for truncated or foreign files
+        raise CheckpointError(f"could not read {path} as a dsm_lite checkpoint (corrupt or truncated?): "
+                              f"{type(err).__name__}: {err}") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a dsm_lite checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {state.get('version')}, this dsm_lite reads "
+                              f"version {CHECKPOINT_VERSION}")
+    return state
+
+
+def run_state(cfg: TrainConfig, pipeline: BandPipeline, representation, alignment: Alignment) -> dict:
+    """What every checkpoint of a run holds besides its epoch's state (the module's table)."""
+    return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": cfg.to_dict(),
+            "faces_hash": connectivity_hash(pipeline.faces), "pipeline": pipeline_state(pipeline),
+            "representation": representation_state(representation),
+            "alignment": {"scale": float(alignment.scale), "mean": torch.from_numpy(alignment.mean)}}
+
+
+def save_history(out, history: list) -> Path:
+    """Write a run's loss history (one dict per epoch) as ``out/history.csv``, atomically."""
+    def write(f):
+        text = io.StringIO()
+        w = csv.DictWriter(text, fieldnames=list(history[0]))
+        w.writeheader()
+        w.writerows(history)
+        f.write(text.getvalue().encode())
+    return atomic_write(Path(out) / "history.csv", write)
+
+
+def load_history(source) -> dict:
+    """A loss history as {column: float array}.
+
+    ``source`` is a run directory (its ``history.csv``), a checkpoint file (shipped files too: each
+    carries the history of the run it came from) or a model loaded from one (``model.info``).
+    """
+    if isinstance(source, MeshModel):
+        rows = (getattr(source, "info", None) or {}).get("history")
+        if not rows:
+            raise ValueError("this model carries no training history (it was not loaded from a checkpoint)")
+    elif Path(source).is_file():
+        rows = load_checkpoint(source)["history"]
+    else:
+        with open(Path(source) / "history.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+# --------------------------------------------------------------------------------------------
+# the pipeline and the representation as tensors
+
+
+def pipeline_state(pipeline: BandPipeline) -> torch.Tensor:
+    """The pipeline's state arrays (:meth:`BandPipeline.state_arrays`) as ``.npz`` bytes in a uint8 tensor."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **pipeline.state_arrays())
+    return torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8)
+
+
+def pipeline_from_state(blob: torch.Tensor) -> BandPipeline:
+    """The pipeline of :func:`pipeline_state`'s bytes."""
+    with np.load(io.BytesIO(blob.numpy().tobytes()), allow_pickle=False) as arrays:
+        return BandPipeline.from_state_arrays({key: arrays[key] for key in arrays.files})
+
+
+def representation_state(rep) -> dict | None:
+    """A representation's name and state as tensors (None for None)."""
+    if rep is None:
+        return None
+    return {"name": rep.name, "state": {k: (torch.from_numpy(np.asarray(v)) if not isinstance(v, str) else v)
+                                        for k, v in rep.state_dict().items()}}
+
+
+def representation_from_state(state, dr: DeformationRepresentation, refine: int, weights):
+    """The representation of :func:`representation_state`, on the DR solver ``dr`` with vertex ``weights`` (n,)."""
+    if state is None:
+        return None
+    rep = make_representation(state["name"], dr=dr, refine=refine, weights=weights)
+    return rep.load_state_dict({k: (v.numpy() if torch.is_tensor(v) else v) for k, v in state["state"].items()})
+
+
+def _compact_pipeline(pipeline):
+    """A pipeline without its eigenvectors (rebuilt on load from the mean): for shipped files."""
+    arrays = {"mean": pipeline.mean, "faces": pipeline.faces, "eigenvalues": pipeline.basis.eigenvalues,
+              "refine": pipeline.refine, "normal_weight": pipeline.dr.normal_weight}
+    state = {k: (torch.from_numpy(np.asarray(v)) if isinstance(v, np.ndarray) else v) for k, v in arrays.items()}
+    state["low"] = representation_state(pipeline.low_rep)
+    state["high"] = representation_state(pipeline.high_rep)
+    return state
+
+
+def _pipeline_from_compact(state, path):
+    mean, faces = state["mean"].numpy(), state["faces"].numpy()
+    lam = state["eigenvalues"].numpy()
+    basis = SpectralBasis.from_mesh(mean, faces, lam.size)
+    if not np.allclose(basis.eigenvalues, lam, rtol=1e-7, atol=1e-9):
+        worst = int(np.argmax(np.abs(basis.eigenvalues - lam)))
+        raise CheckpointError(f"{path}: the eigenbasis rebuilt from the stored mean differs from the stored "
+                              f"one (eigenvalue {worst}: {basis.eigenvalues[worst]:.9g} vs {lam[worst]:.9g})")
+    dr = DeformationRepresentation(mean, faces, normal_weight=float(state["normal_weight"]))
+    refine = int(state["refine"])
+    low, high = (representation_from_state(state[band], dr, refine, basis.mass) for band in ("low", "high"))
+    return BandPipeline(mean, faces, basis, dr, low, high, refine)
+
+
+def _compact_parameters(net, params):
+    """float16 parameters with the padded (always zero) coefficient slots left out."""
+    masks = {f"{name}.coefficients": m.mask.bool().expand_as(m.coefficients)
+             for name, m in net.named_modules() if isinstance(m, VcConv)}
+    return {k: (v[masks[k]] if k in masks else v).half() if v.is_floating_point() else v
+            for k, v in params.items()}
+
+
+def _expand_parameters(net, params):
+    out = {}
+    for name, m in net.named_modules():
+        if isinstance(m, VcConv):
+            key = f"{name}.coefficients"
+            full = torch.zeros_like(m.coefficients)
+            full[m.mask.bool().expand_as(full)] = params[key].float()
+            out[key] = full
+    return {k: out.get(k, v.float() if v.is_floating_point() else v) for k, v in params.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# models
+
+
+def model_from_checkpoint(state: dict, path="the checkpoint", faces=None, which: str = "best") -> MeshModel:
+    """A :class:`~dsm_lite.model.MeshModel` from a checkpoint's dict (:func:`load_checkpoint`).
+
+    Parameters
+    ----------
+    state : dict
+    path : str or os.PathLike
+        Where it was read from, for messages.
+    faces : (m, 3) int array, optional
+        The connectivity of the data it will see; must equal the checkpoint's.
+    which : {"best", "last"}
+        For a run's checkpoint: the best-validation parameters or the latest.
+
+    Raises
+    ------
+    CheckpointError
+        For an incomplete checkpoint, or a connectivity other than ``faces``.
+    """
+    if which not in ("best", "last"):
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    missing = [k for k in ("config", "faces_hash", "alignment", "representation", "net") if k not in state]
+    shipped = "pipeline_compact" in state
+    if missing or not ("pipeline" in state or shipped):
+        raise CheckpointError(f"{path} is an incomplete dsm_lite checkpoint (missing {missing or ['pipeline']})")
+    try:
+        cfg = TrainConfig.from_dict(state["config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: its config is not a valid TrainConfig: {err}") from None
+    pipeline = _pipeline_from_compact(state["pipeline_compact"], path) if shipped else pipeline_from_state(state["pipeline"])
+    if connectivity_hash(pipeline.faces) != state["faces_hash"]:
+        raise CheckpointError(f"{path}: its pipeline's faces do not match its connectivity hash")
+    if faces is not None and connectivity_hash(faces) != state["faces_hash"]:
+        raise CheckpointError(f"{path} was trained on another connectivity ({pipeline.faces.shape[0]} "
+                              f"faces, hash {state['faces_hash'][:12]}...) than the faces given "
+                              f"({np.shape(faces)[0]} faces, hash {connectivity_hash(faces)[:12]}...)")
+    rep = representation_from_state(state["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
+    alignment = Alignment(np.zeros((0, 3, 3)), np.zeros((0, 3)), float(state["alignment"]["scale"]),
+                          state["alignment"]["mean"].numpy().astype(np.float64), 0)
+    net = build_network(cfg, pipeline, rep)
+    params = state["best"]["net"] if which == "best" and "best" in state else state["net"]
+    params = _expand_parameters(net, params) if shipped else params
+    try:
+        net.load_state_dict(params)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: its parameters do not fit the network its config describes: {err}") from None
+    model = MeshModel(net, pipeline, alignment, rep, cfg.to_dict())
+    model.info = {k: state.get(k) for k in ("epoch", "history", "metrics", "meta")}
+    return model
+
+
+def load_model(path, faces=None, which: str = "best") -> MeshModel:
+    """A :class:`~dsm_lite.model.MeshModel` from a checkpoint file: a run's ``best.pt`` or ``last.pt``,
+    or a shipped model file (:func:`model_from_checkpoint` of :func:`load_checkpoint`).
+
+    Raises
+    ------
+    FileNotFoundError, CheckpointError
+        For a missing, corrupt or truncated file, or a connectivity other than ``faces``.
+    """
+    return model_from_checkpoint(load_checkpoint(path), path, faces, which)
+
+
+def shipped_checkpoint(state: dict, model: MeshModel, *, meta=None, metrics=None) -> dict:
+    """The shipped form of a run's checkpoint ``state`` whose model is ``model``: float16, no eigenvectors.
+
+    Notes
+    -----
+    The parameters are stored in float16 with the padded coefficient slots left out (a quarter of
+    them), and the pipeline without its eigenvectors: loading rebuilds the eigenbasis from the
+    stored mean and checks it against the stored eigenvalues. Record ``metrics`` from the
+    *shipped* model (:func:`load_model` on the written file), since float16 rounding changes them
+    slightly.
+    """
+    shipped = {k: state[k] for k in ("format", "version", "faces_hash", "representation", "alignment", "config")}
+    shipped.update(epoch=state["epoch"], history=state["history"], pipeline_compact=_compact_pipeline(model.pipeline),
+                   net=_compact_parameters(model.net, state["best"]["net"] if "best" in state else state["net"]),
+                   meta=dict(meta or {}), metrics=dict(metrics or {}))
+    return shipped
+
+
+def save_shipped(dest, shipped: dict) -> Path:
+    """Write a shipped checkpoint to ``dest`` (.pt) and its config, epoch, meta and metrics beside it (.json)."""
+    dest = save_checkpoint(dest, shipped)
+    text = json.dumps({"config": shipped["config"], "epoch": shipped["epoch"], "meta": shipped["meta"],
+                       "metrics": shipped["metrics"]}, indent=2) + "\n"
+    atomic_write(Path(dest).with_suffix(".json"), lambda f: f.write(text.encode()))
+    return Path(dest)
+
+
+def export_model(run, dest, *, meta=None, metrics=None) -> Path:
+    """Write a run's best model (a run directory's ``best.pt``, or a checkpoint) as a shipped file
+    ``dest`` with a JSON beside it (:func:`shipped_checkpoint`, :func:`save_shipped`)."""
+    path = Path(run) / "best.pt" if Path(run).is_dir() else Path(run)
+    state = load_checkpoint(path)
+    return save_shipped(dest, shipped_checkpoint(state, model_from_checkpoint(state, path), meta=meta, metrics=metrics))
+
+
+__getattr__ = renamed(__name__, {"read_checkpoint": "dsm_lite.checkpoint.load_checkpoint(path)",
+                                 "read_history": "dsm_lite.checkpoint.load_history(source)"})

@@ -1,0 +1,176 @@
+"""Every setting of a training run in one dataclass, checked once; its help is the CLI's help.
+
+:class:`TrainConfig` is saved in every checkpoint (``config``) and in a run's ``config.json``.
+Each field carries its help text (``dataclasses.field(metadata={"help": ...})``): the class's
+docstring and the ``dsm-lite train`` options (:mod:`dsm_lite.cli`) are both generated from it, so
+they cannot drift apart. The feature pipeline's settings, which a folder's feature store records,
+come out of it as one frozen :class:`~dsm_lite.store.FeatureSettings` (:attr:`TrainConfig.feature_settings`).
+
+Used in: notebooks/04_vgae_training.ipynb
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+
+from dsm_lite._checks import check_int
+from dsm_lite.dr import DEFAULT_REFINE
+from dsm_lite.features import REPRESENTATIONS
+from dsm_lite.model import NETWORKS
+from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS
+from dsm_lite.store import FeatureSettings
+
+__all__ = ["TrainConfig", "NOISE", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
+
+NOISE = ("stream", "per_mesh")
+DEVICES = ("auto", "cpu", "cuda")
+#: Settings a resumed run may change: how long it trains, where and on how many threads, and where
+#: the feature store lies and how it is built (which does not change its contents).
+RESUME_MAY_CHANGE = ("epochs", "threads", "device", "features", "workers", "chunk")
+
+
+def _setting(default, help: str, type=None):
+    """A field with its help text (and, for a None default, the type of its command-line value)."""
+    return field(default=default, metadata={"help": help, "type": type})
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run; saved in each checkpoint.
+
+    Raises ``ValueError`` naming the setting and its value for anything out of range.
+    """
+
+    model: str = _setting("dsm", f"the network, one of {tuple(NETWORKS)}: 'dsm' (two conditioned VGAEs, low "
+                                 "and high band) or 'baseline' (one whole-mesh VGAE)")
+    gamma: float = _setting(1.0, "DSM's conditioning factor in [0, 1]: 1 = full mutual conditioning, 0 = none "
+                                 "(ignored by the baseline)")
+    representation: str = _setting("standardised_euclidean", f"the baseline's whole-mesh features, one of "
+                                   f"{tuple(REPRESENTATIONS)} (ignored by DSM, which uses standardised coordinates "
+                                   "for the low band and normalised DR for the high band)")
+    n_meshes: int = _setting(200, "meshes in the synthetic data set (people x expressions)")
+    n_expressions: int = _setting(5, "expressions per synthetic person (the first is neutral)")
+    n_vertices: int = _setting(3500, "the synthetic template's resolution")
+    data_seed: int = _setting(0, "seed of the synthetic data set: synthetic_faces(n_meshes, n_vertices, "
+                                 "data_seed, n_expressions)")
+    data: str | None = _setting(None, "a folder of OBJ/PLY/OFF meshes to train on instead of the synthetic faces "
+                                      "(DSM only), encoded once into a feature store; files in subfolders are "
+                                      "grouped into people by their first folder", type=str)
+    pattern: str = _setting("**/*", "glob pattern of the data's files, relative to the data folder")
+    features: str | None = _setting(None, "folder of the data's feature store (default: DATA/.dsm_lite_features), "
+                                          "reused by later runs with the same files and settings", type=str)
+    workers: int = _setting(0, "processes that build the feature store (0 = one per core, at most 8)")
+    chunk: int = _setting(64, "meshes per step while building the feature store")
+    split_seed: int = _setting(0, "seed of the by-person train/validation/test split")
+    split: tuple = _setting((0.85, 0.05, 0.10), "shares of the people in training, validation and test")
+    k: int | None = _setting(None, "eigenvectors in the low band (default: 4% of the vertices)", type=int)
+    refine: int = _setting(DEFAULT_REFINE, "DR refinement steps when decoding meshes")
+    epochs: int = _setting(100, "total epochs (when resuming: train on until this many)")
+    batch_size: int = _setting(16, "meshes per step")
+    lr: float = _setting(1e-4, "Adam's learning rate")
+    lr_decay: float = _setting(0.01, "the learning rate is multiplied by 1 - lr_decay after every epoch "
+                                     "(paper: 1%)")
+    betas: tuple = _setting((0.9, 0.999), "Adam's betas")
+    channels: tuple = _setting(PAPER_CHANNELS, "encoder output channels, the last the latent channels per band")
+    n_basis: int = _setting(PAPER_BASIS, "matrices in each layer's weight basis")
+    stride: int = _setting(2, "hierarchy stride (hops between centres)")
+    radius: int = _setting(2, "pool neighbourhood radius (hops)")
+    n_levels: int = _setting(4, "pooling levels")
+    n_latent: int = _setting(8, "latent vertices (the last level's centres; the paper's 8)")
+    seed: int = _setting(0, "seed of the weights, the shuffling and the sampling")
+    noise: str = _setting("stream", "where a step's random draws come from: 'stream', torch's random stream "
+                                    "(what the shipped models used), or 'per_mesh', each mesh's own generator "
+                                    "seeded by (seed, epoch, mesh), so that any number of processes gives the "
+                                    "same run")
+    device: str = _setting("auto", f"one of {DEVICES}")
+    threads: int = _setting(0, "torch CPU threads (0 = torch's default)")
+
+    def __post_init__(self):
+        for name, low in (("n_meshes", 1), ("n_expressions", 1), ("n_vertices", 1), ("data_seed", 0),
+                          ("split_seed", 0), ("refine", 0), ("epochs", 1), ("batch_size", 1), ("n_basis", 1),
+                          ("stride", 1), ("radius", 1), ("n_levels", 1), ("n_latent", 1), ("seed", 0),
+                          ("threads", 0), ("workers", 0), ("chunk", 1)):
+            check_int(getattr(self, name), name, low)
+        if self.k is not None:
+            check_int(self.k, "k", 1)
+        for name in ("gamma", "lr", "lr_decay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        for name in ("data", "features"):            # paths are stored as strings (JSON, checkpoints)
+            if isinstance(getattr(self, name), os.PathLike):
+                setattr(self, name, os.fspath(getattr(self, name)))
+        self.betas = tuple(float(b) for b in self.betas)
+        self.split = tuple(float(f) for f in self.split)
+        self.channels = tuple(check_int(c, "channels", 1) for c in self.channels)
+        if self.model not in NETWORKS:
+            raise ValueError(f"model must be one of {tuple(NETWORKS)}, got {self.model!r}")
+        checks = [
+            (0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma!r}"),
+            (self.representation in REPRESENTATIONS,
+             f"representation must be one of {tuple(REPRESENTATIONS)}, got {self.representation!r}"),
+            (self.lr > 0, f"lr must be positive, got {self.lr!r}"),
+            (0.0 <= self.lr_decay < 1.0, f"lr_decay must be in [0, 1), got {self.lr_decay!r}"),
+            (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
+             f"betas must be two numbers in [0, 1), got {self.betas!r}"),
+            (len(self.channels) == self.n_levels + 1,
+             f"channels must be {self.n_levels + 1} positive integers (n_levels + 1), got {self.channels!r}"),
+            (self.noise in NOISE, f"noise must be one of {NOISE}, got {self.noise!r}"),
+            (self.data is None or isinstance(self.data, str), f"data must be a folder's path or None, got {self.data!r}"),
+            (self.features is None or isinstance(self.features, str),
+             f"features must be a folder's path or None, got {self.features!r}"),
+            (self.data is None or NETWORKS[self.model].reads_band_features,
+             f"a folder data set (data={self.data!r}) trains DSM only: its feature store holds DSM's two bands"),
+            (self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+        self.feature_settings                        # checks pattern, k, refine and split
+
+    @property
+    def feature_settings(self) -> FeatureSettings:
+        """The feature pipeline's settings (what a feature store is built with and records)."""
+        return FeatureSettings(pattern=self.pattern, k=self.k, refine=self.refine, split=self.split,
+                               split_seed=self.split_seed)
+
+    def to_dict(self) -> dict:
+        """The settings as a JSON-ready dict (tuples as lists)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """A config from :meth:`to_dict`'s dict; ``ValueError`` naming unknown settings."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig settings {unknown}")
+        return cls(**d)
+
+
+def config_flags(cfg: TrainConfig) -> list:
+    """The ``dsm-lite train`` flags that reproduce ``cfg``: one string per setting that differs
+    from its default (``["--gamma 0.4", "--channels 8 8 8 4"]``)."""
+    default = TrainConfig()
+    flags = []
+    for f in dataclasses.fields(TrainConfig):
+        value = getattr(cfg, f.name)
+        if value != getattr(default, f.name):
+            shown = " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+            flags.append(f"--{f.name.replace('_', '-')} {shown}")
+    return flags
+
+
+def _attributes_section(cls) -> str:
+    lines = ["", "    Attributes", "    ----------"]
+    for f in dataclasses.fields(cls):
+        default = f"{f.default!r}"
+        lines += [f"    {f.name} : {f.type}, default {default}", f"        {f.metadata['help'][0].upper()}"
+                  f"{f.metadata['help'][1:]}."]
+    return "\n".join(lines) + "\n"
+
+
+TrainConfig.__doc__ += _attributes_section(TrainConfig)
