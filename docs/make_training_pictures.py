@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from dsm_lite.pretrained import PRETRAINED, PRETRAINED_DIR
-from dsm_lite.train import plot_history
+from dsm_lite.checkpoint import plot_history
 from dsm_lite.checkpoint import load_checkpoint
 
 shipped = {name: load_checkpoint(PRETRAINED_DIR / f"{name}.pt") for name in PRETRAINED}

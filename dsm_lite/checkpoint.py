@@ -51,7 +51,7 @@ from dsm_lite.spectral import SpectralBasis
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
            "run_state", "model_from_checkpoint", "load_model", "shipped_checkpoint", "save_shipped", "export_model",
            "pipeline_state", "pipeline_from_state", "representation_state", "representation_from_state",
-           "save_history", "load_history"]
+           "save_history", "load_history", "plot_history"]
 
 CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -135,6 +135,37 @@ def load_history(source) -> dict:
         with open(Path(source) / "history.csv", newline="") as f:
             rows = list(csv.DictReader(f))
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def plot_history(source, ax=None, title=None):
+    """Plot training and validation L1 per epoch (log scale); ``source`` as in :func:`load_history`.
+
+    Without ``ax``, a run directory's plot is saved as its ``losses.png``.
+    """
+    import matplotlib.pyplot as plt
+    h = load_history(source)
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+    bands = []                                      # one colour per band, solid training, dashed validation
+    for key in h:
+        if "_l1" in key:
+            band = key.split("_l1", 1)[1]
+            bands += [band] if band not in bands else []
+            style = "-" if key.startswith("train") else "--"
+            ax.plot(h["epoch"], h[key], style, color=f"C{bands.index(band)}", label=key.replace("_", " "))
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("L1 (de-normalised units)")
+    ax.legend(fontsize=8)
+    if title is None:
+        title = "" if isinstance(source, MeshModel) else Path(source).stem
+    ax.set_title(title)
+    if own and not isinstance(source, MeshModel) and Path(source).is_dir():
+        fig.tight_layout()
+        fig.savefig(Path(source) / "losses.png", dpi=110)
+        plt.close(fig)
+    return ax
 
 
 # --------------------------------------------------------------------------------------------

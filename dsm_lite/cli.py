@@ -171,7 +171,7 @@ def main(argv=None):
 
 
 def _ship(args, parser):
-    from dsm_lite.evaluation import DAME_SCALE, L1_SCALE
+    from dsm_lite.metrics import DAME_SCALE, L1_SCALE
     from dsm_lite.pretrained import PRETRAINED_DIR, ship
     dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
     try:

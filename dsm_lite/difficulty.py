@@ -26,10 +26,9 @@ import numpy as np
 from dsm_lite._checks import check_int, renamed
 from dsm_lite.datasets import FaceDataset, sample_identities, synthetic_faces, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
-from dsm_lite.evaluation import DAME_SCALE, L1_SCALE
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 from dsm_lite.linear import PCA
 from dsm_lite.mesh import align
-from dsm_lite.metrics import dame, l1_error
 from dsm_lite.spectral import SpectralBasis, default_k
 from dsm_lite.synthetic import (AGE, DETAIL_FACTORS, EXPRESSION_FACTORS, IDENTITY_FACTORS, JAW_MAX_ANGLE,
                                 SyntheticFaceModel)

@@ -6,7 +6,7 @@ The trainer (:func:`dsm_lite.train.train`) runs unchanged on one process or on m
 (one GPU per process, ``cuda:LOCAL_RANK``) and ``gloo`` on the CPU. Without those variables,
 nothing here touches torch.distributed.
 
-Every process walks the same global batches (:func:`dsm_lite.train._batches`); process ``r`` of
+Every process walks the same global batches (the trainer shuffles them by seed and epoch); process ``r`` of
 ``W`` takes the meshes ``r, r + W, r + 2W, ...`` of each (:func:`shard`), so the ranks' shards of
 a batch together are exactly that batch, whatever ``W`` is.
 

@@ -17,10 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from dsm_lite._checks import check_int, refuse_renamed_keywords, renamed
-from dsm_lite.evaluation import DAME_SCALE
+from dsm_lite.metrics import DAME_SCALE, dame_vertex_map
 from dsm_lite.linear import PCA
 from dsm_lite.mesh import as_real_array, validate_vertices
-from dsm_lite.metrics import dame_vertex_map
 from dsm_lite.model import MeshModel
 
 __all__ = ["EDITOR_REFINE", "EDITOR_ANDERSON", "encode", "decode", "reconstruction_frame",

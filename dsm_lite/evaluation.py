@@ -40,18 +40,14 @@ import numpy as np
 from dsm_lite._checks import check_int, renamed
 from dsm_lite._io import atomic_write
 from dsm_lite.linear import PCA
-from dsm_lite.metrics import dame, l1_error
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 
-__all__ = ["L1_SCALE", "DAME_SCALE", "Score", "score", "within_noise", "linear_references",
+__all__ = ["Score", "score", "within_noise", "linear_references",
            "paired_difference", "save_scores", "load_scores", "latent_size", "evaluate_model",
            "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
-
-#: The paper's units, for showing raw values: L1 is reported x 1e-3 and DAME x 1e-2, so a raw L1
-#: times ``L1_SCALE`` is the paper's number, and a raw DAME times ``DAME_SCALE``.
-L1_SCALE, DAME_SCALE = 1e3, 1e2
 
 __getattr__ = renamed(__name__, {
     "pca_model": "dsm_lite.linear.PCA(n_components).fit(X_train), then inverse_transform(transform(X))",

@@ -34,7 +34,14 @@ __all__ = [
     "DameMetric",
     "MASKING_MAX",
     "MASKING_Z",
+    "L1_SCALE",
+    "DAME_SCALE",
 ]
+
+#: The paper's units, for showing raw values: L1 is reported x 1e-3 and DAME x 1e-2, so a raw L1
+#: times ``L1_SCALE`` is the paper's number, and a raw DAME times ``DAME_SCALE``. The package keeps
+#: raw values; these scales are applied only where numbers are shown.
+L1_SCALE, DAME_SCALE = 1e3, 1e2
 
 #: Masking at a dihedral angle of ±π, relative to 1 on a flat edge.
 MASKING_MAX = 100.0 / np.pi

@@ -22,18 +22,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dsm_lite import distributed
+from dsm_lite import checkpoint, config, distributed
 from dsm_lite._checks import renamed
 from dsm_lite._io import atomic_write
-from dsm_lite.checkpoint import (load_checkpoint, load_history, pipeline_from_state, representation_from_state,
-                                 run_state, save_checkpoint, save_history)
-from dsm_lite.config import RESUME_MAY_CHANGE, TrainConfig
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import Alignment, align
-from dsm_lite.model import NETWORKS, MeshModel, build_network
+from dsm_lite.model import NETWORKS, build_network
 
-__all__ = ["train", "prepare_data", "split_datasets", "feature_store", "Data", "validation_loss", "plot_history"]
+__all__ = ["train", "prepare_data", "split_datasets", "feature_store", "Data", "validation_loss"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -53,7 +50,7 @@ class Data:
     people: dict = field(default_factory=dict)      # split name -> (B,) which person each mesh shows
 
 
-def split_datasets(cfg: TrainConfig) -> dict:
+def split_datasets(cfg: config.TrainConfig) -> dict:
     """A config's data set, split by person: ``{"train", "val", "test"} -> FaceDataset`` (raw poses,
     with their factors, people and generator), the meshes :func:`prepare_data` aligns."""
     ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
@@ -62,7 +59,7 @@ def split_datasets(cfg: TrainConfig) -> dict:
                     (ds.subset(index) for index in train_val_test_split(ds, cfg.split, seed=cfg.split_seed))))
 
 
-def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, representation=None, *,
+def prepare_data(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, representation=None, *,
                  features: bool = True, progress: bool = False) -> Data:
     """The data set of a config, split by person, aligned on the training people, with features.
 
@@ -93,7 +90,7 @@ def prepare_data(cfg: TrainConfig, pipeline: BandPipeline | None = None, represe
     return data
 
 
-def feature_store(cfg: TrainConfig, pipeline: BandPipeline | None = None, progress: bool = False):
+def feature_store(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, progress: bool = False):
     """The :class:`~dsm_lite.store.FeatureStore` of a config's folder data set (built if missing)."""
     from dsm_lite.store import open_store
     store = cfg.features or str(Path(cfg.data) / ".dsm_lite_features")
@@ -118,7 +115,7 @@ def _folder_data(cfg, pipeline, features, progress):
 # the loop
 
 
-def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True, log=print):
+def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool = True, log=print):
     """Train a model, checkpointing after every epoch; returns the run's :class:`MeshModel` (best).
 
     The same call trains on one process or, started by ``torchrun``, on several
@@ -179,8 +176,8 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
         distributed.barrier(context)           # the last checkpoint is written before any rank returns
         if not context.main:
             return None
-        plot_history(out)
-        return _best_model(out)
+        checkpoint.plot_history(out)
+        return checkpoint.load_model(out / "best.pt")
     finally:
         distributed.stop(context)
 
@@ -189,7 +186,7 @@ def train(cfg: TrainConfig, out, *, resume: bool = False, progress: bool = True,
 class _Run:
     """A run on this process: its settings and data, the network and its optimisers, and its state."""
 
-    cfg: TrainConfig
+    cfg: config.TrainConfig
     out: Path
     data: "Data"
     context: distributed.Context
@@ -307,7 +304,7 @@ def _save(run: _Run, epoch: int):
     if not run.context.main:
         return
     _write_best(run)
-    save_checkpoint(run.out / "last.pt", dict(
+    checkpoint.save_checkpoint(run.out / "last.pt", dict(
         run.static, epoch=epoch, history=run.history, best=run.best,
         net={k: v.detach().cpu() for k, v in run.net.state_dict().items()},
         optimisers={k: o.state_dict() for k, o in run.opts.items()},
@@ -316,14 +313,9 @@ def _save(run: _Run, epoch: int):
 
 
 def _write_best(run: _Run):
-    save_checkpoint(run.out / "best.pt", dict(run.static, epoch=run.best["epoch"], history=run.history,
+    checkpoint.save_checkpoint(run.out / "best.pt", dict(run.static, epoch=run.best["epoch"], history=run.history,
                                               best=run.best, net=run.best["net"]))
-    save_history(run.out, run.history)
-
-
-def _best_model(out):
-    from dsm_lite.checkpoint import load_model
-    return load_model(out / "best.pt")
+    checkpoint.save_history(run.out, run.history)
 
 
 def _setup(cfg, out, resume, progress=False):
@@ -333,13 +325,13 @@ def _setup(cfg, out, resume, progress=False):
         return None, prepare_data(cfg, progress=progress)
     if not resume:
         raise ValueError(f"{out} already holds a run; pass resume=True (--resume) to continue it")
-    state = load_checkpoint(last)
-    mine, theirs = cfg.to_dict(), TrainConfig.from_dict(state["config"]).to_dict()
-    diff = {k: (theirs[k], mine[k]) for k in mine if k not in RESUME_MAY_CHANGE and mine[k] != theirs[k]}
+    state = checkpoint.load_checkpoint(last)
+    mine, theirs = cfg.to_dict(), config.TrainConfig.from_dict(state["config"]).to_dict()
+    diff = {k: (theirs[k], mine[k]) for k in mine if k not in config.RESUME_MAY_CHANGE and mine[k] != theirs[k]}
     if diff:
         raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
-    pipeline = pipeline_from_state(state["pipeline"])
-    rep = representation_from_state(state["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
+    pipeline = checkpoint.pipeline_from_state(state["pipeline"])
+    rep = checkpoint.representation_from_state(state["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
     return state, prepare_data(cfg, pipeline, rep, progress=progress)
 
 
@@ -349,12 +341,12 @@ def _shared_setup(cfg, out, resume, context, progress=False):
     every checkpoint holds (:func:`dsm_lite.checkpoint.run_state`), is rank 0's alone."""
     if not context.active:
         state, data = _setup(cfg, out, resume, progress)
-        return state, data, run_state(cfg, data.pipeline, data.representation, data.alignment)
+        return state, data, checkpoint.run_state(cfg, data.pipeline, data.representation, data.alignment)
     payload, failure = None, None
     if context.main:
         try:
             state, data = _setup(cfg, out, resume, progress)
-            static = run_state(cfg, data.pipeline, data.representation, data.alignment)
+            static = checkpoint.run_state(cfg, data.pipeline, data.representation, data.alignment)
             payload = {"state": state, "pipeline": static["pipeline"], "representation": static["representation"],
                        "features": {name: data.features[name] for name in ("train", "val")}}
         except Exception as err:      # every rank must hear of it, or the others wait for ever
@@ -367,8 +359,8 @@ def _shared_setup(cfg, out, resume, context, progress=False):
         raise RuntimeError(f"rank 0 could not set up the run: {payload['error']}")
     if context.main:
         return state, data, static
-    pipeline = pipeline_from_state(payload["pipeline"])
-    rep = representation_from_state(payload["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
+    pipeline = checkpoint.pipeline_from_state(payload["pipeline"])
+    rep = checkpoint.representation_from_state(payload["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
     return payload["state"], Data(pipeline.faces, {}, None, pipeline, rep, features=payload["features"]), None
 
 
@@ -469,38 +461,6 @@ def validation_loss(net, features, device, batch_size=64, context=None) -> dict:
     return dict(zip(keys, (v / n for v in distributed.all_sum(totals.cpu().tolist(), context))))
 
 
-def plot_history(source, ax=None, title=None):
-    """Plot training and validation L1 per epoch (log scale); ``source`` as in
-    :func:`dsm_lite.checkpoint.load_history`.
-
-    Without ``ax``, a run directory's plot is saved as its ``losses.png``.
-    """
-    import matplotlib.pyplot as plt
-    h = load_history(source)
-    own = ax is None
-    if own:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-    bands = []                                      # one colour per band, solid training, dashed validation
-    for key in h:
-        if "_l1" in key:
-            band = key.split("_l1", 1)[1]
-            bands += [band] if band not in bands else []
-            style = "-" if key.startswith("train") else "--"
-            ax.plot(h["epoch"], h[key], style, color=f"C{bands.index(band)}", label=key.replace("_", " "))
-    ax.set_yscale("log")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("L1 (de-normalised units)")
-    ax.legend(fontsize=8)
-    if title is None:
-        title = "" if isinstance(source, MeshModel) else Path(source).stem
-    ax.set_title(title)
-    if own and not isinstance(source, MeshModel) and Path(source).is_dir():
-        fig.tight_layout()
-        fig.savefig(Path(source) / "losses.png", dpi=110)
-        plt.close(fig)
-    return ax
-
-
 __getattr__ = renamed(__name__, {
     "TrainConfig": "dsm_lite.config.TrainConfig", "RESUME_MAY_CHANGE": "dsm_lite.config.RESUME_MAY_CHANGE",
     "load_model": "dsm_lite.checkpoint.load_model", "export_model": "dsm_lite.checkpoint.export_model",
@@ -510,4 +470,5 @@ __getattr__ = renamed(__name__, {
     "unseen_meshes": "dsm_lite.pretrained.unseen_meshes", "UNSEEN_SEED": "dsm_lite.pretrained.UNSEEN_SEED",
     "build_net": "dsm_lite.model.build_network(cfg, pipeline, representation)",
     "evaluate": "dsm_lite.evaluation.evaluate_model(model, meshes, faces, people)",
+    "plot_history": "dsm_lite.checkpoint.plot_history",
 })

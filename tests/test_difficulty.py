@@ -7,9 +7,8 @@ import pytest
 import dsm_lite.difficulty as difficulty_module
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.difficulty import difficulty, family_deformations
-from dsm_lite.evaluation import DAME_SCALE, L1_SCALE
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame
 from dsm_lite.mesh import align
-from dsm_lite.metrics import dame
 from dsm_lite.synthetic import DETAIL_FACTORS
 
 

@@ -1,10 +1,9 @@
-"""load_pretrained, encode and decode: names, paths, aligned and raw meshes."""
+"""encode and decode: single and batched, aligned and raw meshes; the band edits and the editor."""
 
 import numpy as np
 import pytest
 from conftest import train_tiny
 
-from dsm_lite.pretrained import PRETRAINED, load_pretrained
 from dsm_lite.editing import decode, encode
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.train import prepare_data
@@ -13,19 +12,6 @@ from dsm_lite.train import prepare_data
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
     return train_tiny(tmp_path_factory.mktemp("run"))
-
-
-def test_unknown_names_list_the_shipped_ones():
-    with pytest.raises(FileNotFoundError, match="dsm-gamma1.0"):
-        load_pretrained("dsm-gamma0.7")
-
-
-@pytest.mark.parametrize("name", PRETRAINED)
-def test_a_missing_shipped_model_says_how_to_make_it(name, tmp_path, monkeypatch):
-    import dsm_lite.editing
-    monkeypatch.setattr(dsm_lite.editing, "PRETRAINED_DIR", tmp_path)     # an installation without the files
-    with pytest.raises(FileNotFoundError, match="Shipped models"):
-        load_pretrained(name)
 
 
 @pytest.mark.slow

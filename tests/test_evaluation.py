@@ -7,10 +7,11 @@ import pytest
 
 from dsm_lite.datasets import synthetic_faces
 import dsm_lite.evaluation as evaluation
-from dsm_lite.evaluation import (DAME_SCALE, L1_SCALE, ResultRow, Score, comparison_table, linear_references,
+from dsm_lite.evaluation import (ResultRow, Score, comparison_table, linear_references,
                                  load_results, load_scores, load_sweep, markdown_table, paired_difference, pareto_front,
                                  pareto_models, plot_tradeoff, result_row, save_results, save_scores, score, verdict,
                                  within_noise)
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE
 from dsm_lite.linear import PCA
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align

@@ -7,12 +7,12 @@ import pytest
 import torch
 
 import dsm_lite.train as train_mod
+from dsm_lite.checkpoint import CheckpointError, load_history, load_model, plot_history
 from dsm_lite.cli import main
+from dsm_lite.config import TrainConfig
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.model import MeshModel
-from dsm_lite.checkpoint import CheckpointError, load_history, load_model
-from dsm_lite.config import TrainConfig
-from dsm_lite.train import plot_history, prepare_data, train
+from dsm_lite.train import prepare_data, train
 
 # a tiny model on a small mesh: 12 people x 2 expressions, 600 vertices, three levels
 TINY = dict(n_meshes=24, n_expressions=2, n_vertices=600, split=(0.6, 0.2, 0.2), n_levels=3,
