@@ -28,7 +28,7 @@ lab: install
 	$(BIN)/jupyter lab --ServerApp.ip=127.0.0.1 --ServerApp.root_dir=notebooks $(ALLOW_ROOT)
 
 test: install
-	$(BIN)/python -m pytest $(NBVAL) tests notebooks
+	$(BIN)/python -m pytest --durations=25 $(NBVAL) tests notebooks
 
 test-fast: install
 	$(BIN)/python -m pytest -m "not slow" tests

@@ -12,7 +12,8 @@ Decoding inverts both and assembles ``P' = (I - X) P'_high + X P'_low``.
 Two layers live here:
 
 * Representations with one small interface, ``fit(P_train) -> self``, ``forward(P) -> features``,
-  ``inverse(features) -> P``, ``state_dict()`` / ``load_state_dict(state)``: :class:`Euclidean`
+  ``inverse(features, refine=None, anderson=0) -> P``, ``feature_scale``, ``state_dict()`` /
+  ``load_state_dict(state)``: :class:`Euclidean`
   (identity), :class:`StandardisedEuclidean`, :class:`DRFeatures` (raw DR) and
   :class:`NormalisedDR`. They also serve the whole-mesh baselines of the paper's Table 3.
 * :class:`BandPipeline`, fitted on a training split: the mean, the eigenbasis on the mean, the DR
@@ -641,10 +642,10 @@ class BandPipeline:
         P = _check_stack(P_train, None, 3, "P_train")
         if P.ndim != 3 or P.shape[0] < 1:
             raise ValueError(f"P_train must have shape (B, n, 3) with B >= 1, got {P.shape}")
-        if low not in ("standardised_euclidean", "euclidean"):
-            raise ValueError(f"the low band needs a Euclidean representation ('standardised_euclidean' "
-                             f"or 'euclidean': it holds the mesh's translation, which DR cannot "
-                             f"encode), got low={low!r}")
+        if low in REPRESENTATIONS and not REPRESENTATIONS[low].keeps_translation:
+            euclidean = [name for name, rep in REPRESENTATIONS.items() if rep.keeps_translation]
+            raise ValueError(f"the low band needs a Euclidean representation ({' or '.join(map(repr, euclidean))}: "
+                             f"it holds the mesh's translation, which DR cannot encode), got low={low!r}")
         refine = _check_refine(refine)
         mean, faces = validate_mesh(P.mean(axis=0), faces, check_winding=True)
         n = mean.shape[0]
