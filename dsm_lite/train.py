@@ -314,7 +314,7 @@ def _save(run: _Run, epoch: int):
 
 def _write_best(run: _Run):
     checkpoint.save_checkpoint(run.out / "best.pt", dict(run.static, epoch=run.best["epoch"], history=run.history,
-                                              best=run.best, net=run.best["net"]))
+                                                         best=run.best, net=run.best["net"]))
     checkpoint.save_history(run.out, run.history)
 
 
