@@ -610,7 +610,7 @@ def _scores_path(out, name):
 
 
 def _config(name, epochs, n_meshes, threads, shared):
-    from dsm_lite.train import TrainConfig
+    from dsm_lite.config import TrainConfig
     settings = dict(EVALUATION_MODELS[name])
     fraction = settings.pop("k_fraction", None)
     cfg = TrainConfig(**{"n_meshes": n_meshes, "lr": 1e-3, "epochs": epochs, "threads": threads, **shared, **settings})
@@ -662,7 +662,8 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     """
     import time
 
-    from dsm_lite.train import load_model, prepare_data, read_history, train
+    from dsm_lite.checkpoint import load_history, load_model
+    from dsm_lite.train import prepare_data, train
     out = Path(out)
     shared = dict(config or {})
     epochs = check_int(epochs, "epochs", 1)
@@ -699,7 +700,7 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
             model = load_model(out / name / "best.pt")
             data = prepare_data(cfg, model.pipeline, model.representation, features=False)
             # every epoch's time from the run's history (across interrupted calls), then the scoring's
-            wall = float(np.sum(read_history(out / name)["seconds"]))
+            wall = float(np.sum(load_history(out / name)["seconds"]))
             results = evaluate_model(model, {split: data.meshes[split] for split in ("train", *splits)}, data.faces,
                                      data.people)
             scores = {split: results[split]["model"] for split in splits}
