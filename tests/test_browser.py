@@ -7,8 +7,8 @@ appended to the copy that Lab runs is run again after a slider move, to read fro
 move did to the mesh's bands.  Skipped when Chromium is missing, unless ``DSM_REQUIRE_BROWSER=1``.
 """
 
+import ast
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -152,20 +152,91 @@ def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, la
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
+def _stored(node):
+    """Names bound anywhere inside ``node``: stores, deletions, imports, definitions, arguments."""
+    out = set()
+    for n in ast.walk(node):
+        if isinstance(n, ast.Name) and isinstance(n.ctx, (ast.Store, ast.Del)):
+            out.add(n.id)
+        elif isinstance(n, (ast.Import, ast.ImportFrom)):
+            out |= {(a.asname or a.name).split(".")[0] for a in n.names}
+        elif isinstance(n, (ast.FunctionDef, ast.ClassDef)):
+            out.add(n.name)
+        elif isinstance(n, ast.arg):
+            out.add(n.arg)
+    return out
+
+
+def _names(source):
+    """(names a code cell defines, names it reads from earlier cells), by its syntax tree (IPython
+    magics masked), statement by statement: a name the cell bound before reading it is its own.
+
+    A name stored into (``d[k] = v``, ``obj.x = v``) counts as read and defined: the cell changes an
+    object an earlier cell made.
+    """
+    lines = ["pass" if line.lstrip().startswith(("%", "!")) else line for line in source.split("\n")]
+    defined, read = set(), set()
+    for statement in ast.parse("\n".join(lines)).body:
+        loads = {n.id for n in ast.walk(statement) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
+        changed = set()
+        for n in ast.walk(statement):
+            if isinstance(n, (ast.Subscript, ast.Attribute)) and isinstance(n.ctx, ast.Store):
+                while isinstance(n, (ast.Subscript, ast.Attribute)):
+                    n = n.value
+                if isinstance(n, ast.Name):
+                    changed.add(n.id)
+        loads |= changed
+        if isinstance(statement, (ast.Assign, ast.AugAssign, ast.AnnAssign)):
+            own = _stored(statement.value) if statement.value is not None else set()   # comprehensions, lambdas
+            binds = _stored(statement)
+            if isinstance(statement, ast.AugAssign):
+                loads |= binds
+        else:
+            own = binds = _stored(statement)
+        read |= loads - defined - own
+        defined |= binds | changed
+    return defined, read
+
+
+def cells_for_live_views(nb, extra_cells=()):
+    """A copy of notebook ``nb`` with the code cells its live views need, and ``extra_cells`` appended.
+
+    Kept: the first code cell (the set-up), every cell whose stored outputs hold a widget view, the
+    extra cells, and, transitively, the latest earlier cell that defines each name a kept cell reads;
+    markdown cells stay as they are. What a live view needs runs in Lab as it runs in the notebook;
+    the rest of the lesson (training runs, tables) is nbval's to execute, once.
+    """
+    nb = nbformat.from_dict(json.loads(json.dumps(nb)))
+    nb.cells += [nbformat.v4.new_code_cell(source) for source in extra_cells]
+    code = [i for i, c in enumerate(nb.cells) if c.cell_type == "code"]
+    names = {i: _names(nb.cells[i].source) for i in code}
+    wanted = [code[0]] + [i for i in code if any(WIDGET_VIEW in o.get("data", {}) for o in nb.cells[i].get("outputs", []))]
+    wanted += code[len(code) - len(extra_cells):] if extra_cells else []
+    keep, todo = set(), list(wanted)
+    while todo:
+        i = todo.pop()
+        if i in keep:
+            continue
+        keep.add(i)
+        for name in names[i][1]:
+            earlier = [j for j in code if j < i and name in names[j][0]]
+            if earlier:
+                todo.append(earlier[-1])
+    nb.cells = [c for i, c in enumerate(nb.cells) if c.cell_type != "code" or i in keep]
+    return nb
+
+
 def run_project_notebook(page, lab, name, n_views, timeout, extra_cells=()):
-    """Copy ``notebooks/<name>`` into the server's root, run it in Lab, return its live views.
+    """Copy the cells of ``notebooks/<name>`` that its live views need into the server's root, run
+    them in Lab, return the live views.
 
     ``extra_cells`` are code cells appended to the copy (probes the test runs again later; the
-    project's notebook itself is not touched). Each returned canvas has been scrolled into view
-    and has drawn: element screenshots only see what is scrolled into view, and a canvas may need
-    a frame to draw after being shown.
+    project's notebook itself is not touched); see :func:`cells_for_live_views` for what is kept.
+    Each returned canvas has been scrolled into view and has drawn: element screenshots only see
+    what is scrolled into view, and a canvas may need a frame to draw after being shown.
     """
-    if extra_cells:
-        nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-        nb.cells += [nbformat.v4.new_code_cell(source) for source in extra_cells]
-        nbformat.write(nb, lab.root_dir / name)
-    else:
-        shutil.copy(NOTEBOOKS / name, lab.root_dir)
+    nbformat.write(cells_for_live_views(nbformat.read(NOTEBOOKS / name, as_version=4), extra_cells),
+                   lab.root_dir / name)
     run_notebook_in_lab(page, lab.base_url, lab.token, name, timeout=timeout)
     canvases = widget_canvases(page, expected=n_views)
     assert canvases.count() == n_views, f"{name} should have {n_views} live views"
@@ -469,3 +540,13 @@ def test_notebook_07_beta_slider_mixes_the_shape_in_jupyterlab(jupyter_lab, lab_
         assert state["high_share"] < 0.1, f"the high band's share of a low-band mix: {state['high_share']:.3f}"
         view.scroll_into_view_if_needed()
         keep_picture(wait_for_drawing(view, min_fraction=0.2), tmp_path / "07_beta_0.png")
+
+
+def test_a_live_view_keeps_the_cells_it_reads_and_drops_the_rest():
+    cells = ["%config X\nimport numpy as np", "a = np.ones(3)\nunused = 1", "trained = slow()", "b = a * 2",
+             "b[0] = 5", "view(b)", "print(trained)"]
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("# title")]
+                                  + [nbformat.v4.new_code_cell(c) for c in cells])
+    nb.cells[6].outputs = [nbformat.v4.new_output("display_data", data={WIDGET_VIEW: {}})]
+    kept = cells_for_live_views(nb, extra_cells=["probe(a)"])
+    assert [c.source for c in kept.cells] == ["# title", cells[0], cells[1], cells[3], cells[4], cells[5], "probe(a)"]

@@ -84,7 +84,8 @@ def test_two_gloo_processes_give_the_parameters_of_one(tmp_path, gamma):
     last step alone puts them 9e-4 apart; with torch's stream (a stream per rank) the samples differ.
     """
     cfg = TrainConfig(**TINY, gamma=gamma, noise="per_mesh")
-    one = _run(cfg, tmp_path / "one", 1)
+    train(cfg, tmp_path / "one", progress=False)                  # one process, no process group, in this one
+    one = load_checkpoint(tmp_path / "one" / "last.pt")
     two = _run(cfg, tmp_path / "two", 2)
     assert _max_difference(one["net"], two["net"]) < 1e-5
     for key, value in one["history"][0].items():
