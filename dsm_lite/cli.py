@@ -196,8 +196,10 @@ def _evaluate(path, json_path):
     scores = evaluate_model(model, data.meshes, data.faces, data.people)
     print(f"{path}\n\n" + evaluation_markdown(scores, latent_size(model)), end="")
     if json_path:
+        from dsm_lite._io import atomic_write
         record = {split: {method: s.summary() for method, s in row.items()} for split, row in scores.items()}
-        Path(json_path).write_text(json.dumps(record, indent=2) + "\n")
+        text = json.dumps(record, indent=2) + "\n"
+        atomic_write(json_path, lambda f: f.write(text.encode()))
     return 0
 
 

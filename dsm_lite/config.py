@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import textwrap
 from dataclasses import dataclass, field
 
 from dsm_lite._checks import check_int
@@ -165,11 +166,12 @@ def config_flags(cfg: TrainConfig) -> list:
 
 
 def _attributes_section(cls) -> str:
+    """The numpydoc Attributes section of ``cls``, from each field's type, default and help."""
     lines = ["", "    Attributes", "    ----------"]
     for f in dataclasses.fields(cls):
-        default = f"{f.default!r}"
-        lines += [f"    {f.name} : {f.type}, default {default}", f"        {f.metadata['help'][0].upper()}"
-                  f"{f.metadata['help'][1:]}."]
+        text = f.metadata["help"][0].upper() + f.metadata["help"][1:] + "."
+        lines += [f"    {f.name} : {f.type}, default {f.default!r}"]
+        lines += textwrap.wrap(text, 100, initial_indent=" " * 8, subsequent_indent=" " * 8)
     return "\n".join(lines) + "\n"
 
 

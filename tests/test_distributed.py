@@ -1,6 +1,8 @@
 """Training on several processes: two gloo processes reproduce one process; resumption under DDP."""
 
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -40,6 +42,21 @@ def _run(cfg, out, nproc=2, *extra):
     return load_checkpoint(out / "last.pt")
 
 
+@pytest.fixture(scope="module")
+def shared_run(tmp_path_factory):
+    """``shared_run(cfg, nproc)``: (folder, last checkpoint) of a finished run, trained once per config
+    in this module and shared by its tests, which only read it (or copy it before going on)."""
+    runs, root = {}, tmp_path_factory.mktemp("shared")
+
+    def get(cfg, nproc=2):
+        key = (json.dumps(cfg.to_dict(), sort_keys=True), nproc)
+        if key not in runs:
+            out = root / f"run{len(runs)}"
+            runs[key] = out, _run(cfg, out, nproc)
+        return runs[key]
+    return get
+
+
 def _max_difference(a, b):
     return max(float((a[k] - b[k]).abs().max()) for k in a if a[k].is_floating_point())
 
@@ -76,7 +93,7 @@ def test_a_single_process_run_sets_up_no_process_group(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("gamma", [1.0, 0.5])
-def test_two_gloo_processes_give_the_parameters_of_one(tmp_path, gamma):
+def test_two_gloo_processes_give_the_parameters_of_one(tmp_path, gamma, shared_run):
     """Three steps at global batch 16 (8 per rank) equal one process at batch 16, to 1e-5.
 
     With per-mesh draws the codes' samples and (gamma < 1) the dropout masks do not depend on the
@@ -86,12 +103,12 @@ def test_two_gloo_processes_give_the_parameters_of_one(tmp_path, gamma):
     cfg = TrainConfig(**TINY, gamma=gamma, noise="per_mesh")
     train(cfg, tmp_path / "one", progress=False)                  # one process, no process group, in this one
     one = load_checkpoint(tmp_path / "one" / "last.pt")
-    two = _run(cfg, tmp_path / "two", 2)
+    _, two = shared_run(cfg)
     assert _max_difference(one["net"], two["net"]) < 1e-5
     for key, value in one["history"][0].items():
         if key.startswith("train_"):
             assert two["history"][0][key] == pytest.approx(value, rel=1e-5), key
-    stream = _run(TrainConfig(**TINY, gamma=gamma), tmp_path / "stream", 2)
+    _, stream = shared_run(TrainConfig(**TINY, gamma=gamma))
     assert _max_difference(one["net"], stream["net"]) > 1e-5
 
 
@@ -103,7 +120,8 @@ def test_two_processes_on_a_folder_read_the_feature_store_and_match_one(tmp_path
                       workers=1, noise="per_mesh", gamma=0.5)
     two = _run(cfg, tmp_path / "two", 2)
     assert (tmp_path / "store" / "manifest.json").is_file()
-    one = _run(cfg, tmp_path / "one", 1)
+    train(cfg, tmp_path / "one", progress=False)                  # one process, reading the same store
+    one = load_checkpoint(tmp_path / "one" / "last.pt")
     assert _max_difference(one["net"], two["net"]) < 1e-5
 
 
@@ -130,14 +148,15 @@ def test_two_process_run_killed_and_resumed_ends_where_an_uninterrupted_one_does
 
 
 @pytest.mark.slow
-def test_a_stream_run_resumes_only_on_as_many_processes(tmp_path):
-    cfg = TrainConfig(**TINY)
-    _run(cfg, tmp_path / "run", 2)
+def test_a_stream_run_resumes_only_on_as_many_processes(tmp_path, shared_run):
+    stream, _ = shared_run(TrainConfig(**TINY))
+    shutil.copytree(stream, tmp_path / "run")
     with pytest.raises(ValueError, match="trained on 2 with noise='stream'"):
         train(TrainConfig(**{**TINY, "epochs": 2}), tmp_path / "run", resume=True, progress=False)
     # per-mesh draws: a run started on two processes goes on on one, and ends where one would have
     per_mesh = dict(TINY, noise="per_mesh", epochs=2)
-    _run(TrainConfig(**{**per_mesh, "epochs": 1}), tmp_path / "per_mesh", 2)
+    started, _ = shared_run(TrainConfig(**{**per_mesh, "epochs": 1}))
+    shutil.copytree(started, tmp_path / "per_mesh")
     train(TrainConfig(**per_mesh), tmp_path / "per_mesh", resume=True, progress=False)
     train(TrainConfig(**per_mesh), tmp_path / "alone", progress=False)
     moved, alone = (load_checkpoint(tmp_path / name / "last.pt") for name in ("per_mesh", "alone"))

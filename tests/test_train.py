@@ -251,12 +251,18 @@ def test_config_values_out_of_range_are_named(bad, message):
         TrainConfig(**bad)
 
 
-def test_cli_help_names_every_setting(capsys):
+def test_cli_help_and_the_docstring_give_every_setting_s_own_help(capsys):
+    import dataclasses
     with pytest.raises(SystemExit):
         main(["train", "--help"])
-    text = capsys.readouterr().out
-    for flag in ("--gamma", "--model", "--resume", "--out", "--epochs", "--device", "--n-meshes"):
+    text = " ".join(capsys.readouterr().out.split())
+    doc = " ".join(TrainConfig.__doc__.split())
+    for flag in ("--resume", "--out", "--quiet", "--nproc"):
         assert flag in text
+    for f in dataclasses.fields(TrainConfig):
+        help_text = " ".join(f.metadata["help"].split())
+        assert f"--{f.name.replace('_', '-')}" in text and help_text in text, f.name
+        assert f"{f.name} : " in doc and help_text[1:] in doc, f.name
 
 
 @pytest.mark.slow
