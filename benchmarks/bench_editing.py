@@ -28,12 +28,11 @@ import numpy as np
 import torch
 
 import dsm_lite.dr as dr_module
+from dsm_lite.config import TrainConfig
 from dsm_lite.dr import DEFAULT_REFINE
 from dsm_lite.editing import EDITOR_ANDERSON, EDITOR_REFINE, decode, edit_band, encode, latent_unit
+from dsm_lite.model import MeshModel, build_network
 from dsm_lite.pretrained import load_pretrained
-from dsm_lite.model import MeshModel
-from dsm_lite.config import TrainConfig
-from dsm_lite.model import build_network
 from dsm_lite.train import prepare_data
 
 #: Anderson memory of the accelerated rows: on the 3,500-vertex faces' high band memory 3 and 2

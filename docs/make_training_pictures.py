@@ -10,9 +10,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from dsm_lite.checkpoint import load_checkpoint, plot_history
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE
 from dsm_lite.pretrained import PRETRAINED, PRETRAINED_DIR
-from dsm_lite.checkpoint import plot_history
-from dsm_lite.checkpoint import load_checkpoint
 
 shipped = {name: load_checkpoint(PRETRAINED_DIR / f"{name}.pt") for name in PRETRAINED}
 
@@ -27,7 +27,7 @@ fig.savefig("docs/training/shipped_curves.png", dpi=80)
 splits = ("train", "test", "unseen")
 print("| L1 ×10⁻³ / DAME ×10⁻² | epochs (kept) | " + " | ".join(splits) + " |")
 print("|---|---|" + "---|" * len(splits))
-cell = lambda r: f"{r['l1'] * 1e3:.2f} / {r['dame'] * 1e2:.2f}"
+cell = lambda r: f"{r['l1'] * L1_SCALE:.2f} / {r['dame'] * DAME_SCALE:.2f}"
 for name, state in shipped.items():
     m, meta = state["metrics"], state["meta"]
     print(f"| `{name}` | {meta['epochs_trained']} ({meta['best_epoch']}) | " + " | ".join(cell(m[s]["model"]) for s in splits) + " |")

@@ -4,8 +4,8 @@ Multi-frequency facial mesh processing: Laplacian eigenbases split a mesh's defo
 into frequency bands, each band gets its own representation, and two mutually conditioned
 variational graph autoencoders learn them.  See ``notebooks/`` for the guided tour.
 
-Module map, in layers: a module imports only from its own layer and those above it in this list
-(``tests/test_layers.py`` holds it, with the rules below).
+Module map, in layers: a module imports only from its own layer and the layers listed before it
+(lower ones; ``tests/test_layers.py`` holds it, with the rules below).
 
 =============  ==================================================================================
 geometry       ``mesh`` (validation, I/O, normals, alignment), ``laplacian`` (cotangent Laplacian,

@@ -45,7 +45,8 @@ def renamed(module: str, names: dict):
     ``"dsm_lite.checkpoint.load_model"``). Asking for an old name, as ``module.old`` or
     ``from module import old``, raises an :class:`ImportError` that names the replacement (an
     ``AttributeError`` would be turned into Python's generic "cannot import name" by the import
-    statement); any other unknown name raises the usual ``AttributeError``.
+    statement); any other unknown name raises the usual ``AttributeError``. So ``hasattr`` and
+    ``getattr(module, old, default)`` raise too, for an old name: asking for it is the mistake.
     """
     def __getattr__(name):
         if name in names:

@@ -172,11 +172,11 @@ def main(argv=None):
 
 def _ship(args, parser):
     from dsm_lite.metrics import DAME_SCALE, L1_SCALE
-    from dsm_lite.pretrained import PRETRAINED_DIR, ship
+    from dsm_lite.pretrained import PRETRAINED_DIR, FolderRunError, ship
     dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
     try:
         metrics = ship(args.run, dest)
-    except ValueError as err:
+    except FolderRunError as err:
         parser.error(str(err))
     test = metrics["test"]["model"]
     print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * L1_SCALE:.3f}e-3, "
@@ -188,7 +188,7 @@ def _evaluate(path, json_path):
     """``dsm-lite evaluate RUN``: the run's splits scored by :func:`dsm_lite.evaluation.evaluate_model`."""
     from dsm_lite.checkpoint import load_model
     from dsm_lite.config import TrainConfig
-    from dsm_lite.evaluation import evaluate_model, evaluation_markdown, latent_size
+    from dsm_lite.evaluation import evaluate_model, evaluation_markdown, latent_size, reference_size
     from dsm_lite.train import prepare_data
     path = path / "best.pt" if path.is_dir() else path
     model = load_model(path)
@@ -198,6 +198,7 @@ def _evaluate(path, json_path):
     if json_path:
         from dsm_lite._io import atomic_write
         record = {split: {method: s.summary() for method, s in row.items()} for split, row in scores.items()}
+        record["pca_components"] = reference_size(latent_size(model), None, len(data.meshes["train"]))
         text = json.dumps(record, indent=2) + "\n"
         atomic_write(json_path, lambda f: f.write(text.encode()))
     return 0

@@ -33,9 +33,9 @@ DEVICES = ("auto", "cpu", "cuda")
 RESUME_MAY_CHANGE = ("epochs", "threads", "device", "features", "workers", "chunk")
 
 
-def _setting(default, help: str, type=None):
-    """A field with its help text (and, for a None default, the type of its command-line value)."""
-    return field(default=default, metadata={"help": help, "type": type})
+def _setting(default, text: str, value_type=None):
+    """A field with its help ``text`` (and, for a None default, the type of its command-line value)."""
+    return field(default=default, metadata={"help": text, "type": value_type})
 
 
 @dataclass
@@ -59,15 +59,15 @@ class TrainConfig:
                                  "data_seed, n_expressions)")
     data: str | None = _setting(None, "a folder of OBJ/PLY/OFF meshes to train on instead of the synthetic faces "
                                       "(DSM only), encoded once into a feature store; files in subfolders are "
-                                      "grouped into people by their first folder", type=str)
+                                      "grouped into people by their first folder", value_type=str)
     pattern: str = _setting("**/*", "glob pattern of the data's files, relative to the data folder")
     features: str | None = _setting(None, "folder of the data's feature store (default: DATA/.dsm_lite_features), "
-                                          "reused by later runs with the same files and settings", type=str)
+                                          "reused by later runs with the same files and settings", value_type=str)
     workers: int = _setting(0, "processes that build the feature store (0 = one per core, at most 8)")
     chunk: int = _setting(64, "meshes per step while building the feature store")
     split_seed: int = _setting(0, "seed of the by-person train/validation/test split")
     split: tuple = _setting((0.85, 0.05, 0.10), "shares of the people in training, validation and test")
-    k: int | None = _setting(None, "eigenvectors in the low band (default: 4% of the vertices)", type=int)
+    k: int | None = _setting(None, "eigenvectors in the low band (default: 4% of the vertices)", value_type=int)
     refine: int = _setting(DEFAULT_REFINE, "DR refinement steps when decoding meshes")
     epochs: int = _setting(100, "total epochs (when resuming: train on until this many)")
     batch_size: int = _setting(16, "meshes per step")
@@ -94,9 +94,9 @@ class TrainConfig:
                           ("split_seed", 0), ("refine", 0), ("epochs", 1), ("batch_size", 1), ("n_basis", 1),
                           ("stride", 1), ("radius", 1), ("n_levels", 1), ("n_latent", 1), ("seed", 0),
                           ("threads", 0), ("workers", 0), ("chunk", 1)):
-            check_int(getattr(self, name), name, low)
+            setattr(self, name, check_int(getattr(self, name), name, low))   # plain ints: saved as JSON
         if self.k is not None:
-            check_int(self.k, "k", 1)
+            self.k = check_int(self.k, "k", 1)
         for name in ("gamma", "lr", "lr_decay"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):

@@ -43,7 +43,7 @@ from dsm_lite.linear import PCA
 from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 
 __all__ = ["Score", "score", "within_noise", "linear_references",
-           "paired_difference", "save_scores", "load_scores", "latent_size", "evaluate_model",
+           "paired_difference", "save_scores", "load_scores", "latent_size", "reference_size", "evaluate_model",
            "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
@@ -250,9 +250,9 @@ def latent_size(model) -> int:
     return int(sum(np.prod(code.shape[1:]) for code in model.encode(model.mean[None])))
 
 
-def _reference_size(latent, n_components, n_train):
+def reference_size(latent, n_components, n_train) -> int:
     """PCA's size in :func:`evaluate_model`: ``n_components``, or the ``latent`` size capped at what
-    ``n_train`` training meshes span."""
+    ``n_train`` training meshes span (``n_train - 1`` components)."""
     if n_components is None:
         return min(int(latent), n_train - 1)
     return check_int(n_components, "n_components", 1, n_train - 1)
@@ -304,7 +304,7 @@ def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, sp
     if len(train) < 2:
         raise ValueError(f"meshes must hold a 'train' split of at least 2 meshes (the references are fitted on it), "
                          f"got splits {sorted(meshes)} with {len(train)} training meshes")
-    pca = PCA(_reference_size(latent_size(model), n_components, len(train))).fit(train.reshape(len(train), -1))
+    pca = PCA(reference_size(latent_size(model), n_components, len(train))).fit(train.reshape(len(train), -1))
     unknown = sorted(set(splits or ()) - set(meshes))
     if unknown:
         raise ValueError(f"splits {unknown} are not among the meshes given ({sorted(meshes)})")
@@ -341,7 +341,7 @@ def evaluation_markdown(results: dict, latent: int, n_components: int | None = N
         --tables`` shows the comparison.
     """
     size = {"model": int(latent), "mean": 0,
-            "pca": _reference_size(latent, n_components, len(results["train"]["pca"]))}
+            "pca": reference_size(latent, n_components, len(results["train"]["pca"]))}
     rows = [result_row(method, split, s, size[method]) for split, methods in results.items()
             for method, s in methods.items()]
     return "\n\n".join(f"**{split} split**\n\n" + markdown_table(rows, split) for split in results) + "\n"
@@ -353,7 +353,9 @@ class ResultRow:
     provenance.
 
     ``n_people`` is the number of people the standard errors are taken over (0 in rows written
-    before they were; those errors are over the meshes).
+    before they were; those errors are over the meshes). ``units`` is ``"raw"``: rows written before
+    the package kept raw values held the paper's units and no ``units`` field, and
+    :func:`load_results` refuses them.
     """
 
     model: str
@@ -370,6 +372,7 @@ class ResultRow:
     epochs: int = 0
     wall_seconds: float = 0.0
     n_people: int = 0
+    units: str = "raw"
 
 
 def result_row(model: str, split: str, s: Score, latent_size: int, **provenance) -> ResultRow:
@@ -405,7 +408,12 @@ def load_results(path) -> list:
     path = _with(path, ".json")
     if not path.is_file():
         raise FileNotFoundError(f"no results file {path}")
-    return [ResultRow(**r) for r in json.loads(path.read_text())]
+    rows = json.loads(path.read_text())
+    old = [r.get("model") for r in rows if r.get("units") != "raw"]
+    if old:
+        raise ValueError(f"{path} holds rows in the paper's units (no units='raw': written by an older dsm_lite), "
+                         f"the first of model {old[0]!r}; score them again (remove the file and its .scores.npz)")
+    return [ResultRow(**r) for r in rows]
 
 
 def markdown_table(rows, split: str) -> str:
@@ -583,7 +591,7 @@ def results_markdown(out, reference: str = "pca-euclidean") -> str:
 # the whole comparison, trained and scored at one budget
 
 #: The networks of the comparison (paper Tables 3 and 4, the split k and the conditioning factor):
-#: name -> settings of :class:`dsm_lite.train.TrainConfig` beyond the shared ones. ``k_fraction``
+#: name -> settings of :class:`dsm_lite.config.TrainConfig` beyond the shared ones. ``k_fraction``
 #: sets ``k`` as a fraction of the vertex count.
 EVALUATION_MODELS = {
     "dsm": {"model": "dsm", "gamma": 1.0},
@@ -653,7 +661,7 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     splits : sequence of str
         The splits scored.
     config : dict, optional
-        Further :class:`~dsm_lite.train.TrainConfig` settings shared by every network (the tests
+        Further :class:`~dsm_lite.config.TrainConfig` settings shared by every network (the tests
         train tiny ones: ``n_vertices``, ``channels``, ...).
 
     Returns

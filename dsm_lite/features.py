@@ -167,6 +167,12 @@ class Representation:
         self._require_fitted()
         return _check_stack(features, self.n_vertices, self.n_channels, "features")
 
+    @classmethod
+    def make(cls, dr=None, refine=DEFAULT_REFINE, weights=None):
+        """An unfitted instance from the parts any representation may need (:func:`make_representation`):
+        the Euclidean ones need none of them."""
+        return cls()
+
     @property
     def feature_scale(self):
         """(c,) or (n, c) float64 array: one feature unit in the representation's raw units.
@@ -360,6 +366,13 @@ class DRFeatures(Representation):
         self.weights = w / w.sum()
         self._centroid = self.weights @ dr.vertices
 
+    @classmethod
+    def make(cls, dr=None, refine=DEFAULT_REFINE, weights=None):
+        """An unfitted instance on the DR solver ``dr``, which it needs (see :meth:`Representation.make`)."""
+        if dr is None:
+            raise ValueError(f"representation {cls.name!r} needs a DeformationRepresentation (dr=)")
+        return cls(dr, refine=refine, weights=weights)
+
     def fit(self, P_train):
         """Check the training meshes against the reference; see :meth:`Representation.fit`."""
         P = self._train_stack(P_train)
@@ -525,12 +538,7 @@ def make_representation(name, dr=None, refine=DEFAULT_REFINE, weights=None):
     """
     if name not in REPRESENTATIONS:
         raise ValueError(f"representation must be one of {sorted(REPRESENTATIONS)}, got {name!r}")
-    cls = REPRESENTATIONS[name]
-    if issubclass(cls, DRFeatures):
-        if dr is None:
-            raise ValueError(f"representation {name!r} needs a DeformationRepresentation (dr=)")
-        return cls(dr, refine=refine, weights=weights)
-    return cls()
+    return REPRESENTATIONS[name].make(dr, refine, weights)
 
 
 # --------------------------------------------------------------------------------------------
@@ -642,7 +650,10 @@ class BandPipeline:
         P = _check_stack(P_train, None, 3, "P_train")
         if P.ndim != 3 or P.shape[0] < 1:
             raise ValueError(f"P_train must have shape (B, n, 3) with B >= 1, got {P.shape}")
-        if low in REPRESENTATIONS and not REPRESENTATIONS[low].keeps_translation:
+        for band, name in (("low", low), ("high", high)):
+            if name not in REPRESENTATIONS:
+                raise ValueError(f"{band} must be one of {sorted(REPRESENTATIONS)}, got {name!r}")
+        if not REPRESENTATIONS[low].keeps_translation:
             euclidean = [name for name, rep in REPRESENTATIONS.items() if rep.keeps_translation]
             raise ValueError(f"the low band needs a Euclidean representation ({' or '.join(map(repr, euclidean))}: "
                              f"it holds the mesh's translation, which DR cannot encode), got low={low!r}")
@@ -932,6 +943,9 @@ class BandPipeline:
         missing = [key for key in _STATE_KEYS if key not in arrays]
         if missing:
             raise ValueError(f"a pipeline's state lacks {missing}")
+        if int(arrays["version"]) != _FILE_VERSION:
+            raise ValueError(f"a pipeline's state has format version {int(arrays['version'])}, this dsm_lite reads "
+                             f"version {_FILE_VERSION}")
         mean, stored_faces = arrays["mean"], arrays["faces"]
         if faces is not None:
             check_same_faces(faces, stored_faces, where)

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dsm_lite._checks import renamed
 from dsm_lite.features import BandPipeline, Representation, make_representation
 from dsm_lite.mesh import Alignment
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS, VGAE, Hierarchy, build_hierarchy, check_batch, kl_divergence
@@ -381,3 +382,7 @@ class MeshModel:
     def reconstruct(self, P, refine=None, anderson=0):
         """Encode and decode aligned meshes (B, n, 3) through the codes' means."""
         return self.decode(*self.encode(P), refine=refine, anderson=anderson)
+
+
+__getattr__ = renamed(__name__, {"network_inputs": "NETWORKS[cfg.model].inputs(pipeline, representation, P), "
+                                                   "or MeshModel.features(P)"})

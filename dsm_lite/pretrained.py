@@ -18,8 +18,8 @@ from dsm_lite.config import TrainConfig, config_flags
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.model import MeshModel
 
-__all__ = ["PRETRAINED", "PRETRAINED_DIR", "UNSEEN_SEED", "load_pretrained", "unseen_dataset", "unseen_meshes",
-           "shipped_metrics", "ship"]
+__all__ = ["PRETRAINED", "PRETRAINED_DIR", "UNSEEN_SEED", "FolderRunError", "load_pretrained", "unseen_dataset",
+           "unseen_meshes", "shipped_metrics", "ship"]
 
 #: Where the shipped models live (inside the package, so they install with it).
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -27,6 +27,10 @@ PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 PRETRAINED = ("dsm-gamma1.0", "dsm-gamma0.4", "baseline-euclidean-std")
 #: Generator seed of the faces no shipped model saw (neither in training nor in model selection).
 UNSEEN_SEED = 12345
+
+
+class FolderRunError(ValueError):
+    """A run trained on a folder of meshes given to :func:`ship`, which measures on synthetic people."""
 
 
 def load_pretrained(name: str) -> MeshModel:
@@ -71,15 +75,17 @@ def unseen_meshes(model: MeshModel, n_meshes: int = 100):
 def shipped_metrics(model: MeshModel, cfg: TrainConfig, splits=None) -> dict:
     """What a shipped file records: ``{split: {method: {"l1", "l1_se", "dame", "dame_se"}}}``, raw
     units, for the run's splits and the unseen people (``splits``: a subset), beside the mean face and
-    PCA of the model's latent size (:func:`dsm_lite.evaluation.evaluate_model`)."""
-    from dsm_lite.evaluation import evaluate_model
+    PCA of the model's latent size (:func:`dsm_lite.evaluation.evaluate_model`), and
+    ``"pca_components"``, that PCA's size."""
+    from dsm_lite.evaluation import evaluate_model, latent_size, reference_size
     from dsm_lite.train import prepare_data
     data = prepare_data(cfg, model.pipeline, model.representation, features=False)
     unseen = unseen_dataset(model)
     meshes = {**data.meshes, "unseen": model.align(unseen.vertices)}
     people = {**data.people, "unseen": unseen.identity}
     scores = evaluate_model(model, meshes, data.faces, people, splits=splits)
-    return {split: {method: s.summary() for method, s in row.items()} for split, row in scores.items()}
+    metrics = {split: {method: s.summary() for method, s in row.items()} for split, row in scores.items()}
+    return metrics | {"pca_components": reference_size(latent_size(model), None, len(data.meshes["train"]))}
 
 
 def ship(run, dest, *, command: str | None = None, wall_seconds: float | None = None) -> dict:
@@ -92,14 +98,14 @@ def ship(run, dest, *, command: str | None = None, wall_seconds: float | None = 
 
     Raises
     ------
-    ValueError
+    FolderRunError
         For a run on a folder of meshes: its metrics are measured on unseen synthetic people.
     """
     path = Path(run) / "best.pt" if Path(run).is_dir() else Path(run)
     state = load_checkpoint(path)
     cfg = TrainConfig.from_dict(state["config"])
     if cfg.data is not None:
-        raise ValueError(f"{run} was trained on a folder ({cfg.data}); ship exports models trained on the synthetic "
+        raise FolderRunError(f"{run} was trained on a folder ({cfg.data}); ship exports models trained on the synthetic "
                          "faces (it measures them on unseen synthetic people); use its best.pt directly "
                          "(load_model, dsm-lite evaluate)")
     if command is None:

@@ -96,10 +96,10 @@ class FeatureSettings:
     def __post_init__(self):
         if not isinstance(self.pattern, str) or not self.pattern:
             raise ValueError(f"pattern must be a glob pattern, got {self.pattern!r}")
-        if self.k is not None:
-            check_int(self.k, "k", 1)
-        check_int(self.refine, "refine", 0)
-        check_int(self.split_seed, "split_seed", 0)
+        if self.k is not None:                       # plain ints kept: the manifest is JSON
+            object.__setattr__(self, "k", check_int(self.k, "k", 1))
+        object.__setattr__(self, "refine", check_int(self.refine, "refine", 0))
+        object.__setattr__(self, "split_seed", check_int(self.split_seed, "split_seed", 0))
         try:
             split = tuple(float(f) for f in self.split)
         except (TypeError, ValueError):

@@ -271,7 +271,7 @@ def _end_epoch(run: _Run, epoch: int, sums: dict, count: int, started: float) ->
         mine = {k: round(v / max(count, 1), 6) for k, v in zip(keys, local)}
         where = f" on rank(s) {bad}" if context.active else ""
         value = sum(mine[k] for k in run.opts) if context.rank in bad else "non-finite"
-        raise FloatingPointError(f"loss became {value}{where} at epoch {epoch} ({mine}); stopped, keeping the last good "
+        raise FloatingPointError(f"the epoch's mean loss became {value}{where} at epoch {epoch} ({mine}); stopped, keeping the last good "
                                  f"checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
     *totals, count = distributed.all_sum(local + [count], context)
     row = {"epoch": epoch, "lr": next(iter(run.opts.values())).param_groups[0]["lr"]}   # this epoch's rate
@@ -470,5 +470,7 @@ __getattr__ = renamed(__name__, {
     "unseen_meshes": "dsm_lite.pretrained.unseen_meshes", "UNSEEN_SEED": "dsm_lite.pretrained.UNSEEN_SEED",
     "build_net": "dsm_lite.model.build_network(cfg, pipeline, representation)",
     "evaluate": "dsm_lite.evaluation.evaluate_model(model, meshes, faces, people)",
-    "plot_history": "dsm_lite.checkpoint.plot_history",
+    "plot_history": "dsm_lite.checkpoint.plot_history", "NOISE": "dsm_lite.config.NOISE",
+    "MODELS": "dsm_lite.model.NETWORKS", "BASELINE_REPRESENTATIONS": "dsm_lite.features.REPRESENTATIONS",
+    "CHECKPOINT_FORMAT": "dsm_lite.checkpoint.CHECKPOINT_FORMAT", "CHECKPOINT_VERSION": "dsm_lite.checkpoint.CHECKPOINT_VERSION",
 })

@@ -152,29 +152,57 @@ def test_views_draw_and_a_slider_reshapes_the_mesh_in_jupyterlab(jupyter_lab, la
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-def _stored(node):
-    """Names bound anywhere inside ``node``: stores, deletions, imports, definitions, arguments."""
+def _local(statement):
+    """Names a statement binds for its own use: loop and ``with`` targets, comprehension variables,
+    the arguments and body names of functions and lambdas."""
     out = set()
-    for n in ast.walk(node):
+    for n in ast.walk(statement):
+        targets = []
+        if isinstance(n, (ast.For, ast.comprehension)):
+            targets = [n.target]
+        elif isinstance(n, ast.withitem) and n.optional_vars is not None:
+            targets = [n.optional_vars]
+        elif isinstance(n, (ast.FunctionDef, ast.Lambda)):
+            out |= {a.arg for a in ast.walk(n.args) if isinstance(a, ast.arg)}
+            if isinstance(n, ast.FunctionDef):
+                targets = [t for stmt in n.body for t in ast.walk(stmt) if isinstance(t, ast.Name)
+                           and isinstance(t.ctx, ast.Store)]
+        out |= {t.id for target in targets for t in ast.walk(target) if isinstance(t, ast.Name)}
+    return out
+
+
+def _bound(statement):
+    """Names a statement leaves bound in the notebook's namespace (comprehension variables and
+    function locals are not)."""
+    out = set()
+    for n in ast.walk(statement):
         if isinstance(n, ast.Name) and isinstance(n.ctx, (ast.Store, ast.Del)):
             out.add(n.id)
         elif isinstance(n, (ast.Import, ast.ImportFrom)):
             out |= {(a.asname or a.name).split(".")[0] for a in n.names}
         elif isinstance(n, (ast.FunctionDef, ast.ClassDef)):
             out.add(n.name)
-        elif isinstance(n, ast.arg):
-            out.add(n.arg)
-    return out
+    inner = set()
+    for n in ast.walk(statement):
+        if isinstance(n, ast.comprehension):
+            inner |= {t.id for t in ast.walk(n.target) if isinstance(t, ast.Name)}
+        elif isinstance(n, ast.FunctionDef):
+            inner |= {t.id for stmt in n.body for t in ast.walk(stmt) if isinstance(t, ast.Name)
+                      and isinstance(t.ctx, ast.Store)}
+    return out - inner
 
 
 def _names(source):
-    """(names a code cell defines, names it reads from earlier cells), by its syntax tree (IPython
-    magics masked), statement by statement: a name the cell bound before reading it is its own.
+    """(names a code cell defines, names it reads from earlier cells), by its syntax tree, statement
+    by statement: a name the cell bound before reading it is its own. ``%time`` lines count as
+    their statement, other IPython magics as nothing.
 
     A name stored into (``d[k] = v``, ``obj.x = v``) counts as read and defined: the cell changes an
-    object an earlier cell made.
+    object an earlier cell made. What a method call changes is not seen, and a cell that binds no
+    name (a print, a plot) is never needed by another.
     """
-    lines = ["pass" if line.lstrip().startswith(("%", "!")) else line for line in source.split("\n")]
+    lines = [line.lstrip()[len("%time "):] if line.lstrip().startswith("%time ")
+             else "pass" if line.lstrip().startswith(("%", "!")) else line for line in source.split("\n")]
     defined, read = set(), set()
     for statement in ast.parse("\n".join(lines)).body:
         loads = {n.id for n in ast.walk(statement) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
@@ -185,16 +213,8 @@ def _names(source):
                     n = n.value
                 if isinstance(n, ast.Name):
                     changed.add(n.id)
-        loads |= changed
-        if isinstance(statement, (ast.Assign, ast.AugAssign, ast.AnnAssign)):
-            own = _stored(statement.value) if statement.value is not None else set()   # comprehensions, lambdas
-            binds = _stored(statement)
-            if isinstance(statement, ast.AugAssign):
-                loads |= binds
-        else:
-            own = binds = _stored(statement)
-        read |= loads - defined - own
-        defined |= binds | changed
+        read |= (loads | changed) - defined - _local(statement)
+        defined |= _bound(statement) | changed
     return defined, read
 
 
@@ -540,6 +560,13 @@ def test_notebook_07_beta_slider_mixes_the_shape_in_jupyterlab(jupyter_lab, lab_
         assert state["high_share"] < 0.1, f"the high band's share of a low-band mix: {state['high_share']:.3f}"
         view.scroll_into_view_if_needed()
         keep_picture(wait_for_drawing(view, min_fraction=0.2), tmp_path / "07_beta_0.png")
+
+
+def test_a_cell_s_names_are_read_statement_by_statement():
+    assert _names("for P in stack:\n    P = smooth(P)\nif ok:\n    Q = align(Q)") == ({"P", "Q"}, {"stack", "smooth", "ok", "align", "Q"})
+    assert _names("squares = [x * x for x in xs]\nf = lambda y: y + z") == ({"squares", "f"}, {"xs", "z"})
+    assert _names("%time a = slow(b)\n%matplotlib inline") == ({"a"}, {"slow", "b"})
+    assert _names("a = a + 1\nd[k] = a") == ({"a", "d"}, {"a", "d", "k"})
 
 
 def test_a_live_view_keeps_the_cells_it_reads_and_drops_the_rest():

@@ -13,8 +13,8 @@ import torch
 from conftest import write_folder
 
 from dsm_lite import distributed
-from dsm_lite.config import TrainConfig
 from dsm_lite.checkpoint import load_checkpoint
+from dsm_lite.config import TrainConfig
 from dsm_lite.train import train
 
 # 15 people x 3 expressions, all in training: batches of 16 give three steps (16, 16, 13 meshes),

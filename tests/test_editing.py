@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from conftest import train_tiny
 
-from dsm_lite.editing import decode, encode
 from dsm_lite.datasets import synthetic_faces
+from dsm_lite.editing import decode, encode
 from dsm_lite.train import prepare_data
 
 

@@ -11,11 +11,10 @@ from dsm_lite.evaluation import (ResultRow, Score, comparison_table, linear_refe
                                  load_results, load_scores, load_sweep, markdown_table, paired_difference, pareto_front,
                                  pareto_models, plot_tradeoff, result_row, save_results, save_scores, score, verdict,
                                  within_noise)
-from dsm_lite.metrics import DAME_SCALE, L1_SCALE
-from dsm_lite.linear import PCA
 from dsm_lite.features import BandPipeline
+from dsm_lite.linear import PCA
 from dsm_lite.mesh import align
-from dsm_lite.metrics import dame, l1_error
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 
 
 @pytest.fixture(scope="module")
@@ -339,3 +338,13 @@ def test_group_means_and_pareto_models():
     assert pareto_models(rows, "test") == ["a", "b"]
     with pytest.raises(ValueError, match="no rows for split 'train'"):
         pareto_models(rows, "train")
+
+
+def test_results_in_the_paper_s_units_from_an_older_package_are_refused(tmp_path):
+    row = {"model": "dsm", "split": "test", "n_meshes": 2, "l1": 1.3, "l1_se": 0.1, "dame": 2.2, "dame_se": 0.2,
+           "latent_size": 64}
+    (tmp_path / "old.json").write_text(json.dumps([row]))
+    with pytest.raises(ValueError, match="old.json holds rows in the paper's units .* model 'dsm'"):
+        load_results(tmp_path / "old")
+    (tmp_path / "new.json").write_text(json.dumps([dict(row, units="raw")]))
+    assert load_results(tmp_path / "new")[0].l1 == 1.3

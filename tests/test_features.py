@@ -451,3 +451,12 @@ def test_bad_mesh_input(pipe, data):
         pipe.encode(P_test[..., :2])
     with pytest.raises(ValueError, match="refine must be an integer >= 0"):
         pipe.decode(*pipe.encode(P_test), refine=1.5)
+
+
+def test_a_pipeline_state_of_another_format_version_is_refused(pipe):
+    arrays = pipe.state_arrays()
+    assert BandPipeline.from_state_arrays(arrays).k == pipe.k
+    with pytest.raises(ValueError, match="format version 99, this dsm_lite reads version 1"):
+        BandPipeline.from_state_arrays({**arrays, "version": np.int64(99)})
+    with pytest.raises(ValueError, match=r"lacks \['eigenvectors'\]"):
+        BandPipeline.from_state_arrays({k: v for k, v in arrays.items() if k != "eigenvectors"})

@@ -10,13 +10,13 @@ import torch
 
 from conftest import write_folder
 
+from dsm_lite.checkpoint import load_checkpoint
+from dsm_lite.config import TrainConfig
 from dsm_lite.datasets import load_mesh_folder, train_val_test_split
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import align, save_mesh
 from dsm_lite.store import FeatureSettings, StoreMismatch, build_store, open_store, people_of, pipeline_hash
-from dsm_lite.config import TrainConfig
 from dsm_lite.train import prepare_data, train
-from dsm_lite.checkpoint import load_checkpoint
 
 SPLIT = (0.6, 0.2, 0.2)
 
@@ -226,3 +226,10 @@ def test_settings_are_checked_once_and_old_keywords_name_the_settings_object(fol
         open_store(tmp_path / "s", folder, split=SPLIT)
     with pytest.raises(TypeError, match="build_store: the keyword 'k' was renamed"):
         build_store(tmp_path / "s", folder, k=3)
+
+
+def test_settings_given_as_numpy_integers_are_kept_as_plain_ones_for_the_manifest():
+    settings = FeatureSettings(k=np.int64(12), split_seed=np.int64(3), refine=np.int64(2))
+    assert json.loads(json.dumps(settings.to_dict())) == {"pattern": "**/*", "k": 12, "refine": 2,
+                                                          "split": [0.85, 0.05, 0.1], "split_seed": 3}
+    assert all(type(v) is int for v in (settings.k, settings.split_seed, settings.refine))

@@ -169,30 +169,41 @@ np.save(sys.argv[3], model.reconstruct(np.load(sys.argv[2])))
 
 
 @pytest.mark.slow
-def test_a_checkpoint_rebuilds_the_model_in_a_fresh_process_and_holds_what_training_fitted(run, tmp_path):
+def test_a_checkpoint_rebuilds_the_network_training_kept_in_memory(tmp_path, monkeypatch):
+    """The model read back from best.pt, in this process and in a fresh one, reconstructs as the
+    network and pipeline that training held in memory at its best epoch (captured before any write)."""
+    import copy
     import subprocess
     import sys
+    import dsm_lite.train as train_mod
     from dsm_lite.datasets import train_val_test_split
     from dsm_lite.mesh import align
-    out, model = run
-    cfg = TrainConfig.from_dict(model.config)
-    # what training fitted, recomputed here from the data set: the aligned training mean
+    kept, real = {}, train_mod._end_epoch
+
+    def end_epoch(run, epoch, *args):
+        row = real(run, epoch, *args)
+        if run.best["epoch"] == epoch:                     # a new best: the network as it is now, in memory
+            kept.update(net=copy.deepcopy(run.net).eval(), data=run.data)
+        return row
+    monkeypatch.setattr(train_mod, "_end_epoch", end_epoch)
+    cfg = tiny(epochs=3)
+    train(cfg, tmp_path / "run", progress=False)
+    monkeypatch.undo()
+    data = kept["data"]
+    in_memory = MeshModel(kept["net"], data.pipeline, data.alignment, data.representation, cfg.to_dict())
+    loaded = load_model(tmp_path / "run" / "best.pt")
+    P = data.meshes["test"]
+    np.testing.assert_allclose(loaded.reconstruct(P), in_memory.reconstruct(P), atol=1e-12)
+    np.save(tmp_path / "P.npy", P)
+    subprocess.run([sys.executable, "-c", _FRESH_PROCESS, str(tmp_path / "run" / "best.pt"), str(tmp_path / "P.npy"),
+                    str(tmp_path / "rec.npy")], check=True)
+    np.testing.assert_allclose(np.load(tmp_path / "rec.npy"), in_memory.reconstruct(P), atol=1e-12)
+    # and the frame it was fitted in, recomputed here from the data set: the aligned training mean
     ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
                          n_expressions=cfg.n_expressions)
-    train_index, _, test_index = train_val_test_split(ds, cfg.split, seed=cfg.split_seed)
-    P_train, alignment = align(ds.vertices[train_index])
-    np.testing.assert_allclose(model.mean, P_train.mean(axis=0), atol=1e-12)
-    assert model.alignment.scale == pytest.approx(alignment.scale, rel=1e-12)
-    # the parameters are the checkpoint's own tensors, bit for bit
-    stored = torch.load(out / "best.pt", weights_only=True)["best"]["net"]
-    assert stored.keys() == model.net.state_dict().keys()
-    assert all(torch.equal(stored[k], v) for k, v in model.net.state_dict().items())
-    # and another process, which shares nothing with this one, reconstructs the same meshes
-    P = alignment.align_new(ds.vertices[test_index])[0]
-    np.save(tmp_path / "P.npy", P)
-    subprocess.run([sys.executable, "-c", _FRESH_PROCESS, str(out / "best.pt"), str(tmp_path / "P.npy"),
-                    str(tmp_path / "rec.npy")], check=True)
-    np.testing.assert_allclose(model.reconstruct(P), np.load(tmp_path / "rec.npy"), atol=1e-12)
+    P_train, alignment = align(ds.vertices[train_val_test_split(ds, cfg.split, seed=cfg.split_seed)[0]])
+    np.testing.assert_allclose(loaded.mean, P_train.mean(axis=0), atol=1e-12)
+    assert loaded.alignment.scale == pytest.approx(alignment.scale, rel=1e-12)
 
 
 @pytest.mark.slow
