@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -68,3 +70,22 @@ def refuse_renamed_keywords(kwargs: dict, names: dict, where: str) -> None:
         if key in names:
             raise TypeError(f"{where}: the keyword {key!r} was renamed {names[key]!r}")
         raise TypeError(f"{where} got an unexpected keyword argument {key!r}")
+
+
+def renamed_keywords(where: str | None = None, **names):
+    """Make a function refuse the old keyword spellings ``names`` (old -> new) of its arguments.
+
+    The check runs before the call binds its arguments, so ``dame(P_ref, P=x, F=faces)`` raises
+    the :func:`refuse_renamed_keywords` message naming ``P_rec`` rather than Python's "missing
+    required argument". ``where`` names the function in the message (its qualified name and ``()``
+    by default).
+    """
+    def decorate(fn):
+        label = where or f"{fn.__qualname__}()"
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            refuse_renamed_keywords({key: kwargs[key] for key in names if key in kwargs}, names, label)
+            return fn(*args, **kwargs)
+        return wrapper
+    return decorate

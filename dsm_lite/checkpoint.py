@@ -50,7 +50,7 @@ from dsm_lite.spectral import SpectralBasis
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
            "run_state", "model_from_checkpoint", "load_model", "shipped_checkpoint", "save_shipped", "export_model",
-           "pipeline_state", "pipeline_from_state", "representation_state", "representation_from_state",
+           "pipeline_state", "pipeline_from_state", "representation_state", "representation_from_state", "fitted_parts",
            "save_history", "load_history", "plot_history"]
 
 CHECKPOINT_FORMAT = "dsm_lite.checkpoint"
@@ -199,6 +199,13 @@ def representation_from_state(state, dr: DeformationRepresentation, refine: int,
         return None
     rep = make_representation(state["name"], dr=dr, refine=refine, weights=weights)
     return rep.load_state_dict({k: (v.numpy() if torch.is_tensor(v) else v) for k, v in state["state"].items()})
+
+
+def fitted_parts(state: dict, refine: int):
+    """(pipeline, representation) of a run's checkpoint ``state``, or of any dict with its
+    ``pipeline`` and ``representation`` entries (:func:`run_state`)."""
+    pipeline = pipeline_from_state(state["pipeline"])
+    return pipeline, representation_from_state(state["representation"], pipeline.dr, refine, pipeline.basis.mass)
 
 
 def _compact_pipeline(pipeline):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsm_lite._checks import check_int, refuse_renamed_keywords, renamed
+from dsm_lite._checks import check_int, renamed, renamed_keywords
 from dsm_lite.metrics import DAME_SCALE, dame_vertex_map
 from dsm_lite.linear import PCA
 from dsm_lite.mesh import as_real_array, validate_vertices
@@ -103,7 +103,7 @@ def reconstruction_frame(model: MeshModel, P, index, refine=None):
         The face, its reconstruction, and the reconstruction again (to carry the map).
     scalars : (3, n) float64 array
         Zero on the first two; on the third the per-vertex DAME of the reconstruction against the
-        face in the paper's units, x :data:`~dsm_lite.evaluation.DAME_SCALE`
+        face in the paper's units, x :data:`~dsm_lite.metrics.DAME_SCALE`
         (:func:`dsm_lite.metrics.dame_vertex_map`): what the live view colours.
 
     Used in: notebooks/04_vgae_training.ipynb (the live view's callback).
@@ -410,11 +410,8 @@ class FaceEditor:
     Used in: notebooks/05_multifrequency_editing.ipynb
     """
 
-    def __init__(self, models, meshes=None, training_meshes=None, n_directions=3, refine=None, face_names=None,
-                 anderson=0, **renamed_keywords):
-        refuse_renamed_keywords(renamed_keywords, {"faces": "meshes", "training_faces": "training_meshes"}, "FaceEditor")
-        if meshes is None or training_meshes is None:
-            raise TypeError("FaceEditor needs meshes (the starting faces) and training_meshes (for the directions)")
+    @renamed_keywords("FaceEditor", faces="meshes", training_faces="training_meshes")
+    def __init__(self, models, meshes, training_meshes, n_directions=3, refine=None, face_names=None, anderson=0):
         if not isinstance(models, dict) or not models:
             raise ValueError(f"models must be a non-empty dict name -> MeshModel, got {models!r}")
         for name, model in models.items():

@@ -304,10 +304,10 @@ def evaluate_model(model, meshes: dict, faces, people: dict | None = None, *, sp
     if len(train) < 2:
         raise ValueError(f"meshes must hold a 'train' split of at least 2 meshes (the references are fitted on it), "
                          f"got splits {sorted(meshes)} with {len(train)} training meshes")
-    pca = PCA(reference_size(latent_size(model), n_components, len(train))).fit(train.reshape(len(train), -1))
     unknown = sorted(set(splits or ()) - set(meshes))
     if unknown:
         raise ValueError(f"splits {unknown} are not among the meshes given ({sorted(meshes)})")
+    pca = PCA(reference_size(latent_size(model), n_components, len(train))).fit(train.reshape(len(train), -1))
     people = people or {}
     results = {}
     for split in (meshes if splits is None else splits):

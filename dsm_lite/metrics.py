@@ -17,12 +17,10 @@ descriptions of the metric and are kept here, in one place, so they can be check
 original paper.
 """
 
-import functools
-
 import numpy as np
 import scipy.sparse as sp
 
-from dsm_lite._checks import refuse_renamed_keywords
+from dsm_lite._checks import renamed_keywords
 from dsm_lite.mesh import check_consistent_winding, edge_keys, validate_faces, validate_vertices
 
 __all__ = [
@@ -50,24 +48,7 @@ MASKING_MAX = 100.0 / np.pi
 MASKING_Z = np.sqrt(np.log(MASKING_MAX)) / np.pi
 
 
-def _renamed_keywords(**names):
-    """Make a function refuse the old keyword spellings ``names`` (old -> new) of its arguments.
-
-    The check runs before the call binds its arguments, so ``dame(P_ref, P=x, F=faces)`` raises
-    the :func:`~dsm_lite._checks.refuse_renamed_keywords` message naming ``P_rec`` rather than
-    Python's "missing required argument".
-    """
-    def decorate(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            old = {key: kwargs[key] for key in names if key in kwargs}
-            refuse_renamed_keywords(old, names, f"{fn.__qualname__}()")
-            return fn(*args, **kwargs)
-        return wrapper
-    return decorate
-
-
-@_renamed_keywords(P="P_ref", Q="P_rec")
+@renamed_keywords(P="P_ref", Q="P_rec")
 def l1_error(P_ref, P_rec, reduce="mesh"):
     """Mean absolute coordinate difference between reconstructions and their references.
 
@@ -188,7 +169,7 @@ class DameMetric:
     Used in: notebooks/03_dr_features.ipynb
     """
 
-    @_renamed_keywords(F="faces")
+    @renamed_keywords(F="faces")
     def __init__(self, faces, n_vertices=None):
         faces = np.asarray(faces)
         if n_vertices is None:
@@ -307,7 +288,7 @@ class DameMetric:
                              f"{P_rec.shape}") from None
         return P_ref, P_rec, lead
 
-    @_renamed_keywords(P="P_rec")
+    @renamed_keywords(P="P_rec")
     def __call__(self, P_ref, P_rec):
         """DAME of the reconstructions ``P_rec`` against the references ``P_ref``.
 
@@ -331,7 +312,7 @@ class DameMetric:
             value[k] = err @ w / total if total > 0 else 0.0
         return float(value[0]) if lead == () else value.reshape(lead)
 
-    @_renamed_keywords(P="P_rec")
+    @renamed_keywords(P="P_rec")
     def edge_map(self, P_ref, P_rec):
         """Masked angle error per interior edge, :math:`|\\mathrm{wrap}(\\theta'_e - \\theta_e)|\\, m_e`.
 
@@ -348,7 +329,7 @@ class DameMetric:
             out[k] = err
         return out.reshape(lead + (len(self.edges),))
 
-    @_renamed_keywords(P="P_rec")
+    @renamed_keywords(P="P_rec")
     def vertex_map(self, P_ref, P_rec):
         """Area-weighted mean of the masked angle errors of the interior edges at each vertex.
 
@@ -393,7 +374,7 @@ def _n_vertices(P_ref):
 _OLD_KEYWORDS = {"P": "P_rec", "F": "faces"}
 
 
-@_renamed_keywords(**_OLD_KEYWORDS)
+@renamed_keywords(**_OLD_KEYWORDS)
 def dame(P_ref, P_rec, faces):
     """Dihedral Angle Mesh Error of reconstructions ``P_rec`` against references ``P_ref``.
 
@@ -420,7 +401,7 @@ def dame(P_ref, P_rec, faces):
     return _metric(faces, _n_vertices(P_ref))(P_ref, P_rec)
 
 
-@_renamed_keywords(**_OLD_KEYWORDS)
+@renamed_keywords(**_OLD_KEYWORDS)
 def dame_edge_map(P_ref, P_rec, faces):
     """Per-edge DAME terms, for pictures.
 
@@ -440,7 +421,7 @@ def dame_edge_map(P_ref, P_rec, faces):
     return metric.edges, metric.edge_map(P_ref, P_rec)
 
 
-@_renamed_keywords(**_OLD_KEYWORDS)
+@renamed_keywords(**_OLD_KEYWORDS)
 def dame_vertex_map(P_ref, P_rec, faces):
     """Per-vertex DAME density, for colouring a mesh.
 

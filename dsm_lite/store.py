@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dsm_lite._checks import check_int, refuse_renamed_keywords
+from dsm_lite._checks import check_int, renamed_keywords
 from dsm_lite._io import atomic_savez, atomic_write
 from dsm_lite.datasets import mesh_files, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
@@ -243,8 +243,9 @@ class FeatureStore:
         return self.alignment.scale * Q @ np.swapaxes(self.alignment.rotations[rows], -1, -2)
 
 
+@renamed_keywords("open_store", **_SETTINGS_KEYWORDS)
 def open_store(store, data, settings: FeatureSettings = FeatureSettings(), *, pipeline=None, workers=0, chunk=64,
-               verify=True, progress=True, log=print, **renamed) -> FeatureStore:
+               verify=True, progress=True, log=print) -> FeatureStore:
     """The feature store of a folder of meshes: reused if it matches, built if there is none.
 
     Parameters
@@ -274,7 +275,6 @@ def open_store(store, data, settings: FeatureSettings = FeatureSettings(), *, pi
         If ``store`` holds a complete store of other files (naming the first added, missing or
         changed one), other settings, or another pipeline than ``pipeline``.
     """
-    refuse_renamed_keywords(renamed, _SETTINGS_KEYWORDS, "open_store")
     store, data = Path(store), Path(data)
     files = mesh_files(data, settings.pattern)
     with _locked(store):
@@ -580,8 +580,9 @@ def _procrustes(staging, train, sizes, chunk, max_iter=100, tol=1e-13):
     return np.concatenate(rotations), scale, scale * total / len(train), iteration
 
 
+@renamed_keywords("build_store", **_SETTINGS_KEYWORDS)
 def build_store(store, data, settings: FeatureSettings = FeatureSettings(), *, pipeline=None, workers=0, chunk=64,
-                progress=True, **renamed) -> FeatureStore:
+                progress=True) -> FeatureStore:
     """Build the feature store of a folder of meshes (see the module's docstring and :func:`open_store`).
 
     Returns
@@ -594,7 +595,6 @@ def build_store(store, data, settings: FeatureSettings = FeatureSettings(), *, p
         For a file whose connectivity differs from the first file's (naming it), bad settings, or
         ``store`` already holding something.
     """
-    refuse_renamed_keywords(renamed, _SETTINGS_KEYWORDS, "build_store")
     store, data = Path(store), Path(data)
     chunk = check_int(chunk, "chunk", 1)
     workers = _n_workers(workers)

@@ -330,9 +330,7 @@ def _setup(cfg, out, resume, progress=False):
     diff = {k: (theirs[k], mine[k]) for k in mine if k not in config.RESUME_MAY_CHANGE and mine[k] != theirs[k]}
     if diff:
         raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
-    pipeline = checkpoint.pipeline_from_state(state["pipeline"])
-    rep = checkpoint.representation_from_state(state["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
-    return state, prepare_data(cfg, pipeline, rep, progress=progress)
+    return state, prepare_data(cfg, *checkpoint.fitted_parts(state, cfg.refine), progress=progress)
 
 
 def _shared_setup(cfg, out, resume, context, progress=False):
@@ -359,8 +357,7 @@ def _shared_setup(cfg, out, resume, context, progress=False):
         raise RuntimeError(f"rank 0 could not set up the run: {payload['error']}")
     if context.main:
         return state, data, static
-    pipeline = checkpoint.pipeline_from_state(payload["pipeline"])
-    rep = checkpoint.representation_from_state(payload["representation"], pipeline.dr, cfg.refine, pipeline.basis.mass)
+    pipeline, rep = checkpoint.fitted_parts(payload, cfg.refine)
     return payload["state"], Data(pipeline.faces, {}, None, pipeline, rep, features=payload["features"]), None
 
 

@@ -41,3 +41,17 @@ def test_renamed_keywords_are_refused_by_name():
         refuse_renamed_keywords({"faces": 1}, {"faces": "meshes"}, "f()")
     with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
         refuse_renamed_keywords({"colour": 1}, {"faces": "meshes"}, "f()")
+
+
+def test_a_function_marked_with_renamed_keywords_names_them_before_binding_its_arguments():
+    from dsm_lite._checks import renamed_keywords
+
+    @renamed_keywords(F="faces")
+    def area(P, faces):
+        return P + faces
+    assert area(1, faces=2) == 3 and area.__name__ == "area"
+    with pytest.raises(TypeError, match=r"area\(\): the keyword 'F' was renamed 'faces'"):
+        area(1, F=2)                                   # faces is missing: the old name is said first
+    named = renamed_keywords("Editor", faces="meshes")(lambda meshes: meshes)
+    with pytest.raises(TypeError, match="Editor: the keyword 'faces' was renamed 'meshes'"):
+        named(faces=1)

@@ -323,7 +323,7 @@ def test_face_editor_refuses_bad_input_by_name(model, partial_model, editor, tes
     for old, new in (("faces", "meshes"), ("training_faces", "training_meshes")):   # the old keywords, named
         with pytest.raises(TypeError, match=f"FaceEditor: the keyword '{old}' was renamed '{new}'"):
             FaceEditor({"a": m}, **{"meshes": test, "training_meshes": train_meshes, old: test})
-    with pytest.raises(TypeError, match="FaceEditor got an unexpected keyword argument 'mesh'"):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'mesh'"):
         FaceEditor({"a": m}, test, train_meshes, mesh=test)
     with pytest.raises(TypeError, match="FaceEditor: the keyword 'faces' was renamed 'meshes'"):
         FaceEditor({"a": m}, faces=test, training_faces=train_meshes)
