@@ -9,8 +9,9 @@ Examples::
     dsm-lite features --data scans/ --workers 8                      # a folder's feature store, once
     dsm-lite train --data scans/ --out runs/scans                    # train on it
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
-    dsm-lite evaluate --all --out results/evaluation                 # the whole comparison (hours)
-    dsm-lite evaluate --tables --out results/evaluation              # its tables, as markdown
+    dsm-lite evaluate --all --seeds 0 1 2                            # the whole comparison (hours)
+    dsm-lite evaluate --all --protocol neutral                       # ... on the paper's neutral faces
+    dsm-lite evaluate --tables                                       # every protocol's tables, as markdown
     dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4                     # export as a shipped model
 """
 
@@ -122,9 +123,15 @@ def main(argv=None):
                              "the linear references) into --out, resuming where a previous call stopped")
     p_eval.add_argument("--tables", action="store_true",
                         help="print the results in --out as the README's markdown tables, training nothing")
-    p_eval.add_argument("--out", default="results/evaluation",
-                        help="with --all or --tables: folder of the runs and results")
-    p_eval.add_argument("--epochs", type=int, default=None, help="with --all: epochs of every network")
+    p_eval.add_argument("--out", default=None,
+                        help="with --all or --tables: folder of the runs and results (default: the protocol's, "
+                             "dsm_lite.evaluation.RESULTS_FOLDERS; --tables alone prints every protocol's that exists)")
+    p_eval.add_argument("--protocol", choices=("expressions", "neutral"), default="expressions",
+                        help="with --all: the data set (dsm_lite.evaluation.PROTOCOLS)")
+    p_eval.add_argument("--seeds", type=int, nargs="+", default=[0], help="with --all: training seeds of every network")
+    p_eval.add_argument("--lrs", type=float, nargs="+", default=None,
+                        help="with --all: learning rates each network family probes before training at the best")
+    p_eval.add_argument("--epochs", type=int, default=None, help="with --all: epochs of every network (the cap)")
     p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
     p_ship = sub.add_parser("ship", help="export a run's best model as a shipped float16 file with its metrics",
                             description="Write the run's best model to dsm_lite/pretrained/NAME.pt (or --to), "
@@ -156,12 +163,19 @@ def main(argv=None):
     if args.command == "ship":
         return _ship(args, parser)
     if args.tables:
-        from dsm_lite.evaluation import results_markdown
-        print(results_markdown(args.out), end="")
+        from dsm_lite.evaluation import PROTOCOL_TITLES, RESULTS_FOLDERS, results_markdown
+        if args.out is not None:
+            print(results_markdown(args.out), end="")
+            return 0
+        found = {p: folder for p, folder in RESULTS_FOLDERS.items() if (Path(folder) / "linear.json").is_file()}
+        if not found:
+            parser.error(f"no results in {', '.join(RESULTS_FOLDERS.values())} (run --all first, or name --out)")
+        print("\n".join(f"### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(folder) for p, folder in found.items()), end="")
         return 0
     if args.all:
-        from dsm_lite.evaluation import EVALUATION_EPOCHS, markdown_table, run_evaluation
-        rows = run_evaluation(args.out, epochs=args.epochs or EVALUATION_EPOCHS, models=args.models)
+        from dsm_lite.evaluation import EVALUATION_EPOCHS, RESULTS_FOLDERS, markdown_table, run_evaluation
+        rows = run_evaluation(args.out or RESULTS_FOLDERS[args.protocol], protocol=args.protocol, seeds=args.seeds,
+                              epochs=args.epochs or EVALUATION_EPOCHS, models=args.models, lrs=args.lrs)
         for split in sorted({r.split for r in rows}):
             print(f"\n{split}\n" + markdown_table(rows, split))
         return 0

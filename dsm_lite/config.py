@@ -24,13 +24,15 @@ from dsm_lite.model import NETWORKS
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS
 from dsm_lite.store import FeatureSettings
 
-__all__ = ["TrainConfig", "NOISE", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
+__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
 
 NOISE = ("stream", "per_mesh")
+SCHEDULES = ("exponential", "onecycle")
 DEVICES = ("auto", "cpu", "cuda")
-#: Settings a resumed run may change: how long it trains, where and on how many threads, and where
-#: the feature store lies and how it is built (which does not change its contents).
-RESUME_MAY_CHANGE = ("epochs", "threads", "device", "features", "workers", "chunk")
+#: Settings a resumed run may change: how long it trains (``epochs`` only under the exponential
+#: schedule; ``patience``), where and on how many threads, and where the feature store lies and how
+#: it is built (which does not change its contents).
+RESUME_MAY_CHANGE = ("epochs", "patience", "threads", "device", "features", "workers", "chunk")
 
 
 def _setting(default, text: str, value_type=None):
@@ -72,8 +74,15 @@ class TrainConfig:
     epochs: int = _setting(100, "total epochs (when resuming: train on until this many)")
     batch_size: int = _setting(16, "meshes per step")
     lr: float = _setting(1e-4, "Adam's learning rate")
-    lr_decay: float = _setting(0.01, "the learning rate is multiplied by 1 - lr_decay after every epoch "
-                                     "(paper: 1%)")
+    schedule: str = _setting("exponential", f"the learning rate's schedule, one of {SCHEDULES}: 'exponential', lr "
+                                            "times (1 - lr_decay) after every epoch (the paper's), or 'onecycle', a "
+                                            "linear rise from lr/25 over the first `warmup` of all steps, then a "
+                                            "cosine fall to lr/10^4 at the last epoch")
+    lr_decay: float = _setting(0.01, "the exponential schedule's decay: the learning rate is multiplied by "
+                                     "1 - lr_decay after every epoch (paper: 1%)")
+    warmup: float = _setting(0.3, "the one-cycle schedule's rising share of all steps, in (0, 1)")
+    patience: int = _setting(0, "stop once the validation score that picks best.pt (dsm_lite.train) has not "
+                                "improved for this many epochs (0: train all `epochs`)")
     betas: tuple = _setting((0.9, 0.999), "Adam's betas")
     channels: tuple = _setting(PAPER_CHANNELS, "encoder output channels, the last the latent channels per band")
     n_basis: int = _setting(PAPER_BASIS, "matrices in each layer's weight basis")
@@ -93,11 +102,11 @@ class TrainConfig:
         for name, low in (("n_meshes", 1), ("n_expressions", 1), ("n_vertices", 1), ("data_seed", 0),
                           ("split_seed", 0), ("refine", 0), ("epochs", 1), ("batch_size", 1), ("n_basis", 1),
                           ("stride", 1), ("radius", 1), ("n_levels", 1), ("n_latent", 1), ("seed", 0),
-                          ("threads", 0), ("workers", 0), ("chunk", 1)):
+                          ("threads", 0), ("workers", 0), ("chunk", 1), ("patience", 0)):
             setattr(self, name, check_int(getattr(self, name), name, low))   # plain ints: saved as JSON
         if self.k is not None:
             self.k = check_int(self.k, "k", 1)
-        for name in ("gamma", "lr", "lr_decay"):
+        for name in ("gamma", "lr", "lr_decay", "warmup"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
@@ -115,6 +124,8 @@ class TrainConfig:
              f"representation must be one of {tuple(REPRESENTATIONS)}, got {self.representation!r}"),
             (self.lr > 0, f"lr must be positive, got {self.lr!r}"),
             (0.0 <= self.lr_decay < 1.0, f"lr_decay must be in [0, 1), got {self.lr_decay!r}"),
+            (self.schedule in SCHEDULES, f"schedule must be one of {SCHEDULES}, got {self.schedule!r}"),
+            (0.0 < self.warmup < 1.0, f"warmup must be in (0, 1), got {self.warmup!r}"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              f"betas must be two numbers in [0, 1), got {self.betas!r}"),
             (len(self.channels) == self.n_levels + 1,

@@ -32,8 +32,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,11 +45,11 @@ from dsm_lite.linear import PCA
 from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 
 __all__ = ["Score", "score", "within_noise", "linear_references",
-           "paired_difference", "save_scores", "load_scores", "latent_size", "reference_size", "evaluate_model",
+           "paired_difference", "PairedTest", "paired_test", "holm", "corrected_verdicts", "save_scores", "load_scores", "latent_size", "reference_size", "evaluate_model",
            "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
-           "EVALUATION_EPOCHS", "LINEAR_MODELS", "run_evaluation"]
+           "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates"]
 
 __getattr__ = renamed(__name__, {
     "pca_model": "dsm_lite.linear.PCA(n_components).fit(X_train), then inverse_transform(transform(X))",
@@ -171,6 +173,63 @@ def paired_difference(a: Score, b: Score, metric: str) -> tuple:
                          "(or different groups)")
     d = a.values(metric) - b.values(metric)
     return float(np.mean(d)), _sem(d, a.groups)
+
+
+class PairedTest(NamedTuple):
+    """A paired t-test of ``a - b`` (raw units; lower is better, so a negative difference favours ``a``)."""
+
+    difference: float
+    se: float
+    t: float
+    dof: int
+    p: float
+
+
+def paired_test(a: Score, b: Score, metric: str) -> PairedTest:
+    r"""Two-sided paired t-test of ``a - b`` on the same meshes.
+
+    Notes
+    -----
+    With people (``a.groups``) the test is over each person's mean difference: :math:`t = \bar d /
+    (s_d / \sqrt{N})` on :math:`N - 1` degrees of freedom for :math:`N` people (one person's
+    meshes are not independent), else over the meshes. The difference and its standard error are
+    :func:`paired_difference`'s; ``p`` is two-sided, from Student's t distribution.
+    """
+    from scipy.stats import t as student
+    d, se = paired_difference(a, b, metric)
+    dof = a.n_groups - 1
+    if dof < 1:
+        raise ValueError(f"a paired test needs at least two people (or meshes), got {a.n_groups}")
+    t = d / se if se > 0 else (0.0 if d == 0 else math.copysign(math.inf, d))
+    return PairedTest(d, se, float(t), int(dof), float(2 * student.sf(abs(t), dof)))
+
+
+def holm(p_values, alpha: float = 0.05) -> np.ndarray:
+    r"""Holm's step-down correction: which of a family of hypotheses to reject at family-wise level ``alpha``.
+
+    The p-values are sorted, :math:`p_{(1)} \le \dots \le p_{(m)}`; the hypotheses are rejected
+    in that order while :math:`p_{(i)} \le \alpha / (m - i + 1)`, and none after the first that
+    fails. Returns a bool array in the order given.
+    """
+    p = np.asarray(p_values, dtype=np.float64)
+    if p.ndim != 1 or np.isnan(p).any() or (p < 0).any() or (p > 1).any():
+        raise ValueError(f"p_values must be a 1-D array of probabilities, got {p_values!r}")
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
+    reject = np.zeros(len(p), dtype=bool)
+    for rank, i in enumerate(np.argsort(p, kind="stable")):
+        if p[i] > alpha / (len(p) - rank):
+            break
+        reject[i] = True
+    return reject
+
+
+def corrected_verdicts(tests, alpha: float = 0.05) -> list:
+    """``"better"``, ``"worse"`` or ``"within noise"`` for each :class:`PairedTest` of one family
+    (one table's comparisons), with :func:`holm`'s correction at family-wise level ``alpha``."""
+    tests = list(tests)
+    reject = holm([t.p for t in tests], alpha) if tests else []
+    return [("better" if t.difference < 0 else "worse") if r else "within noise" for t, r in zip(tests, reject)]
 
 
 def save_scores(path, scores: dict) -> Path:
@@ -353,7 +412,9 @@ class ResultRow:
     provenance.
 
     ``n_people`` is the number of people the standard errors are taken over (0 in rows written
-    before they were; those errors are over the meshes). ``units`` is ``"raw"``: rows written before
+    before they were; those errors are over the meshes). ``seed`` is the training seed: a network
+    trained with several has one row per seed and split. ``epochs`` and ``steps`` are what it
+    trained, ``parameters`` its size (0 for the linear references and rows written before). ``units`` is ``"raw"``: rows written before
     the package kept raw values held the paper's units and no ``units`` field, and
     :func:`load_results` refuses them.
     """
@@ -373,6 +434,8 @@ class ResultRow:
     wall_seconds: float = 0.0
     n_people: int = 0
     units: str = "raw"
+    steps: int = 0
+    parameters: int = 0
 
 
 def result_row(model: str, split: str, s: Score, latent_size: int, **provenance) -> ResultRow:
@@ -418,15 +481,30 @@ def load_results(path) -> list:
 
 def markdown_table(rows, split: str) -> str:
     """A markdown table of the rows of one split: L1 x 1e-3 and DAME x 1e-2, each ± its standard
-    error, and the meshes (people) they are taken over."""
+    error over people, and the meshes (people) they are taken over.
+
+    A model with rows of several training seeds is one line: the mean over its seeds ± the mean of
+    their standard errors over people, then the standard deviation over the seeds in brackets, with
+    its epochs as the range they trained.
+    """
     chosen = [r for r in rows if r.split == split]
     if not chosen:
         raise ValueError(f"no rows for split {split!r}; splits present: {sorted({r.split for r in rows})}")
-    lines = ["| model | latent | epochs | L1 ×10⁻³ | DAME ×10⁻² | meshes (people) |", "|---|---:|---:|---:|---:|---:|"]
-    for r in chosen:
+    lines = ["| model | latent | seeds | epochs | L1 ×10⁻³ | DAME ×10⁻² | meshes (people) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for model in dict.fromkeys(r.model for r in chosen):
+        mine = [r for r in chosen if r.model == model]
+        r = mine[0]
         people = f" ({r.n_people})" if r.n_people else ""
-        lines.append(f"| {r.model} | {r.latent_size} | {r.epochs or '–'} | {_shown(r.l1, r.l1_se, L1_SCALE)} | "
-                     f"{_shown(r.dame, r.dame_se, DAME_SCALE)} | {r.n_meshes}{people} |")
+        trained = sorted({m.epochs for m in mine if m.epochs})
+        epochs = "–" if not trained else f"{trained[0]}" if len(trained) == 1 else f"{trained[0]}–{trained[-1]}"
+        cells = []
+        for metric, scale in (("l1", L1_SCALE), ("dame", DAME_SCALE)):
+            values = [getattr(m, metric) for m in mine]
+            cell = _shown(np.mean(values), np.mean([getattr(m, f"{metric}_se") for m in mine]), scale)
+            cells.append(cell + (f" ({np.std(values, ddof=1) * scale:.3f})" if len(mine) > 1 else ""))
+        lines.append(f"| {model} | {r.latent_size} | {len(mine)} | {epochs} | {cells[0]} | {cells[1]} | "
+                     f"{r.n_meshes}{people} |")
     return "\n".join(lines)
 
 
@@ -440,7 +518,7 @@ def verdict(difference: float, se: float, z: float = 2.0) -> str:
     return "within noise" if abs(difference) <= z * se else "better" if difference < 0 else "worse"
 
 
-def comparison_table(scores: dict, reference: str, split: str, models=None) -> str:
+def comparison_table(scores: dict, reference: str, split: str, models=None, alpha: float = 0.05) -> str:
     """Markdown: each model's paired difference from ``reference`` on one split, L1 and DAME.
 
     Parameters
@@ -452,23 +530,33 @@ def comparison_table(scores: dict, reference: str, split: str, models=None) -> s
     split : str
     models : sequence of str, optional
         The rows (default: every model with that split, but the reference).
+    alpha : float
+        The family-wise level of the table's verdicts.
 
     Notes
     -----
     Each cell is :func:`paired_difference` (model minus reference, shown in the paper's units, ±
-    one standard error over people) and its :func:`verdict`: negative and better means the model's
-    error is lower.
+    one standard error over people) and its verdict: a two-sided :func:`paired_test` on the
+    people's degrees of freedom, Holm-corrected (:func:`holm`) over every comparison of the table
+    (two per row). Negative and better means the model's error is lower.
     """
     if reference not in scores or split not in scores[reference]:
         raise ValueError(f"no scores of {reference!r} on split {split!r}")
     models = [m for m in scores if m != reference and split in scores[m]] if models is None else list(models)
+    metrics = (("l1", L1_SCALE), ("dame", DAME_SCALE))
+    tests = [paired_test(scores[m][split], scores[reference][split], metric) for m in models for metric, _ in metrics]
+    verdicts = iter(corrected_verdicts(tests, alpha))
     lines = [f"| {split}: model − {reference} | ΔL1 ×10⁻³ | | ΔDAME ×10⁻² | |", "|---|---:|---|---:|---|"]
+    cells = iter(tests)
     for m in models:
-        cells = []
-        for metric, scale in (("l1", L1_SCALE), ("dame", DAME_SCALE)):
-            d, se = paired_difference(scores[m][split], scores[reference][split], metric)
-            cells += [_shown(d, se, scale, "+"), verdict(d, se)]
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        row = []
+        for _, scale in metrics:
+            test = next(cells)
+            row += [_shown(test.difference, test.se, scale, "+"), next(verdicts)]
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
+    if tests:
+        lines.append(f"\nVerdicts: paired t-tests over {tests[0].dof + 1} people ({tests[0].dof} degrees of freedom), "
+                     f"Holm-corrected over the table's {len(tests)} comparisons at {alpha:.0%}.")
     return "\n".join(lines)
 
 
@@ -567,12 +655,22 @@ def load_sweep(out) -> tuple:
 
     The linear references' rows (``out/linear.json``) come first, then those of every network of
     :data:`EVALUATION_MODELS` scored so far (``out/<name>.json``), so a sweep still running can be
-    read.
+    read. A network trained with several seeds has one row per seed, and its Score per split holds
+    each mesh's value averaged over those seeds (what paired comparisons of the model test).
     """
     out = Path(out)
     rows = load_results(out / "linear")
     rows += [r for name in EVALUATION_MODELS if (out / f"{name}.json").is_file() for r in load_results(out / name)]
-    return rows, {name: load_scores(_scores_path(out, name)) for name in dict.fromkeys(r.model for r in rows)}
+    scores = {}
+    for name in dict.fromkeys(r.model for r in rows):
+        if name in LINEAR_MODELS:
+            scores[name] = load_scores(_scores_path(out, name))
+            continue
+        runs = [load_scores(_scores_path(out, name, seed)) for seed in sorted({r.seed for r in rows if r.model == name})]
+        scores[name] = {split: Score(np.mean([run[split].l1 for run in runs], axis=0),
+                                     np.mean([run[split].dame for run in runs], axis=0), runs[0][split].groups)
+                        for split in runs[0]}
+    return rows, scores
 
 
 def results_markdown(out, reference: str = "pca-euclidean") -> str:
@@ -588,38 +686,55 @@ def results_markdown(out, reference: str = "pca-euclidean") -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# the whole comparison, trained and scored at one budget
+# the whole comparison: every network trained until it stops improving, several seeds, two protocols
 
 #: The networks of the comparison (paper Tables 3 and 4, the split k and the conditioning factor):
 #: name -> settings of :class:`dsm_lite.config.TrainConfig` beyond the shared ones. ``k_fraction``
-#: sets ``k`` as a fraction of the vertex count.
+#: sets ``k`` as a fraction of the vertex count; ``family`` names the network whose learning-rate
+#: probe it shares (its own by default: DSM's variants share DSM's).
 EVALUATION_MODELS = {
     "dsm": {"model": "dsm", "gamma": 1.0},
-    "dsm-gamma0.4": {"model": "dsm", "gamma": 0.4},
-    "dsm-k2": {"model": "dsm", "k_fraction": 0.02},
-    "dsm-k10": {"model": "dsm", "k_fraction": 0.10},
+    "dsm-gamma0.4": {"model": "dsm", "gamma": 0.4, "family": "dsm"},
+    "dsm-k2": {"model": "dsm", "k_fraction": 0.02, "family": "dsm"},
+    "dsm-k10": {"model": "dsm", "k_fraction": 0.10, "family": "dsm"},
     "vgae-euclidean": {"model": "baseline", "representation": "euclidean"},
     "vgae-standardised": {"model": "baseline", "representation": "standardised_euclidean"},
     "vgae-dr": {"model": "baseline", "representation": "dr"},
     "vgae-normalised-dr": {"model": "baseline", "representation": "normalised_dr"},
 }
-#: Epochs of every network of :func:`run_evaluation`: on 2 cores a DSM epoch over the 850 training
-#: faces took 36 s in the first sweep and a whole-mesh one takes about 20 s, so the eight networks
-#: take about 40 x (4 x 36 + 4 x 20) s = 2.5 hours, within the three the comparison may cost.
+#: Epochs of every network of :func:`run_evaluation` when no cap is given.
 EVALUATION_EPOCHS = 40
 
+#: The data sets of a comparison: the bundled one, five expressions of each of 200 people, and the
+#: paper's protocol ("only the shapes with a neutral expression are used"), one neutral face of each
+#: of 800 people (FaceScape has 807). Both are split 85/5/10 by person.
+PROTOCOLS = {"expressions": {"n_meshes": 1000, "n_expressions": 5},
+             "neutral": {"n_meshes": 800, "n_expressions": 1}}
+
+#: Where ``dsm-lite evaluate --all`` writes each protocol's comparison (relative to the working folder).
+RESULTS_FOLDERS = {"expressions": "results/evaluation", "neutral": "results/evaluation-neutral"}
+#: Each protocol's heading in ``dsm-lite evaluate --tables``.
+PROTOCOL_TITLES = {"expressions": "Five expressions per person (200 people)",
+                   "neutral": "Neutral faces only, one per person (800 people: the paper's protocol)"}
 
 #: The linear references' rows in ``linear.json`` (:func:`linear_references`).
 LINEAR_MODELS = ("pca-euclidean", "pca-standardised", "pca-two-band")
 
 
-def _scores_path(out, name):
-    return Path(out) / f"{name}.scores.npz"
+def _scores_path(out, name, seed=None):
+    """A network's per-mesh scores of one training seed, ``NAME.seedS.scores.npz`` (a linear
+    reference's, which has no seed: ``NAME.scores.npz``)."""
+    return Path(out) / (f"{name}.scores.npz" if seed is None else f"{name}.seed{seed}.scores.npz")
+
+
+def _family(name):
+    return EVALUATION_MODELS[name].get("family", name)
 
 
 def _config(name, epochs, n_meshes, threads, shared):
     from dsm_lite.config import TrainConfig
     settings = dict(EVALUATION_MODELS[name])
+    settings.pop("family", None)
     fraction = settings.pop("k_fraction", None)
     cfg = TrainConfig(**{"n_meshes": n_meshes, "lr": 1e-3, "epochs": epochs, "threads": threads, **shared, **settings})
     if fraction is not None:
@@ -627,33 +742,81 @@ def _config(name, epochs, n_meshes, threads, shared):
     return cfg
 
 
-def _provenance(cfg, out, epochs, wall):
-    return {"command": f"dsm-lite evaluate --all --out {out} --epochs {epochs}", "seed": cfg.seed,
+def _provenance(cfg, command, wall, steps=0, parameters=0):
+    return {"command": command, "seed": cfg.seed,
             "dataset": f"synthetic_faces(n_meshes={cfg.n_meshes}, n_vertices={cfg.n_vertices}, "
                        f"seed={cfg.data_seed}, n_expressions={cfg.n_expressions})",
-            "epochs": cfg.epochs, "wall_seconds": round(float(wall), 1)}
+            "epochs": cfg.epochs, "wall_seconds": round(float(wall), 1), "steps": int(steps),
+            "parameters": int(parameters)}
 
 
-def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000, threads: int = 2,
-                   models=None, splits=("train", "test"), config=None, progress: bool = True, log=print) -> list:
+def probe_learning_rates(out, family: str, lrs, *, epochs: int, n_meshes: int, threads: int = 2,
+                         config=None, progress: bool = False, log=print) -> float:
+    """A network family's learning rate: the one of ``lrs`` whose short run scores best on validation.
+
+    Each rate trains the family's network (:data:`EVALUATION_MODELS`) for ``epochs`` epochs in
+    ``out/probes/FAMILY-lrRATE`` (resumed if there) under the shared settings ``config``; the
+    score is the run's best validation score (:func:`dsm_lite.train.train`'s model selection). The
+    scores go to ``out/probes.json`` as each run finishes (a rate scored there is not run again),
+    and the best rate is returned. A short probe favours fast rates over ones that would win in a
+    long run, which the long run's schedule (a one-cycle warm-up and fall) tempers.
+    """
+    import time
+
+    from dsm_lite.checkpoint import load_history
+    from dsm_lite.train import train
+    out, path = Path(out), Path(out) / "probes.json"
+    lrs = [float(lr) for lr in lrs]
+    if not lrs or min(lrs) <= 0:
+        raise ValueError(f"lrs must be positive learning rates, got {lrs!r}")
+    probes = json.loads(path.read_text()) if path.is_file() else {}
+    mine = probes.setdefault(family, {"epochs": int(epochs), "scores": {}, "seconds": {}})
+    if mine["epochs"] != int(epochs):
+        raise ValueError(f"{path} probed {family} over {mine['epochs']} epochs, not {epochs}; remove its entry to probe again")
+    for lr in lrs:
+        key = f"{lr:g}"
+        if key in mine["scores"]:
+            continue
+        cfg = _config(family, epochs, n_meshes, threads, {**(config or {}), "lr": lr})
+        run = out / "probes" / f"{family}-lr{key}"
+        start = time.perf_counter()
+        try:
+            train(cfg, run, resume=True, progress=progress, log=log)
+            mine["scores"][key] = float(np.min(load_history(run)["score"]))
+        except FloatingPointError:
+            mine["scores"][key] = math.inf                 # diverged: the rate is too high
+        mine["seconds"][key] = round(time.perf_counter() - start, 1)
+        text = json.dumps(probes, indent=1) + "\n"
+        atomic_write(path, lambda f: f.write(text.encode()))
+        log(f"probe {family} lr {key}: best validation score {mine['scores'][key]:.4f}")
+    tried = {float(k): v for k, v in mine["scores"].items() if float(k) in lrs}
+    return min(tried, key=lambda lr: (tried[lr], lr))
+
+
+def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: int = EVALUATION_EPOCHS,
+                   threads: int = 2, models=None, splits=("train", "test"), config=None, lrs=None,
+                   probe_epochs: int = 10, progress: bool = True, log=print) -> list:
     """Train and score every network of :data:`EVALUATION_MODELS` and the linear references.
 
-    Each network trains in ``out/<name>`` (resuming its run if one is there) and, once trained,
-    is scored on ``splits``; its rows go to ``out/<name>.json`` and ``.csv`` and its per-mesh
-    scores to ``out/<name>.scores.npz`` (:func:`load_scores`) at once, and a network whose files
-    are there is skipped, so an interrupted sweep continues where it stopped. The linear
-    references (:func:`linear_references`, with the default split's pipeline) go to
-    ``out/linear.json`` and ``out/<reference>.scores.npz``. All rows together are written to
-    ``out/results.json`` and ``.csv``.
+    Each network trains once per seed in ``out/NAME/seedS`` (resuming its run if one is there)
+    and, once trained, is scored on ``splits``; its rows go to ``out/NAME.json`` and ``.csv`` and
+    its per-mesh scores to ``out/NAME.seedS.scores.npz`` (:func:`load_scores`) at once, and a
+    network whose files are there is skipped, so an interrupted sweep continues where it stopped.
+    The linear references (:func:`linear_references`) go to ``out/linear.json`` and
+    ``out/REFERENCE.scores.npz``. All rows together are written to ``out/results.json`` and ``.csv``.
 
     Parameters
     ----------
     out : str or os.PathLike
         Folder of the runs and results files.
+    protocol : str
+        The data set, one of :data:`PROTOCOLS`.
+    seeds : sequence of int
+        Training seeds (weights, batches and sampling) of every network; the data set and its
+        split stay the same.
     epochs : int
-        Training budget of every network.
-    n_meshes : int
-        Size of the data set (1,000: 200 people x 5 expressions, the shipped models' data).
+        Every network's cap; with ``config={"patience": p}`` a run stops earlier, once its
+        validation score has not improved for ``p`` epochs.
     threads : int
         torch threads.
     models : sequence of str, optional
@@ -661,8 +824,12 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
     splits : sequence of str
         The splits scored.
     config : dict, optional
-        Further :class:`~dsm_lite.config.TrainConfig` settings shared by every network (the tests
-        train tiny ones: ``n_vertices``, ``channels``, ...).
+        Further :class:`~dsm_lite.config.TrainConfig` settings shared by every network (the recipe:
+        ``schedule``, ``patience``, ...; the tests train tiny ones: ``n_vertices``, ``channels``, ...).
+    lrs : sequence of float, optional
+        Learning rates each family probes (:func:`probe_learning_rates`, ``probe_epochs`` epochs
+        each) before its networks train at the winner; without it every network trains at
+        ``config``'s ``lr`` (1e-3 by default).
 
     Returns
     -------
@@ -672,13 +839,19 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
 
     from dsm_lite.checkpoint import load_history, load_model
     from dsm_lite.train import prepare_data, train
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {tuple(PROTOCOLS)}, got {protocol!r}")
     out = Path(out)
-    shared = dict(config or {})
+    shared = {**PROTOCOLS[protocol], **dict(config or {})}
+    n_meshes = shared.pop("n_meshes")
     epochs = check_int(epochs, "epochs", 1)
+    seeds = [check_int(s, "seeds", 0) for s in seeds]
     names = list(EVALUATION_MODELS) if models is None else list(models)
     unknown = [n for n in names if n not in EVALUATION_MODELS]
     if unknown:
         raise ValueError(f"unknown model {unknown[0]!r}; the comparison has {tuple(EVALUATION_MODELS)}")
+    command = (f"dsm-lite evaluate --all --out {out} --protocol {protocol} --epochs {epochs} "
+               f"--seeds {' '.join(map(str, seeds))}")
     rows = []
     linear = out / "linear.json"
     if not (linear.is_file() and all(_scores_path(out, name).is_file() for name in LINEAR_MODELS)):
@@ -695,28 +868,42 @@ def run_evaluation(out, *, epochs: int = EVALUATION_EPOCHS, n_meshes: int = 1000
         wall = time.perf_counter() - start
         for name in LINEAR_MODELS:
             save_scores(_scores_path(out, name), scores[name])
-        save_results(linear, [result_row(name, split, s, latent, **_provenance(cfg, out, epochs, wall) | {"epochs": 0})
-                       for name in LINEAR_MODELS for split, s in scores[name].items()])
+        save_results(linear, [result_row(name, split, s, latent, **_provenance(cfg, command, wall) | {"epochs": 0})
+                              for name in LINEAR_MODELS for split, s in scores[name].items()])
         log(f"linear references: {len(LINEAR_MODELS) * len(splits)} rows -> {linear}")
     rows += load_results(linear)
+    rates = {}
     for name in names:
         path = out / f"{name}.json"
-        if not (path.is_file() and _scores_path(out, name).is_file()):
-            cfg = _config(name, epochs, n_meshes, threads, shared)
-            train(cfg, out / name, resume=True, progress=progress, log=log)
+        done = load_results(path) if path.is_file() else []
+        have = {r.seed for r in done}
+        missing = [s for s in seeds if s not in have or not _scores_path(out, name, s).is_file()]
+        if missing and lrs is not None and _family(name) not in rates:
+            rates[_family(name)] = probe_learning_rates(out, _family(name), lrs, epochs=probe_epochs, n_meshes=n_meshes,
+                                                        threads=threads, config=shared, log=log)
+        for seed in missing:
+            settings = {**shared, "seed": seed} | ({"lr": rates[_family(name)]} if lrs is not None else {})
+            cfg = _config(name, epochs, n_meshes, threads, settings)
+            run = out / name / f"seed{seed}"
+            train(cfg, run, resume=True, progress=progress, log=log)
             start = time.perf_counter()
-            model = load_model(out / name / "best.pt")
+            model = load_model(run / "best.pt")
             data = prepare_data(cfg, model.pipeline, model.representation, features=False)
+            history = load_history(run)
             # every epoch's time from the run's history (across interrupted calls), then the scoring's
-            wall = float(np.sum(load_history(out / name)["seconds"]))
+            wall = float(np.sum(history["seconds"]))
             results = evaluate_model(model, {split: data.meshes[split] for split in ("train", *splits)}, data.faces,
                                      data.people)
             scores = {split: results[split]["model"] for split in splits}
             wall += time.perf_counter() - start
-            save_scores(_scores_path(out, name), scores)
-            save_results(path, [result_row(name, split, s, latent_size(model), **_provenance(cfg, out, epochs, wall))
-                                for split, s in scores.items()])
-            log(f"{name}: scored -> {path}")
+            save_scores(_scores_path(out, name, seed), scores)
+            steps = len(history["epoch"]) * math.ceil(len(data.meshes["train"]) / cfg.batch_size)
+            parameters = sum(p.numel() for p in model.net.parameters())
+            provenance = _provenance(cfg, command, wall, steps, parameters) | {"epochs": len(history["epoch"])}
+            done = [r for r in done if r.seed != seed] + [result_row(name, split, s, latent_size(model), **provenance)
+                                                          for split, s in scores.items()]
+            save_results(path, sorted(done, key=lambda r: r.seed))
+            log(f"{name} seed {seed}: scored -> {path}")
         rows += load_results(path)
     save_results(out / "results", rows)
     return rows

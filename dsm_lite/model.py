@@ -14,6 +14,7 @@ which network they hold:
 ``net.noise_shapes()``                          per-mesh shapes of those draws
 ``net.losses(inputs, outputs)``                 the optimisers' losses and their parts (a dict)
 ``net.bands()``                                 the parts each optimiser updates, by loss name
+``net.l1_scales()``                             the de-normalisation scales of its ``l1_names``
 ``net.codes(*inputs)``                          the codes' means as (z_low, z_high)
 ``net.decode(z_low, z_high)``                   normalised features from codes (a tuple)
 ``Net.meshes(pipeline, rep, outputs, ...)``     meshes from those features
@@ -99,7 +100,7 @@ class DSMNet(nn.Module):
         + \\varphi\\,\\mathrm{KL}_\\text{high},
 
     with :math:`s` the de-normalisation scales (so the L1 is in aligned-frame units and raw DR
-    units) and :math:`\\varphi` = :data:`KL_WEIGHT`. Since each loss depends only on its own
+    units) and :math:`\\varphi` = ``kl_weight`` (:data:`KL_WEIGHT` unless changed). Since each loss depends only on its own
     band's parameters, the sum can be back-propagated once and each band's optimiser stepped on
     its own gradients.
     """
@@ -115,6 +116,7 @@ class DSMNet(nn.Module):
         if not 0.0 <= float(gamma) <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
         self.gamma = float(gamma)
+        self.kl_weight = KL_WEIGHT
         code = 2 * channels[-1]
         self.low = VGAE(hierarchy, 3, channels, n_basis, decoder_in=code)
         self.high = VGAE(hierarchy, high_channels, channels, n_basis, decoder_in=code)
@@ -141,6 +143,10 @@ class DSMNet(nn.Module):
     def meshes(pipeline: BandPipeline, representation, outputs, refine=None, anderson=0):
         """Meshes (B, n, 3) from normalised band features (F_low', F_high'): ``pipeline.decode``."""
         return pipeline.decode(*(_to_array(o) for o in outputs), refine=refine, anderson=anderson)
+
+    def l1_scales(self):
+        """The de-normalisation scales of the L1 parts (in :attr:`l1_names`' order): (low, high)."""
+        return self.low_scale, self.high_scale
 
     def bands(self):
         """The two bands' networks by loss name, each updated by its own optimiser."""
@@ -200,7 +206,7 @@ class DSMNet(nn.Module):
         l1_high = _l1(F_high, out["out_high"], self.high_scale)
         kl_low = kl_divergence(out["mu_low"], out["log_sigma_low"])
         kl_high = kl_divergence(out["mu_high"], out["log_sigma_high"])
-        return {"low": l1_low + KL_WEIGHT * kl_low, "high": l1_high + KL_WEIGHT * kl_high,
+        return {"low": l1_low + self.kl_weight * kl_low, "high": l1_high + self.kl_weight * kl_high,
                 "l1_low": l1_low, "l1_high": l1_high, "kl_low": kl_low, "kl_high": kl_high}
 
 
@@ -224,6 +230,7 @@ class WholeMeshNet(nn.Module):
         wide = tuple(channels[:-1]) + (2 * channels[-1],)
         self.net = VGAE(hierarchy, in_channels, wide, n_basis)
         self.half = channels[-1]
+        self.kl_weight = KL_WEIGHT
         self.register_buffer("scale", torch.as_tensor(np.asarray(scale), dtype=torch.float32))
 
     @classmethod
@@ -248,6 +255,10 @@ class WholeMeshNet(nn.Module):
         """Meshes (B, n, 3) from normalised features (F',): ``representation.inverse``."""
         (F,) = outputs
         return representation.inverse(_to_array(F), refine=refine, anderson=anderson)
+
+    def l1_scales(self):
+        """The de-normalisation scale of the L1 part, as a one-tuple."""
+        return (self.scale,)
 
     def bands(self):
         """The one network, under the name of its optimiser."""
@@ -282,7 +293,7 @@ class WholeMeshNet(nn.Module):
         (F,) = batch
         l1 = _l1(F, out["out"], self.scale)
         kl = kl_divergence(out["mu"], out["log_sigma"])
-        return {"whole": l1 + KL_WEIGHT * kl, "l1": l1, "kl": kl}
+        return {"whole": l1 + self.kl_weight * kl, "l1": l1, "kl": kl}
 
 
 #: The networks by the name a :class:`~dsm_lite.config.TrainConfig`'s ``model`` gives.

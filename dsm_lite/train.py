@@ -30,7 +30,8 @@ from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import Alignment, align
 from dsm_lite.model import NETWORKS, build_network
 
-__all__ = ["train", "prepare_data", "split_datasets", "feature_store", "Data", "validation_loss"]
+__all__ = ["train", "prepare_data", "split_datasets", "feature_store", "Data", "validation_loss", "mean_l1",
+           "optimisers", "LearningRate"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -164,6 +165,10 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
             from tqdm.auto import tqdm
             bar = tqdm(total=cfg.epochs, initial=run.start, desc=out.name, unit="epoch")
         for epoch in range(run.start, cfg.epochs):
+            if cfg.patience and epoch - 1 - run.best["epoch"] >= cfg.patience:
+                log(f"{out}: stopped at epoch {epoch}: no better validation score for {cfg.patience} epochs "
+                    f"since epoch {run.best['epoch']}") if context.main else None
+                break
             started = time.perf_counter()
             sums, count = _train_epoch(run, epoch)
             row = _end_epoch(run, epoch, sums, count, started)
@@ -196,6 +201,8 @@ class _Run:
     opts: dict
     scheds: dict
     static: dict | None                    # what every checkpoint holds (rank 0)
+    reference: dict = field(default_factory=dict)   # each band's L1 of the training mean (selection's units)
+    lr: float = 0.0                                  # the learning rate of the epoch's first step
     history: list = field(default_factory=list)
     best: dict = field(default_factory=lambda: {"epoch": -1, "val": math.inf, "net": None})
     start: int = 0
@@ -205,8 +212,9 @@ def _start(cfg, out, data, state, static, context, device, log) -> _Run:
     """The network, its optimisers and, when resuming, their stored states; ``config.json`` written."""
     net = build_network(cfg, data.pipeline, data.representation).to(device)
     _seed_streams(cfg, context)
-    opts, scheds = _optimisers(cfg, net)
-    run = _Run(cfg, out, data, context, device, net, net, opts, scheds, static)
+    opts, scheds = optimisers(cfg, net, math.ceil(len(data.features["train"][0]) / cfg.batch_size))
+    run = _Run(cfg, out, data, context, device, net, net, opts, scheds, static,
+               reference=mean_l1(net, data.features["train"], data.features["val"]))
     if state is not None:
         net.load_state_dict(state["net"])
         for name in opts:
@@ -245,6 +253,8 @@ def _step(run: _Run, batch_index, epoch: int):
     (total * weight).backward()               # each band's loss reaches only its own parameters
     for opt in run.opts.values():
         opt.step()
+    for sched in run.scheds.values():
+        sched.step()
     n_mine = len(idx) if weight > 0 else 0
     return {key: value.detach().double() * n_mine for key, value in parts.items()}, n_mine
 
@@ -252,6 +262,7 @@ def _step(run: _Run, batch_index, epoch: int):
 def _train_epoch(run: _Run, epoch: int):
     """Every batch of an epoch: the loss parts summed over this rank's meshes (device tensors), and their number."""
     run.net.train()
+    run.lr = next(iter(run.opts.values())).param_groups[0]["lr"]
     sums, count = {}, 0
     for batch_index in _batches(len(run.data.features["train"][0]), run.cfg.batch_size, run.cfg.seed, epoch):
         parts, n = _step(run, batch_index, epoch)
@@ -274,9 +285,7 @@ def _end_epoch(run: _Run, epoch: int, sums: dict, count: int, started: float) ->
         raise FloatingPointError(f"the epoch's mean loss became {value}{where} at epoch {epoch} ({mine}); stopped, keeping the last good "
                                  f"checkpoint {last} (epoch {epoch - 1}). Try a lower lr.")
     *totals, count = distributed.all_sum(local + [count], context)
-    row = {"epoch": epoch, "lr": next(iter(run.opts.values())).param_groups[0]["lr"]}   # this epoch's rate
-    for sched in run.scheds.values():
-        sched.step()
+    row = {"epoch": epoch, "lr": run.lr}                 # the rate of the epoch's first step
     row.update({f"train_{k}": v / count for k, v in zip(keys, totals)})
     val = validation_loss(run.net, run.data.features["val"], run.device, context=context)
     if not all(math.isfinite(v) for v in val.values()):
@@ -285,9 +294,10 @@ def _end_epoch(run: _Run, epoch: int, sums: dict, count: int, started: float) ->
     row.update({f"val_{k}": v for k, v in val.items()})
     row["seconds"] = round(time.perf_counter() - started, 3)
     run.history.append(row)
-    # model selection: the summed per-band validation L1 (each band in its own de-normalised
-    # units), or the summed training L1 when there is no validation split
-    score = sum(val.values()) if val else sum(v for k, v in row.items() if k.startswith("train_l1"))
+    # model selection: each band's validation L1 relative to that of the training mean, summed over
+    # the bands (training L1 when there is no validation split)
+    l1 = val or {k: row[f"train_{k}"] for k in run.net.l1_names}
+    score = row["score"] = sum(l1[k] / run.reference[k] for k in run.net.l1_names)
     if score < run.best["val"]:
         params = {k: v.detach().cpu().clone() for k, v in run.net.state_dict().items()} if context.main else None
         run.best = {"epoch": epoch, "val": score, "net": params}
@@ -330,6 +340,9 @@ def _setup(cfg, out, resume, progress=False):
     diff = {k: (theirs[k], mine[k]) for k in mine if k not in config.RESUME_MAY_CHANGE and mine[k] != theirs[k]}
     if diff:
         raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
+    if theirs["schedule"] == "onecycle" and theirs["epochs"] != mine["epochs"]:
+        raise ValueError(f"cannot resume {out} with epochs={mine['epochs']}: its one-cycle schedule spans the run's "
+                         f"{theirs['epochs']} epochs (a longer run needs a new one)")
     return state, prepare_data(cfg, *checkpoint.fitted_parts(state, cfg.refine), progress=progress)
 
 
@@ -420,11 +433,43 @@ def _wrap(net, context, device):
                                    forward_sync_buffers=False)
 
 
-def _optimisers(cfg, net):
+@dataclass
+class LearningRate:
+    r"""The learning rate's factor (times ``cfg.lr``) at each optimiser step of a run: a picklable
+    callable for :class:`torch.optim.lr_scheduler.LambdaLR`, stepped once per step.
+
+    ``"exponential"``: :math:`(1 - d)^{\lfloor s / S \rfloor}` at step :math:`s` with :math:`S` steps an
+    epoch (the rate of an epoch is constant). ``"onecycle"`` over :math:`T` = epochs x :math:`S` steps: a
+    linear rise from 1/25 to 1 over the first ``warmup`` share, then a half cosine down to 10⁻⁴ at the
+    last step.
+    """
+
+    schedule: str
+    steps_per_epoch: int
+    epochs: int
+    lr_decay: float = 0.0
+    warmup: float = 0.3
+
+    START, END = 1 / 25, 1e-4
+
+    def __call__(self, step: int) -> float:
+        if self.schedule == "exponential":
+            return (1.0 - self.lr_decay) ** (step // self.steps_per_epoch)
+        total = self.epochs * self.steps_per_epoch
+        rise = max(1, round(self.warmup * total))
+        if step < rise:
+            return self.START + (1.0 - self.START) * step / rise
+        t = min(1.0, (step - rise) / max(1, total - 1 - rise))
+        return self.END + (1.0 - self.END) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def optimisers(cfg: config.TrainConfig, net, steps_per_epoch: int):
+    """Adam for each band of ``net`` (``net.bands()``) and its learning-rate schedule
+    (:class:`LearningRate`, a LambdaLR stepped after every optimiser step): two dicts by band name."""
+    factor = LearningRate(cfg.schedule, steps_per_epoch, cfg.epochs, cfg.lr_decay, cfg.warmup)
     opts = {name: torch.optim.Adam(part.parameters(), lr=cfg.lr, betas=cfg.betas)
             for name, part in net.bands().items()}
-    scheds = {name: torch.optim.lr_scheduler.ExponentialLR(opt, gamma=1.0 - cfg.lr_decay)
-              for name, opt in opts.items()}
+    scheds = {name: torch.optim.lr_scheduler.LambdaLR(opt, factor) for name, opt in opts.items()}
     return opts, scheds
 
 
@@ -432,6 +477,26 @@ def _batches(n, batch_size, seed, epoch):
     g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
     order = torch.randperm(n, generator=g)
     return [order[i:i + batch_size] for i in range(0, n, batch_size)]
+
+
+def mean_l1(net, train, val, batch_size=64) -> dict:
+    """Each band's L1 of predicting the training mean, ``{name: value}`` for ``net.l1_names``: the
+    mean of ``|s (F - mean(F_train))|`` over the validation features (the training ones when there
+    are none), with ``s`` the band's de-normalisation scale. Model selection divides by it, so that
+    bands in different units weigh the same."""
+    rows = val if len(val[0]) else train
+    out = {}
+    for name, T, F, scale in zip(net.l1_names, train, rows, net.l1_scales()):
+        scale = scale.cpu().double()
+        mean = sum(T[chunk].double().sum(0) for chunk in _chunks(len(T), batch_size)) / len(T)
+        total = sum(float(((F[chunk].double() - mean).abs() * scale).sum()) for chunk in _chunks(len(F), batch_size))
+        out[name] = total / (len(F) * mean.numel())
+    return out
+
+
+def _chunks(n, size):
+    """Index tensors of consecutive rows [0, n), ``size`` at a time (feature arrays may be memory-mapped)."""
+    return [torch.arange(i, min(i + size, n)) for i in range(0, n, size)]
 
 
 @torch.no_grad()

@@ -152,8 +152,8 @@ def test_results_round_trip_through_json_and_csv(tmp_path):
     # rows hold raw values; the table shows them in the paper's units
     assert rows[0].l1 == pytest.approx(2e-3) and rows[0].dame_se == pytest.approx(np.std([1, 1, 4], ddof=1) / np.sqrt(3) * 1e-2)
     table = markdown_table(rows, "test")
-    assert "| dsm | 64 | 5 | 2.000 ± 0.577 | 2.000 ± 1.000 | 3 |" in table
-    assert "| pca-euclidean | 64 | – |" in table
+    assert "| dsm | 64 | 1 | 5 | 2.000 ± 0.577 | 2.000 ± 1.000 | 3 |" in table
+    assert "| pca-euclidean | 64 | 1 | – |" in table
     grouped = result_row("m", "test", Score(s.l1, s.dame, np.array([0, 0, 1])), 64, epochs=2)
     assert markdown_table([grouped], "test").endswith(" | 3 (2) |")
     with pytest.raises(ValueError, match="no rows for split 'train'"):
@@ -198,11 +198,11 @@ def test_evaluate_model_scores_recomputed_by_hand(tmp_path):
     assert results["train"]["pca"].mean("l1") < results["train"]["mean"].mean("l1")
     text = evaluation_markdown(results, latent_size(model))
     s = results["test"]["model"]
-    assert (f"| model | 64 | – | {L1_SCALE * s.mean('l1'):.3f} ± {L1_SCALE * s.sem('l1'):.3f} | "
+    assert (f"| model | 64 | 1 | – | {L1_SCALE * s.mean('l1'):.3f} ± {L1_SCALE * s.sem('l1'):.3f} | "
             f"{DAME_SCALE * s.mean('dame'):.3f} ± {DAME_SCALE * s.sem('dame'):.3f} | {len(s)} ({s.n_groups}) |") in text
-    assert "| mean | 0 | – |" in text and "| pca | 15 | – |" in text and text.index("**train split**") < text.index("**test split**")
+    assert "| mean | 0 | 1 | – |" in text and "| pca | 15 | 1 | – |" in text and text.index("**train split**") < text.index("**test split**")
     five = evaluate_model(model, {"train": train, "test": data.meshes["test"]}, data.faces, n_components=5)
-    assert five["test"]["pca"].groups is None and "| pca | 5 | – |" in evaluation_markdown(five, 64, 5)
+    assert five["test"]["pca"].groups is None and "| pca | 5 | 1 | – |" in evaluation_markdown(five, 64, 5)
     with pytest.raises(ValueError, match=r"n_components must be an integer in \[1, 15\], got 16"):
         evaluate_model(model, data.meshes, data.faces, n_components=16)
     with pytest.raises(ValueError, match=r"meshes must hold a 'train' split of at least 2 meshes .* \['test'\]"):
@@ -219,21 +219,23 @@ TINY = dict(n_vertices=600, n_expressions=2, split=(0.6, 0.2, 0.2), n_levels=3, 
 def test_run_evaluation_trains_scores_and_resumes(tmp_path):
     from dsm_lite.evaluation import run_evaluation
     logged = []
-    kw = dict(epochs=1, n_meshes=20, threads=1, models=["dsm-k10", "vgae-dr"], config=TINY, progress=False,
+    kw = dict(epochs=1, threads=1, models=["dsm-k10", "vgae-dr"], config=TINY | {"n_meshes": 20}, progress=False,
               log=logged.append)
     rows = run_evaluation(tmp_path, **kw)
     names = {(r.model, r.split) for r in rows}
     assert names == {(m, s) for m in ("pca-euclidean", "pca-standardised", "pca-two-band", "dsm-k10", "vgae-dr")
                      for s in ("train", "test")}
-    assert (tmp_path / "dsm-k10" / "best.pt").is_file() and (tmp_path / "vgae-dr.csv").is_file()
+    assert (tmp_path / "dsm-k10" / "seed0" / "best.pt").is_file() and (tmp_path / "vgae-dr.csv").is_file()
     assert load_results(tmp_path / "results") == rows
     dsm = [r for r in rows if r.model == "dsm-k10"][0]
     assert dsm.epochs == 1 and dsm.latent_size == 64 and dsm.command.startswith("dsm-lite evaluate --all")
+    assert dsm.steps == 3 and dsm.parameters == sum(p.numel() for p in load_model_net(tmp_path / "dsm-k10" / "seed0"))
     from dsm_lite.checkpoint import load_history
-    assert dsm.wall_seconds >= round(float(np.sum(load_history(tmp_path / "dsm-k10")["seconds"])), 1) > 0
+    assert dsm.wall_seconds >= round(float(np.sum(load_history(tmp_path / "dsm-k10" / "seed0")["seconds"])), 1) > 0
     assert all(np.isfinite([r.l1, r.dame, r.l1_se, r.dame_se]).all() for r in rows)
-    for name in ("pca-euclidean", "pca-two-band", "dsm-k10", "vgae-dr"):   # per-mesh scores, errors over people
-        scores = load_scores(tmp_path / f"{name}.scores.npz")
+    for name, file in (("pca-euclidean", "pca-euclidean.scores.npz"), ("pca-two-band", "pca-two-band.scores.npz"),
+                       ("dsm-k10", "dsm-k10.seed0.scores.npz"), ("vgae-dr", "vgae-dr.seed0.scores.npz")):
+        scores = load_scores(tmp_path / file)            # per-mesh scores, errors over people
         for r in [r for r in rows if r.model == name]:
             s = scores[r.split]
             assert (r.l1, r.dame_se, r.n_meshes) == (pytest.approx(s.mean("l1")), pytest.approx(s.sem("dame")), len(s))
@@ -241,12 +243,44 @@ def test_run_evaluation_trains_scores_and_resumes(tmp_path):
     logged.clear()
     assert run_evaluation(tmp_path, **kw) == rows            # everything there: nothing is trained again
     assert not any("scored" in line for line in logged)
-    # rerun from scratch elsewhere, a network's row is reproduced well within its spread
-    again = [r for r in run_evaluation(tmp_path / "again", **kw | {"models": ["vgae-dr"]}) if r.model == "vgae-dr"]
-    for r, first in zip(again, [r for r in rows if r.model == "vgae-dr"]):
-        assert abs(r.l1 - first.l1) < 0.1 * first.l1_se and abs(r.dame - first.dame) < 0.1 * first.dame_se
+    # a second seed trains only the new runs; the sweep's scores average each mesh over the seeds
+    two = run_evaluation(tmp_path, **kw | {"seeds": (0, 1), "models": ["vgae-dr"]})
+    assert sorted((r.seed, r.split) for r in two if r.model == "vgae-dr") == [(0, "test"), (0, "train"), (1, "test"), (1, "train")]
+    assert [line for line in logged if "scored" in line] == [f"vgae-dr seed 1: scored -> {tmp_path / 'vgae-dr.json'}"]
+    _, sweep = load_sweep(tmp_path)
+    runs = [load_scores(tmp_path / f"vgae-dr.seed{s}.scores.npz")["test"] for s in (0, 1)]
+    np.testing.assert_allclose(sweep["vgae-dr"]["test"].l1, (runs[0].l1 + runs[1].l1) / 2)
+    assert not np.array_equal(runs[0].l1, runs[1].l1)       # the seeds train different networks
+    text = markdown_table(two, "test")
+    line = [ln for ln in text.splitlines() if ln.startswith("| vgae-dr |")][0]
+    sd = np.std([r.l1 for r in two if r.model == "vgae-dr" and r.split == "test"], ddof=1) * L1_SCALE
+    assert line.startswith("| vgae-dr | 64 | 2 | 1 | ") and f"({sd:.3f})" in line
     with pytest.raises(ValueError, match="unknown model 'dsm-k7'"):
         run_evaluation(tmp_path, epochs=1, models=["dsm-k7"])
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        run_evaluation(tmp_path, protocol="smiles")
+
+
+def load_model_net(run):
+    from dsm_lite.checkpoint import load_model
+    return load_model(run / "best.pt").net.parameters()
+
+
+@pytest.mark.slow
+def test_a_probe_picks_the_rate_with_the_best_validation_score_and_records_each(tmp_path):
+    from dsm_lite.checkpoint import load_history
+    from dsm_lite.evaluation import probe_learning_rates
+    kw = dict(epochs=2, n_meshes=20, threads=1, config=TINY, log=lambda *a: None)
+    best = probe_learning_rates(tmp_path, "vgae-dr", [1e-3, 1e4], **kw)      # 1e4 diverges at once
+    probes = json.loads((tmp_path / "probes.json").read_text())["vgae-dr"]
+    assert probes["scores"]["10000"] == float("inf") and best == 1e-3
+    assert probes["scores"]["0.001"] == pytest.approx(min(load_history(tmp_path / "probes" / "vgae-dr-lr0.001")["score"]))
+    again = probe_learning_rates(tmp_path, "vgae-dr", [1e-3, 1e-2], **kw)     # only 1e-2 is new
+    probes = json.loads((tmp_path / "probes.json").read_text())["vgae-dr"]
+    assert set(probes["scores"]) == {"0.001", "10000", "0.01"}
+    assert again == min((1e-3, 1e-2), key=lambda lr: probes["scores"][f"{lr:g}"])
+    with pytest.raises(ValueError, match="probed vgae-dr over 2 epochs, not 3"):
+        probe_learning_rates(tmp_path, "vgae-dr", [1e-3], **kw | {"epochs": 3})
 
 
 @pytest.mark.slow
@@ -286,7 +320,7 @@ def test_plot_tradeoff_rings_the_front(tmp_path):
 
 def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     scores = {"test": Score(np.array([1e-3, 3e-3]), np.array([1e-2, 2e-2]), np.array([0, 1]))}
-    for name in ("pca-euclidean", "vgae-dr", "dsm-gamma0.4"):
+    for name in ("pca-euclidean", "vgae-dr.seed0", "dsm-gamma0.4.seed0"):
         save_scores(tmp_path / f"{name}.scores.npz", scores)
     save_results(tmp_path / "linear", [result_row("pca-euclidean", "test", scores["test"], 8)])
     for name in ("vgae-dr", "dsm-gamma0.4"):
@@ -305,13 +339,13 @@ def test_results_markdown_and_the_cli_print_the_same_tables(tmp_path, capsys):
     for name, factor in (("pca-euclidean", 1.0), ("dsm", 2.0)):
         scores = {split: Score(np.linspace(1, 2, 6) * 1e-3 * factor, np.linspace(1, 3, 6) * 1e-2, people)
                   for split in ("train", "test")}
-        save_scores(tmp_path / f"{name}.scores.npz", scores)
+        save_scores(tmp_path / (f"{name}.scores.npz" if name.startswith("pca") else f"{name}.seed0.scores.npz"), scores)
         save_results(tmp_path / ("linear" if name.startswith("pca") else name),
                      [result_row(name, split, s, 8, epochs=0 if name.startswith("pca") else 4)
                       for split, s in scores.items()])
     text = results_markdown(tmp_path)
     assert text.index("**train split**") < text.index("**test split**")
-    assert "| dsm | 8 | 4 | 3.000 ± " in text and "| test: model − pca-euclidean |" in text
+    assert "| dsm | 8 | 1 | 4 | 3.000 ± " in text and "| test: model − pca-euclidean |" in text
     assert "| dsm | +1.500 ± " in text and "| pca-euclidean | +" not in text     # the reference is not compared with itself
     assert main(["evaluate", "--tables", "--out", str(tmp_path)]) == 0
     assert capsys.readouterr().out == text
@@ -348,3 +382,55 @@ def test_results_in_the_paper_s_units_from_an_older_package_are_refused(tmp_path
         load_results(tmp_path / "old")
     (tmp_path / "new.json").write_text(json.dumps([dict(row, units="raw")]))
     assert load_results(tmp_path / "new")[0].l1 == 1.3
+
+
+def _people_scores(rng, shift, people=12, per=3):
+    groups = np.repeat(np.arange(people), per)
+    l1 = 1e-3 + 1e-4 * rng.standard_normal(people * per) + shift
+    return Score(l1, 0.02 + 1e-3 * rng.standard_normal(people * per), groups)
+
+
+def test_a_paired_test_runs_over_the_people_as_scipy_s_on_their_means():
+    from scipy.stats import ttest_rel
+    from dsm_lite.evaluation import paired_test
+    rng = np.random.default_rng(3)
+    a, b = _people_scores(rng, 5e-5), _people_scores(rng, 0.0)
+    test = paired_test(a, b, "l1")
+    oracle = ttest_rel(a.group_means("l1"), b.group_means("l1"))
+    assert test.dof == 11 and test.t == pytest.approx(oracle.statistic, rel=1e-10)
+    assert test.p == pytest.approx(oracle.pvalue, rel=1e-10)
+    assert test.difference == pytest.approx(np.mean(a.l1 - b.l1), rel=1e-12)
+    with pytest.raises(ValueError, match="at least two people"):
+        paired_test(Score(a.l1[:3], a.dame[:3], a.groups[:3]), Score(b.l1[:3], b.dame[:3], b.groups[:3]), "l1")
+
+
+def test_holm_rejects_in_order_while_each_p_value_clears_its_threshold():
+    from dsm_lite.evaluation import holm
+    # thresholds 0.05/4, 0.05/3, 0.05/2, 0.05: 0.005 and 0.01 clear theirs, 0.03 > 0.025 stops the rest
+    assert holm([0.01, 0.04, 0.03, 0.005]).tolist() == [True, False, False, True]
+    assert holm([0.01, 0.02, 0.03, 0.04]).tolist() == [True, False, False, False]   # 0.02 > 0.05/3
+    assert holm([0.04, 0.015, 0.02, 0.01]).tolist() == [True, True, True, True]
+    assert holm([0.2, 0.001]).tolist() == [False, True] and holm([]).tolist() == []
+    rng = np.random.default_rng(0)
+    for _ in range(50):                 # between Bonferroni's rejections and the uncorrected ones
+        p = rng.uniform(0, 0.1, size=6)
+        r = holm(p)
+        assert (r >= (p <= 0.05 / 6)).all() and (r <= (p <= 0.05)).all()
+    with pytest.raises(ValueError, match="probabilities"):
+        holm([0.5, 1.5])
+
+
+def test_the_comparison_table_s_verdicts_are_holm_corrected_t_tests():
+    from dsm_lite.evaluation import paired_test
+    rng = np.random.default_rng(1)
+    ref = _people_scores(rng, 0.0)
+    scores = {"ref": {"test": ref}, "clear": {"test": Score(ref.l1 - 2e-4, ref.dame + 1e-3 * rng.standard_normal(36), ref.groups)},
+              "close": {"test": Score(ref.l1 + 1e-6 * rng.standard_normal(36), ref.dame, ref.groups)}}
+    text = comparison_table(scores, "ref", "test")
+    clear = text.splitlines()[2]
+    assert clear.startswith("| clear | -0.200 ± 0.000 | better |")
+    assert "| close |" in text and text.count("within noise") == 3
+    assert "paired t-tests over 12 people (11 degrees of freedom), Holm-corrected over the table's 4 comparisons at 5%" in text
+    # a p-value below 5 % but above 5 %/4 is a verdict only without the correction
+    p = paired_test(scores["close"]["test"], ref, "l1").p
+    assert p > 0.05 / 4

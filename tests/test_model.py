@@ -92,9 +92,9 @@ def test_each_loss_reaches_only_its_own_band(hierarchy):
 
 def test_each_optimiser_changes_only_its_own_network(hierarchy):
     from dsm_lite.config import TrainConfig
-    from dsm_lite.train import _optimisers
+    from dsm_lite.train import optimisers
     net = make(hierarchy, 1.0).train()
-    opts, _ = _optimisers(TrainConfig(lr=1e-2), net)
+    opts, _ = optimisers(TrainConfig(lr=1e-2), net, steps_per_epoch=1)
     before = {k: v.clone() for k, v in net.state_dict().items()}
     batch = inputs(hierarchy)
     parts = net.losses(batch, net(*batch))

@@ -41,11 +41,49 @@ def test_a_few_epochs_improve_the_validation_loss(run):
 
 
 @pytest.mark.slow
-def test_best_checkpoint_is_the_lowest_validation_loss(run):
+def test_best_checkpoint_has_the_lowest_validation_score_relative_to_the_mean(run):
+    # each band's validation L1 over that of predicting the band's training mean, summed; the
+    # reference is computed here in numpy from the features and the scales
     out, model = run
     h = load_history(out)
-    total = h["val_l1_low"] + h["val_l1_high"]
-    assert model.info["epoch"] == int(np.argmin(total))
+    data = prepare_data(tiny(epochs=8))
+    (low_t, high_t), (low_v, high_v) = (tuple(f.numpy().astype(np.float64) for f in data.features[s])
+                                        for s in ("train", "val"))
+    ref = [np.mean(np.abs(v - t.mean(axis=0)) * s.numpy()) for t, v, s in
+           ((low_t, low_v, model.net.low_scale), (high_t, high_v, model.net.high_scale))]
+    score = h["val_l1_low"] / ref[0] + h["val_l1_high"] / ref[1]
+    np.testing.assert_allclose(h["score"], score, rtol=1e-9)
+    assert model.info["epoch"] == int(np.argmin(score))
+
+
+def test_learning_rate_schedules_by_hand():
+    from dsm_lite.train import LearningRate
+    exp = LearningRate("exponential", steps_per_epoch=3, epochs=10, lr_decay=0.1)
+    assert [exp(s) for s in range(7)] == [1, 1, 1, 0.9, 0.9, 0.9, pytest.approx(0.81)]
+    one = LearningRate("onecycle", steps_per_epoch=5, epochs=4, warmup=0.25)   # 20 steps, 5 rising
+    assert one(0) == pytest.approx(1 / 25) and one(5) == pytest.approx(1.0)
+    assert one(2) == pytest.approx(1 / 25 + (1 - 1 / 25) * 2 / 5)
+    assert one(19) == pytest.approx(1e-4) and one(12) == pytest.approx(1e-4 + (1 - 1e-4) * 0.5)   # mid-fall
+    falls = [one(s) for s in range(5, 20)]
+    assert all(a > b for a, b in zip(falls, falls[1:]))
+
+
+@pytest.mark.slow
+def test_one_cycle_runs_step_their_rate_every_step_and_patience_stops_them(tmp_path, monkeypatch):
+    cfg = tiny(epochs=6, schedule="onecycle", warmup=0.5, patience=1)
+    # a validation score that improves only at epoch 1: patience 1 stops after epoch 2
+    scores = iter([3.0, 2.0, 2.5, 2.4, 2.3, 2.2])
+    real = train_mod.validation_loss
+    monkeypatch.setattr(train_mod, "validation_loss", lambda *a, **k: {
+        key: value * 0 + next(scores) * 1e-3 if key == "l1_low" else 0.0 for key, value in real(*a, **k).items()})
+    train(cfg, tmp_path, progress=False, log=lambda *a: None)
+    h = load_history(tmp_path)
+    assert list(h["epoch"]) == [0, 1, 2]
+    steps = 4  # 15 training meshes, batches of 4
+    np.testing.assert_allclose(h["lr"], [1e-2 * train_mod.LearningRate("onecycle", steps, 6, warmup=0.5)(e * steps)
+                                         for e in range(3)])
+    with pytest.raises(ValueError, match="one-cycle schedule spans the run's 6 epochs"):
+        train(tiny(epochs=8, schedule="onecycle", warmup=0.5, patience=1), tmp_path, resume=True, progress=False)
 
 
 def _params(path, which="last"):
@@ -255,7 +293,8 @@ def test_a_loaded_model_carries_its_history_and_plots_it(run):
     (dict(representation="pca"), "representation must be one of"),
     (dict(epochs=2.5), r"epochs must be an integer >= 1, got 2.5"), (dict(n_latent=0), "n_latent must be"),
     (dict(split=(0.5, 0.5)), "split must be three"), (dict(lr=float("nan")), "lr must be a finite number"),
-    (dict(k=0), "k must be an integer >= 1"),
+    (dict(k=0), "k must be an integer >= 1"), (dict(schedule="cosine"), "schedule must be one of"),
+    (dict(warmup=1.0), r"warmup must be in \(0, 1\), got 1.0"), (dict(patience=-1), "patience must be an integer >= 0"),
 ])
 def test_config_values_out_of_range_are_named(bad, message):
     with pytest.raises(ValueError, match=message):
