@@ -24,10 +24,11 @@ from dsm_lite.model import NETWORKS
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS
 from dsm_lite.store import FeatureSettings
 
-__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
+__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "RESIDUALS", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
 
 NOISE = ("stream", "per_mesh")
 SCHEDULES = ("exponential", "onecycle")
+RESIDUALS = ("sum", "mix", "identity")
 DEVICES = ("auto", "cpu", "cuda")
 #: Settings a resumed run may change: how long it trains (``epochs`` only under the exponential
 #: schedule; ``patience``), where and on how many threads, and where the feature store lies and how
@@ -86,6 +87,10 @@ class TrainConfig:
     betas: tuple = _setting((0.9, 0.999), "Adam's betas")
     channels: tuple = _setting(PAPER_CHANNELS, "encoder output channels, the last the latent channels per band")
     n_basis: int = _setting(PAPER_BASIS, "matrices in each layer's weight basis")
+    residual: str = _setting("sum", f"each block's residual branch, one of {RESIDUALS}: 'sum', the activation's "
+                                    "output plus a learnt pooling of the input (the paper's words); 'mix', the two "
+                                    "mixed as sqrt(1/2) each (the reference code's form, r = 1/2); 'identity', "
+                                    "'sum' with the input itself as the branch of the latent-level blocks (FCMA's)")
     stride: int = _setting(2, "hierarchy stride (hops between centres)")
     radius: int = _setting(2, "pool neighbourhood radius (hops)")
     n_levels: int = _setting(4, "pooling levels")
@@ -125,6 +130,7 @@ class TrainConfig:
             (self.lr > 0, f"lr must be positive, got {self.lr!r}"),
             (0.0 <= self.lr_decay < 1.0, f"lr_decay must be in [0, 1), got {self.lr_decay!r}"),
             (self.schedule in SCHEDULES, f"schedule must be one of {SCHEDULES}, got {self.schedule!r}"),
+            (self.residual in RESIDUALS, f"residual must be one of {RESIDUALS}, got {self.residual!r}"),
             (0.0 < self.warmup < 1.0, f"warmup must be in (0, 1), got {self.warmup!r}"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              f"betas must be two numbers in [0, 1), got {self.betas!r}"),
@@ -142,6 +148,11 @@ class TrainConfig:
             if not ok:
                 raise ValueError(message)
         self.feature_settings                        # checks pattern, k, refine and split
+
+    @property
+    def block_options(self) -> dict:
+        """The VGAE blocks' keywords of :attr:`residual` (``mix``, ``latent_identity``)."""
+        return {"mix": 0.5 if self.residual == "mix" else None, "latent_identity": self.residual == "identity"}
 
     @property
     def feature_settings(self) -> FeatureSettings:

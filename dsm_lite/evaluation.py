@@ -49,7 +49,8 @@ __all__ = ["Score", "score", "within_noise", "linear_references",
            "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
-           "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates"]
+           "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
+           "PEOPLE_SIZES", "people_curve", "plot_people_curve"]
 
 __getattr__ = renamed(__name__, {
     "pca_model": "dsm_lite.linear.PCA(n_components).fit(X_train), then inverse_transform(transform(X))",
@@ -907,3 +908,95 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
         rows += load_results(path)
     save_results(out / "results", rows)
     return rows
+
+
+# --------------------------------------------------------------------------------------------
+# how the error falls with the number of training people
+
+#: Data-set sizes of :func:`people_curve`: neutral faces, one per person, so 170, 340 and 680 people
+#: train (85 %).
+PEOPLE_SIZES = (200, 400, 800)
+
+
+def _high_band_l1(net, F, F_rec):
+    """Mean high-band L1 in raw DR units of normalised features ``F_rec`` against ``F`` (tensors)."""
+    return float(((F - F_rec).abs() * net.high_scale).mean())
+
+
+def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, threads: int = 2, config=None,
+                 progress: bool = False, log=print) -> list:
+    """DSM's high-band error on held-out people against the number of training people, beside PCA.
+
+    For each size, DSM trains on that many neutral faces (the ``"neutral"`` protocol: one face per
+    person, split 85/5/10) in ``out/dsm-N`` (resumed if there), with the shared settings ``config``.
+    Each point records the high band's L1 (raw DR units, through the codes' means) on the training
+    and test people, and that of PCA of the training people's high-band features with half the
+    latent size (the high band's share of the code, 32 of 64), both through the same
+    de-normalisation; and the mesh L1 and DAME of the test split beside PCA of the latent size.
+    The points go to ``out/people.json`` as each is measured (a size measured there is skipped).
+
+    Returns
+    -------
+    points : list of dict
+        One per size, in order: ``n_meshes``, ``train_people``, ``epochs``, ``best_epoch``,
+        ``high_l1`` and ``pca_high_l1`` (each ``{"train": ..., "test": ...}``), ``test`` (the
+        model's, the mean face's and PCA's mesh L1 and DAME, raw).
+    """
+    import torch
+
+    from dsm_lite.checkpoint import load_history, load_model
+    from dsm_lite.train import prepare_data, train
+    out, path = Path(out), Path(out) / "people.json"
+    points = {p["n_meshes"]: p for p in (json.loads(path.read_text()) if path.is_file() else [])}
+    shared = {**PROTOCOLS["neutral"], **dict(config or {})}
+    shared.pop("n_meshes")
+    for n in [check_int(n, "sizes", 10) for n in sizes]:
+        if n in points:
+            continue
+        cfg = _config("dsm", epochs, n, threads, shared)
+        run = out / f"dsm-{n}"
+        train(cfg, run, resume=True, progress=progress, log=log)
+        model = load_model(run / "best.pt")
+        data = prepare_data(cfg, model.pipeline, model.representation)
+        net = model.net
+        half = latent_size(model) // 2
+        train_high = data.features["train"][1]
+        pca = PCA(min(half, len(train_high) - 1)).fit(train_high.reshape(len(train_high), -1).double().numpy())
+        high, linear = {}, {}
+        with torch.no_grad():
+            for split in ("train", "test"):
+                F_low, F_high = data.features[split]
+                rec = net.decode(*net.codes(F_low, F_high))[1]
+                high[split] = _high_band_l1(net, F_high, rec)
+                flat = F_high.reshape(len(F_high), -1).double().numpy()
+                back = torch.from_numpy(pca.inverse_transform(pca.transform(flat))).float().view_as(F_high)
+                linear[split] = _high_band_l1(net, F_high, back)
+        mesh = evaluate_model(model, {"train": data.meshes["train"], "test": data.meshes["test"]}, data.faces,
+                              data.people, splits=["test"])["test"]
+        history = load_history(run)
+        points[n] = {"n_meshes": n, "train_people": len(data.meshes["train"]), "epochs": len(history["epoch"]),
+                     "best_epoch": int(model.info["epoch"]), "high_l1": high, "pca_high_l1": linear,
+                     "pca_components": int(pca.n_components),
+                     "test": {name: s.summary() for name, s in mesh.items()}}
+        text = json.dumps([points[k] for k in sorted(points)], indent=1) + "\n"
+        atomic_write(path, lambda f: f.write(text.encode()))
+        log(f"people curve: {points[n]['train_people']} training people -> test high-band L1 {high['test']:.5f} "
+            f"(PCA-{pca.n_components} {linear['test']:.5f})")
+    return [points[k] for k in sorted(points) if k in set(sizes)]
+
+
+def plot_people_curve(points, ax=None):
+    """The held-out high-band L1 of :func:`people_curve`'s points against the training people,
+    DSM's and PCA's, with the training people's (in-sample) dashed. Returns the Axes."""
+    import matplotlib.pyplot as plt
+    ax = ax or plt.subplots(figsize=(5.5, 3.8))[1]
+    people = [p["train_people"] for p in points]
+    for key, label, colour in (("high_l1", "DSM high band", "C0"), ("pca_high_l1", "PCA of the high band", "0.4")):
+        for split, style in (("test", "-o"), ("train", "--")):
+            ax.plot(people, [p[key][split] for p in points], style, color=colour,
+                    label=f"{label}, {'held-out' if split == 'test' else 'training'} people")
+    ax.set(xscale="log", xlabel="training people", ylabel="high-band L1 (raw DR units)",
+           title="High-band error against the number of people")
+    ax.set_xticks(people, [str(n) for n in people])
+    ax.legend(fontsize=7)
+    return ax

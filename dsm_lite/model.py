@@ -85,6 +85,10 @@ class DSMNet(nn.Module):
         Conditioning factor in [0, 1].
     channels, n_basis
         As for :class:`~dsm_lite.nn.VGAE`.
+    high_channels : int
+        Channels of the high band's features (9 for DR).
+    **blocks
+        The VGAEs' block options (``mix``, ``latent_identity``; :class:`~dsm_lite.nn.VGAE`).
 
     Notes
     -----
@@ -111,15 +115,15 @@ class DSMNet(nn.Module):
     l1_names = ("l1_low", "l1_high")
 
     def __init__(self, hierarchy: Hierarchy, low_scale, high_scale, gamma: float = 1.0,
-                 channels=PAPER_CHANNELS, n_basis: int = PAPER_BASIS, high_channels: int = 9):
+                 channels=PAPER_CHANNELS, n_basis: int = PAPER_BASIS, high_channels: int = 9, **blocks):
         super().__init__()
         if not 0.0 <= float(gamma) <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
         self.gamma = float(gamma)
         self.kl_weight = KL_WEIGHT
         code = 2 * channels[-1]
-        self.low = VGAE(hierarchy, 3, channels, n_basis, decoder_in=code)
-        self.high = VGAE(hierarchy, high_channels, channels, n_basis, decoder_in=code)
+        self.low = VGAE(hierarchy, 3, channels, n_basis, decoder_in=code, **blocks)
+        self.high = VGAE(hierarchy, high_channels, channels, n_basis, decoder_in=code, **blocks)
         self.register_buffer("low_scale", torch.as_tensor(np.asarray(low_scale), dtype=torch.float32))
         self.register_buffer("high_scale", torch.as_tensor(np.asarray(high_scale), dtype=torch.float32))
 
@@ -127,7 +131,8 @@ class DSMNet(nn.Module):
     def build(cls, cfg, hierarchy: Hierarchy, pipeline: BandPipeline, representation=None) -> "DSMNet":
         """The untrained network of a config (its ``gamma``, ``channels``, ``n_basis``)."""
         return cls(hierarchy, pipeline.low_rep.feature_scale, pipeline.high_rep.feature_scale, gamma=cfg.gamma,
-                   channels=cfg.channels, n_basis=cfg.n_basis, high_channels=pipeline.high_rep.n_channels)
+                   channels=cfg.channels, n_basis=cfg.n_basis, high_channels=pipeline.high_rep.n_channels,
+                   **cfg.block_options)
 
     @staticmethod
     def fit_representation(cfg, pipeline: BandPipeline, P_train):
@@ -225,10 +230,10 @@ class WholeMeshNet(nn.Module):
     l1_names = ("l1",)
 
     def __init__(self, hierarchy: Hierarchy, scale, in_channels: int = 3, channels=PAPER_CHANNELS,
-                 n_basis: int = PAPER_BASIS):
+                 n_basis: int = PAPER_BASIS, **blocks):
         super().__init__()
         wide = tuple(channels[:-1]) + (2 * channels[-1],)
-        self.net = VGAE(hierarchy, in_channels, wide, n_basis)
+        self.net = VGAE(hierarchy, in_channels, wide, n_basis, **blocks)
         self.half = channels[-1]
         self.kl_weight = KL_WEIGHT
         self.register_buffer("scale", torch.as_tensor(np.asarray(scale), dtype=torch.float32))
@@ -236,7 +241,8 @@ class WholeMeshNet(nn.Module):
     @classmethod
     def build(cls, cfg, hierarchy: Hierarchy, pipeline: BandPipeline, representation: Representation) -> "WholeMeshNet":
         """The untrained network of a config, on the features of ``representation``."""
-        return cls(hierarchy, representation.feature_scale, representation.n_channels, cfg.channels, cfg.n_basis)
+        return cls(hierarchy, representation.feature_scale, representation.n_channels, cfg.channels, cfg.n_basis,
+                   **cfg.block_options)
 
     @staticmethod
     def fit_representation(cfg, pipeline: BandPipeline, P_train) -> Representation:

@@ -141,6 +141,16 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
     progress : bool
         Show a tqdm progress bar with the losses (rank 0).
 
+    Notes
+    -----
+    ``best.pt`` holds the epoch of the lowest validation *score* (the history's ``score``): each
+    band's validation L1 divided by that of predicting the band's training mean
+    (:func:`mean_l1`), summed over the bands. The bands' L1s are in different units (aligned
+    coordinates, raw DR), so a plain sum would let the larger decide; relative to the mean, each
+    counts as much. The bands are selected together, at one epoch: each decoder reads the other
+    band's code, so the two halves of one epoch belong together. With ``cfg.patience`` the run
+    stops once the score has not improved for that many epochs (``epochs`` is then a cap).
+
     Returns
     -------
     MeshModel or None

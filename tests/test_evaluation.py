@@ -434,3 +434,25 @@ def test_the_comparison_table_s_verdicts_are_holm_corrected_t_tests():
     # a p-value below 5 % but above 5 %/4 is a verdict only without the correction
     p = paired_test(scores["close"]["test"], ref, "l1").p
     assert p > 0.05 / 4
+
+
+@pytest.mark.slow
+def test_the_people_curve_measures_the_high_band_beside_pca(tmp_path):
+    from dsm_lite.checkpoint import load_model
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.evaluation import people_curve
+    from dsm_lite.train import prepare_data, validation_loss
+    tiny = {k: v for k, v in TINY.items() if k not in ("n_expressions", "split")}
+    points = people_curve(tmp_path, (20,), epochs=1, threads=1, config=tiny, log=lambda *a: None)
+    (p,) = points
+    assert p["n_meshes"] == 20 and p["train_people"] == 17 and p["epochs"] == 1
+    assert json.loads((tmp_path / "people.json").read_text()) == points
+    model = load_model(tmp_path / "dsm-20" / "best.pt")
+    cfg = TrainConfig(**{**tiny, "n_meshes": 20, "n_expressions": 1, "epochs": 1})
+    data = prepare_data(cfg, model.pipeline)
+    # the codes' means decoded, as the trainer's validation pass (eval mode) measures the high band
+    assert p["high_l1"]["test"] == pytest.approx(validation_loss(model.net, data.features["test"], "cpu")["l1_high"], rel=1e-5)
+    # PCA with 16 components spans the 17 training people exactly: no in-sample error, some held out
+    assert p["pca_components"] == 16 and p["pca_high_l1"]["train"] < 1e-6 < p["pca_high_l1"]["test"]
+    assert set(p["test"]) == {"model", "mean", "pca"}
+    assert people_curve(tmp_path, (20,), epochs=1, config=tiny, log=lambda *a: 1 / 0) == points   # nothing trained again

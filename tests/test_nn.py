@@ -138,6 +138,30 @@ def test_residual_weights_are_a_partition_of_unity(small):
     assert (w >= 0).all() and (w[torch.from_numpy(lev.pool == lev.n_fine)] == 0).all()
 
 
+def test_mixed_and_identity_residuals_by_composition(small):
+    # each block's output from its own parts: ELU(conv(x)) and the branch, summed or mixed sqrt(1/2) each
+    V, F = small
+    h = build_hierarchy(F, len(V), n_levels=1, n_latent=None)
+    lev, latent = h.levels[0], h.conv_neighbourhood(1)
+    torch.manual_seed(0)
+    x = torch.randn(lev.n_fine, 2, 3)
+    mixed = MeshBlock(lev.pool, lev.n_fine, 3, 4, 5, mix=0.5)
+    with torch.no_grad():
+        mixed.rho.uniform_(0.5, 2.0)
+        branch = torch.einsum("ps,psbc->pbc", mixed.residual_weights(), mixed.conv.gather_neighbours(x))
+        expected = (torch.nn.functional.elu(mixed.conv(x)) + mixed.linear(branch)) / np.sqrt(2)
+        torch.testing.assert_close(mixed(x), expected)
+    z = torch.randn(lev.n_coarse, 2, 4)
+    same = MeshBlock(latent, lev.n_coarse, 4, 4, 5, identity=True)
+    assert not hasattr(same, "rho") and same.linear is None
+    with torch.no_grad():
+        torch.testing.assert_close(same(z), torch.nn.functional.elu(same.conv(z)) + z)
+    with pytest.raises(ValueError, match="identity residual needs as many output vertices"):
+        MeshBlock(lev.pool, lev.n_fine, 3, 4, 5, identity=True)
+    with pytest.raises(ValueError, match=r"mix must be in \(0, 1\)"):
+        MeshBlock(lev.pool, lev.n_fine, 3, 4, 5, mix=1.0)
+
+
 @pytest.mark.parametrize("table", ["pool", "unpool"])
 def test_inference_reuses_parameter_tensors_until_a_parameter_changes(small, table):
     V, F = small

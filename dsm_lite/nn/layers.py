@@ -195,6 +195,12 @@ class MeshBlock(nn.Module):
         Apply ELU to the convolution's output (every layer but the network's last).
     residual : bool
         Add the residual branch.
+    mix : float, optional
+        Mix the two branches as :math:`\\sqrt{1-r}\\,y + \\sqrt{r}\\,\\text{residual}` with ``r = mix``
+        (the reference code's form) instead of adding them.
+    identity : bool
+        The residual branch is the input itself (then :math:`A`), not a learnt pooling: FCMA's
+        branch for a block that keeps its vertices (``n_out == n_in``).
 
     Notes
     -----
@@ -210,13 +216,18 @@ class MeshBlock(nn.Module):
     """
 
     def __init__(self, neighbourhood, n_in, in_channels, out_channels, n_basis=35, *, activation=True,
-                 residual=True, order="auto"):
+                 residual=True, order="auto", mix=None, identity=False):
         super().__init__()
         self.conv = VcConv(neighbourhood, n_in, in_channels, out_channels, n_basis, order)
+        if mix is not None and not 0.0 < mix < 1.0:
+            raise ValueError(f"mix must be in (0, 1) or None, got {mix!r}")
+        if identity and self.conv.n_out != n_in:
+            raise ValueError(f"an identity residual needs as many output vertices as inputs, got {n_in} -> {self.conv.n_out}")
         self.activation = activation
-        self.residual = residual
-        if residual:
+        self.residual, self.mix, self.identity = residual, mix, bool(identity and residual)
+        if residual and not self.identity:
             self.rho = nn.Parameter(torch.ones(self.conv.n_out, self.conv.K))
+        if residual:
             self.linear = (nn.Linear(in_channels, out_channels, bias=False)
                            if in_channels != out_channels else None)
 
@@ -233,10 +244,12 @@ class MeshBlock(nn.Module):
             y = torch.nn.functional.elu(y)
         if self.residual:
             n_out, K = self.conv.n_out, self.conv.K
-            w = _cached(self, "rho", (self.rho, self.conv.mask), self.residual_weights)
-            r = torch.bmm(w[:, None, :], gathered.reshape(n_out, K, -1))
-            r = r.view(n_out, *x.shape[1:])
+            if self.identity:
+                r = x
+            else:
+                w = _cached(self, "rho", (self.rho, self.conv.mask), self.residual_weights)
+                r = torch.bmm(w[:, None, :], gathered.reshape(n_out, K, -1)).view(n_out, *x.shape[1:])
             if self.linear is not None:
                 r = self.linear(r)
-            y = y + r
+            y = y + r if self.mix is None else math.sqrt(1.0 - self.mix) * y + math.sqrt(self.mix) * r
         return y

@@ -62,6 +62,11 @@ class VGAE(nn.Module):
     decoder_in : int, optional
         Channels of the code the decoder reads (``channels[-1]`` by default; the DSM model's
         decoders read both bands' codes).
+    mix : float, optional
+        Every block mixes its branches (:class:`~dsm_lite.nn.layers.MeshBlock`'s ``mix``).
+    latent_identity : bool
+        The latent-level blocks (the heads and the decoder's first) take the identity as their
+        residual branch instead of a learnt average over the latent vertices.
 
     Notes
     -----
@@ -82,7 +87,8 @@ class VGAE(nn.Module):
     """
 
     def __init__(self, hierarchy: Hierarchy, in_channels: int, channels=PAPER_CHANNELS,
-                 n_basis: int = PAPER_BASIS, decoder_in: int | None = None):
+                 n_basis: int = PAPER_BASIS, decoder_in: int | None = None, *, mix: float | None = None,
+                 latent_identity: bool = False):
         super().__init__()
         levels = hierarchy.levels
         channels = tuple(check_int(c, "channels", 1) for c in channels)
@@ -97,11 +103,12 @@ class VGAE(nn.Module):
         latent = hierarchy.conv_neighbourhood(len(levels))
 
         widths = (in_channels,) + channels[:-1]                  # e.g. 3, 32, 64, 128, 128
+        same = dict(mix=mix, identity=latent_identity)            # the latent-level blocks'
         self.encoder = nn.ModuleList(
-            MeshBlock(lev.pool, lev.n_fine, c_in, c_out, n_basis)
+            MeshBlock(lev.pool, lev.n_fine, c_in, c_out, n_basis, mix=mix)
             for lev, c_in, c_out in zip(levels, widths[:-1], widths[1:]))
         self.mu_head, self.log_sigma_head = (
-            MeshBlock(latent, self.n_latent, channels[-2], channels[-1], n_basis, activation=False)
+            MeshBlock(latent, self.n_latent, channels[-2], channels[-1], n_basis, activation=False, **same)
             for _ in range(2))
         with torch.no_grad():        # start near the prior: small means, sigma near 1
             for head, scale in ((self.mu_head, 0.1), (self.log_sigma_head, 0.01)):
@@ -109,12 +116,12 @@ class VGAE(nn.Module):
                     if name != "rho":    # rho is normalised: scaling it would change nothing
                         p.mul_(scale)
 
-        self.decoder = nn.ModuleList([MeshBlock(latent, self.n_latent, decoder_in, channels[-2], n_basis)])
+        self.decoder = nn.ModuleList([MeshBlock(latent, self.n_latent, decoder_in, channels[-2], n_basis, **same)])
         back = widths[::-1]                                      # e.g. 128, 128, 64, 32, 3
         for i, (lev, c_in, c_out) in enumerate(zip(reversed(levels), back[:-1], back[1:])):
             last = i == len(levels) - 1
             self.decoder.append(MeshBlock(lev.unpool, lev.n_coarse, c_in, c_out, n_basis,
-                                          activation=not last))
+                                          activation=not last, mix=mix))
 
     def encode(self, features):
         """(mu, log_sigma), each (B, n_latent, channels[-1]), of features (B, n, in_channels)."""
