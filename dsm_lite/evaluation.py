@@ -519,18 +519,19 @@ def verdict(difference: float, se: float, z: float = 2.0) -> str:
     return "within noise" if abs(difference) <= z * se else "better" if difference < 0 else "worse"
 
 
-def comparison_table(scores: dict, reference: str, split: str, models=None, alpha: float = 0.05) -> str:
-    """Markdown: each model's paired difference from ``reference`` on one split, L1 and DAME.
+def comparison_table(scores: dict, reference, split: str, models=None, alpha: float = 0.05) -> str:
+    """Markdown: each model's paired difference from its reference on one split, L1 and DAME.
 
     Parameters
     ----------
     scores : dict of str -> dict of str -> Score
         ``{model: {split: Score}}`` (:func:`load_sweep`).
-    reference : str
-        The model every other is compared with.
+    reference : str or dict of str -> str
+        The model every other is compared with, or each model's own (``{"vgae-dr":
+        "vgae-normalised-dr", ...}``: an ablation, each step against its own base).
     split : str
     models : sequence of str, optional
-        The rows (default: every model with that split, but the reference).
+        The rows (default: every model with that split but the reference; the dict's keys).
     alpha : float
         The family-wise level of the table's verdicts.
 
@@ -541,20 +542,30 @@ def comparison_table(scores: dict, reference: str, split: str, models=None, alph
     people's degrees of freedom, Holm-corrected (:func:`holm`) over every comparison of the table
     (two per row). Negative and better means the model's error is lower.
     """
-    if reference not in scores or split not in scores[reference]:
-        raise ValueError(f"no scores of {reference!r} on split {split!r}")
-    models = [m for m in scores if m != reference and split in scores[m]] if models is None else list(models)
+    if isinstance(reference, dict):
+        references = dict(reference) if models is None else {m: reference[m] for m in models}
+    else:
+        if models is None:
+            models = [m for m in scores if m != reference and split in scores[m]]
+        references = {m: reference for m in models}
+    for m, ref in references.items():
+        for name in (m, ref):
+            if name not in scores or split not in scores[name]:
+                raise ValueError(f"no scores of {name!r} on split {split!r}")
     metrics = (("l1", L1_SCALE), ("dame", DAME_SCALE))
-    tests = [paired_test(scores[m][split], scores[reference][split], metric) for m in models for metric, _ in metrics]
+    tests = [paired_test(scores[m][split], scores[ref][split], metric) for m, ref in references.items()
+             for metric, _ in metrics]
     verdicts = iter(corrected_verdicts(tests, alpha))
-    lines = [f"| {split}: model − {reference} | ΔL1 ×10⁻³ | | ΔDAME ×10⁻² | |", "|---|---:|---|---:|---|"]
+    one = len(set(references.values())) == 1
+    title = f"model − {next(iter(references.values()))}" if one else "model − its reference"
+    lines = [f"| {split}: {title} | ΔL1 ×10⁻³ | | ΔDAME ×10⁻² | |", "|---|---:|---|---:|---|"]
     cells = iter(tests)
-    for m in models:
+    for m, ref in references.items():
         row = []
         for _, scale in metrics:
             test = next(cells)
             row += [_shown(test.difference, test.se, scale, "+"), next(verdicts)]
-        lines.append(f"| {m} | " + " | ".join(row) + " |")
+        lines.append(f"| {m if one else f'{m} − {ref}'} | " + " | ".join(row) + " |")
     if tests:
         lines.append(f"\nVerdicts: paired t-tests over {tests[0].dof + 1} people ({tests[0].dof} degrees of freedom), "
                      f"Holm-corrected over the table's {len(tests)} comparisons at {alpha:.0%}.")

@@ -456,3 +456,16 @@ def test_the_people_curve_measures_the_high_band_beside_pca(tmp_path):
     assert p["pca_components"] == 16 and p["pca_high_l1"]["train"] < 1e-6 < p["pca_high_l1"]["test"]
     assert set(p["test"]) == {"model", "mean", "pca"}
     assert people_curve(tmp_path, (20,), epochs=1, config=tiny, log=lambda *a: 1 / 0) == points   # nothing trained again
+
+
+def test_an_ablation_table_compares_each_model_with_its_own_reference():
+    rng = np.random.default_rng(2)
+    base = _people_scores(rng, 0.0)
+    scores = {name: {"test": Score(base.l1 + shift, base.dame + shift, base.groups)}
+              for name, shift in (("a", 0.0), ("a-off", 5e-4), ("b", 1e-3), ("b-off", 1e-3 + 5e-4))}
+    text = comparison_table(scores, {"a-off": "a", "b-off": "b"}, "test")
+    assert text.splitlines()[0].startswith("| test: model − its reference |")
+    assert "| a-off − a | +0.500 ± 0.000 | worse |" in text and "| b-off − b | +0.500 ± 0.000 | worse |" in text
+    assert "Holm-corrected over the table's 4 comparisons" in text
+    with pytest.raises(ValueError, match="no scores of 'c'"):
+        comparison_table(scores, {"a-off": "c"}, "test")
