@@ -12,6 +12,7 @@ Examples::
     dsm-lite evaluate --all --seeds 0 1 2                            # the whole comparison (hours)
     dsm-lite evaluate --all --protocol neutral                       # ... on the paper's neutral faces
     dsm-lite evaluate --tables                                       # every protocol's tables, as markdown
+    dsm-lite evaluate --people                                       # held-out error against training people
     dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4                     # export as a shipped model
 """
 
@@ -48,7 +49,8 @@ def _config_from(args, base=None):
         given = getattr(args, f.name)
         if given is not None:
             values[f.name] = tuple(given) if isinstance(given, list) else given
-    return TrainConfig.from_dict(values)
+    # a resumed run's stored settings (an older run's may lack newer ones); a new run's flags
+    return TrainConfig.from_dict(values) if base is not None else TrainConfig(**values)
 
 
 def _without_nproc(argv):
@@ -121,6 +123,9 @@ def main(argv=None):
     p_eval.add_argument("--all", action="store_true",
                         help="train and score the whole comparison (dsm_lite.evaluation.EVALUATION_MODELS and "
                              "the linear references) into --out, resuming where a previous call stopped")
+    p_eval.add_argument("--people", action="store_true",
+                        help="train DSM on 200, 400 and 800 neutral faces and measure its high band's held-out error "
+                             "beside PCA's (dsm_lite.evaluation.people_curve) into --out (default results/people)")
     p_eval.add_argument("--tables", action="store_true",
                         help="print the results in --out as the README's markdown tables, training nothing")
     p_eval.add_argument("--out", default=None,
@@ -131,7 +136,8 @@ def main(argv=None):
     p_eval.add_argument("--seeds", type=int, nargs="+", default=[0], help="with --all: training seeds of every network")
     p_eval.add_argument("--lrs", type=float, nargs="+", default=None,
                         help="with --all: learning rates each network family probes before training at the best")
-    p_eval.add_argument("--epochs", type=int, default=None, help="with --all: epochs of every network (the cap)")
+    p_eval.add_argument("--epochs", type=int, default=None, help="with --all or --people: epochs of every network (the cap)")
+    p_eval.add_argument("--lr", type=float, default=None, help="with --people: DSM's learning rate (default: TrainConfig's)")
     p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
     p_ship = sub.add_parser("ship", help="export a run's best model as a shipped float16 file with its metrics",
                             description="Write the run's best model to dsm_lite/pretrained/NAME.pt (or --to), "
@@ -171,6 +177,13 @@ def main(argv=None):
         if not found:
             parser.error(f"no results in {', '.join(RESULTS_FOLDERS.values())} (run --all first, or name --out)")
         print("\n".join(f"### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(folder) for p, folder in found.items()), end="")
+        return 0
+    if args.people:
+        from dsm_lite.evaluation import EVALUATION_EPOCHS, people_curve
+        config = {} if args.lr is None else {"lr": args.lr}
+        for p in people_curve(args.out or "results/people", epochs=args.epochs or EVALUATION_EPOCHS, config=config):
+            print(f"{p['train_people']:4d} training people: test high-band L1 {p['high_l1']['test']:.5f}, "
+                  f"PCA-{p['pca_components']} {p['pca_high_l1']['test']:.5f}")
         return 0
     if args.all:
         from dsm_lite.evaluation import EVALUATION_EPOCHS, RESULTS_FOLDERS, markdown_table, run_evaluation

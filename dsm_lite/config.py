@@ -24,7 +24,7 @@ from dsm_lite.model import NETWORKS
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS
 from dsm_lite.store import FeatureSettings
 
-__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "RESIDUALS", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
+__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "RESIDUALS", "FORMER", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
 
 NOISE = ("stream", "per_mesh")
 SCHEDULES = ("exponential", "onecycle")
@@ -74,8 +74,9 @@ class TrainConfig:
     refine: int = _setting(DEFAULT_REFINE, "DR refinement steps when decoding meshes")
     epochs: int = _setting(100, "total epochs (when resuming: train on until this many)")
     batch_size: int = _setting(16, "meshes per step")
-    lr: float = _setting(1e-4, "Adam's learning rate")
-    schedule: str = _setting("exponential", f"the learning rate's schedule, one of {SCHEDULES}: 'exponential', lr "
+    lr: float = _setting(1e-3, "Adam's learning rate (the one-cycle schedule's peak; paper: 1e-4, decaying 1% "
+                               "an epoch over 500 epochs)")
+    schedule: str = _setting("onecycle", f"the learning rate's schedule, one of {SCHEDULES}: 'exponential', lr "
                                             "times (1 - lr_decay) after every epoch (the paper's), or 'onecycle', a "
                                             "linear rise from lr/25 over the first `warmup` of all steps, then a "
                                             "cosine fall to lr/10^4 at the last epoch")
@@ -166,12 +167,22 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        """A config from :meth:`to_dict`'s dict; ``ValueError`` naming unknown settings."""
+        """A stored config from :meth:`to_dict`'s dict; ``ValueError`` naming unknown settings.
+
+        A setting missing from ``d`` (a config saved before the setting existed) takes the value
+        that such a run had, :data:`FORMER`, not today's default: a shipped model trained under the
+        exponential schedule stays described as one.
+        """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown TrainConfig settings {unknown}")
-        return cls(**d)
+        return cls(**{**{k: v for k, v in FORMER.items() if k not in d}, **d})
+
+
+#: What a run whose stored config lacks a setting trained with: the settings added since the first
+#: checkpoints, at the values every run had before them.
+FORMER = {"schedule": "exponential", "patience": 0, "warmup": 0.3, "residual": "sum"}
 
 
 def config_flags(cfg: TrainConfig) -> list:

@@ -18,9 +18,10 @@ from dsm_lite.config import TrainConfig
 from dsm_lite.train import train
 
 # 15 people x 3 expressions, all in training: batches of 16 give three steps (16, 16, 13 meshes),
-# the last split 7 / 6 between two ranks
+# the last split 7 / 6 between two ranks; the exponential schedule, so that a run may resume longer
 TINY = dict(n_meshes=45, n_expressions=3, n_vertices=600, split=(1.0, 0.0, 0.0), n_levels=3,
-            channels=(8, 8, 8, 4), n_basis=4, batch_size=16, lr=1e-3, refine=0, threads=1, epochs=1)
+            channels=(8, 8, 8, 4), n_basis=4, batch_size=16, lr=1e-3, refine=0, threads=1, epochs=1,
+            schedule="exponential")
 
 
 def _flags(cfg):

@@ -469,3 +469,24 @@ def test_an_ablation_table_compares_each_model_with_its_own_reference():
     assert "Holm-corrected over the table's 4 comparisons" in text
     with pytest.raises(ValueError, match="no scores of 'c'"):
         comparison_table(scores, {"a-off": "c"}, "test")
+
+
+def test_the_cli_prints_every_protocol_s_tables(tmp_path, capsys, monkeypatch):
+    from dsm_lite.cli import main
+    from dsm_lite.evaluation import PROTOCOL_TITLES, RESULTS_FOLDERS, results_markdown
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--tables"])
+    assert "no results in results/evaluation" in capsys.readouterr().err
+    people = np.repeat(np.arange(3), 2)
+    for protocol, folder in RESULTS_FOLDERS.items():
+        out = tmp_path / folder
+        for name, factor in (("pca-euclidean", 1.0), ("dsm", 2.0 if protocol == "neutral" else 3.0)):
+            scores = {"test": Score(np.linspace(1, 2, 6) * 1e-3 * factor, np.linspace(1, 3, 6) * 1e-2, people)}
+            linear = name.startswith("pca")
+            save_scores(out / (f"{name}.scores.npz" if linear else f"{name}.seed0.scores.npz"), scores)
+            save_results(out / ("linear" if linear else name), [result_row(name, "test", scores["test"], 8, epochs=0 if linear else 4)])
+    assert main(["evaluate", "--tables"]) == 0
+    text = capsys.readouterr().out
+    first, second = (f"### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(RESULTS_FOLDERS[p]) for p in ("expressions", "neutral"))
+    assert text == first + "\n" + second

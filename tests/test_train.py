@@ -34,9 +34,10 @@ def run(tmp_path_factory):
 def test_a_few_epochs_improve_the_validation_loss(run):
     out, _ = run
     h = load_history(out)
-    assert h["val_l1_low"][-1] < 0.9 * h["val_l1_low"][0]      # measured: 15 % lower after 8 epochs
-    assert h["val_l1_high"][-1] < 0.5 * h["val_l1_high"][0]    # measured: 3x lower
-    assert h["train_l1_low"][-1] < 0.6 * h["train_l1_low"][0]
+    # one-cycle at a peak of 1e-2, measured: 6 %, 23 % and 38 % lower after 8 epochs
+    assert h["val_l1_low"][-1] < 0.97 * h["val_l1_low"][0]
+    assert h["val_l1_high"][-1] < 0.85 * h["val_l1_high"][0]
+    assert h["train_l1_low"][-1] < 0.7 * h["train_l1_low"][0]
     assert (out / "losses.png").is_file() and json.loads((out / "config.json").read_text())["epochs"] == 8
 
 
@@ -167,10 +168,14 @@ def test_a_diverging_network_stops_with_a_floating_point_error(tmp_path):
     assert not (tmp_path / "last.pt").exists()
 
 
-def test_the_history_records_each_epoch_s_own_learning_rate(run):
-    out, _ = run
+def test_the_history_records_each_epoch_s_own_learning_rate(run, tmp_path):
+    from dsm_lite.train import LearningRate
+    out, _ = run                  # the default schedule, one-cycle over 8 epochs of 4 steps
     h = load_history(out)
-    np.testing.assert_allclose(h["lr"], 1e-2 * 0.99 ** h["epoch"])
+    np.testing.assert_allclose(h["lr"], [1e-2 * LearningRate("onecycle", 4, 8)(4 * e) for e in h["epoch"]])
+    assert h["lr"][0] == pytest.approx(1e-2 / 25) and h["lr"].max() > 0.9e-2
+    train(tiny(epochs=3, schedule="exponential"), tmp_path, progress=False)       # the paper's: 1 % less each epoch
+    np.testing.assert_allclose(load_history(tmp_path)["lr"], 1e-2 * 0.99 ** np.arange(3))
 
 
 @pytest.mark.slow
@@ -319,7 +324,8 @@ def test_cli_help_and_the_docstring_give_every_setting_s_own_help(capsys):
 def test_cli_trains_resumes_and_evaluates(tmp_path, capsys):
     args = ["train", "--out", str(tmp_path / "r"), "--quiet", "--model", "baseline", "--n-meshes", "24",
             "--n-expressions", "2", "--n-vertices", "600", "--split", "0.6", "0.2", "0.2", "--n-levels", "3",
-            "--channels", "8", "8", "8", "4", "--n-basis", "4", "--refine", "0", "--epochs", "1", "--threads", "1"]
+            "--channels", "8", "8", "8", "4", "--n-basis", "4", "--refine", "0", "--epochs", "1", "--threads", "1",
+            "--schedule", "exponential"]       # a one-cycle run's length is fixed: this one may train longer
     assert main(args) == 0
     assert main(["train", "--out", str(tmp_path / "r"), "--resume", "--epochs", "2", "--quiet"]) == 0
     assert len(load_history(tmp_path / "r")["epoch"]) == 2
@@ -349,3 +355,13 @@ def test_a_shipped_file_is_small_and_reproduces_its_recorded_metrics(run, tmp_pa
     np.testing.assert_allclose(shipped.reconstruct(P), model.reconstruct(P), atol=2e-3)   # float16
     z = encode(shipped, P)
     np.testing.assert_allclose(decode(shipped, *z), shipped.reconstruct(P))
+
+
+def test_a_stored_config_without_the_newer_settings_keeps_what_its_run_had():
+    from dsm_lite.config import FORMER
+    stored = {k: v for k, v in TrainConfig(lr=1e-3).to_dict().items() if k not in FORMER}
+    old = TrainConfig.from_dict(stored)
+    assert (old.schedule, old.patience, old.residual) == ("exponential", 0, "sum")
+    assert TrainConfig.from_dict(TrainConfig().to_dict()) == TrainConfig()      # a complete dict: as saved
+    with pytest.raises(ValueError, match=r"unknown TrainConfig settings \['colour'\]"):
+        TrainConfig.from_dict({"colour": 1})
