@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.dsm-lite-installed
 NBVAL  := --nbval-lax --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600
 
-.PHONY: install lab test test-fast notebooks bench train-shipped clean
+.PHONY: install lab test test-fast notebooks bench clean
 
 install: $(STAMP)
 
@@ -47,14 +47,43 @@ bench: install
 	$(BIN)/python benchmarks/bench_editing.py
 	$(BIN)/python benchmarks/bench_scale.py
 
-# Train (or resume) the three shipped models one after another in runs/ and ship each
-# (dsm_lite/pretrained/NAME.pt and .json); hours on two cores. Each run continues exactly where it
-# stopped. Epoch budgets from the validation curves (README, "Shipped models").
-SHIPPED := dsm-gamma1.0:--gamma=1.0:110 dsm-gamma0.4:--gamma=0.4:110 baseline-euclidean-std:--model=baseline:120
-train-shipped: install
-	for spec in $(SHIPPED); do name=$${spec%%:*}; rest=$${spec#*:}; flag=$${rest%%:*}; epochs=$${rest#*:}; \
-	  $(BIN)/dsm-lite train --out runs/$$name --resume $$flag --n-meshes 1000 --lr 1e-3 --epochs $$epochs \
-	    --threads 2 --quiet && $(BIN)/dsm-lite ship runs/$$name $$name || exit 1; done
+# The comparison's compute plan (README, "Compute plan"), about 12 hours on 2 cores. Every step
+# resumes where it stopped and writes each result file as soon as its run is scored, so the target
+# can be started again after an interruption. Two lanes of one thread each where the work allows.
+FIT_A := vgae-constant vgae-onecycle-3e-3 vgae-onecycle-identity vgae-onecycle-seed1 vgae-onecycle-mix \
+         vgae-onecycle-1e-2 vgae-onecycle-batch8 vgae-onecycle-latent16 vgae-onecycle-kl0
+FIT_B := vgae-onecycle dsm-onecycle dsm-constant vgae-onecycle-sigma vgae-onecycle-float64
+PROBES := results/evaluation/probes.json
+SWEEP := $(BIN)/dsm-lite evaluate --all --threads 1 --rates-from $(PROBES)
+.PHONY: results fit-a fit-b probes sweep-a sweep-b people ship
+results: install
+	$(MAKE) -j2 fit-a fit-b
+	$(MAKE) probes
+	$(MAKE) -j2 sweep-a sweep-b
+	$(MAKE) people ship
+fit-a: install
+	$(BIN)/python benchmarks/bench_fit.py --rows $(FIT_A) --threads 1
+fit-b: install
+	$(BIN)/python benchmarks/bench_fit.py --rows $(FIT_B) --threads 1
+probes: install
+	$(BIN)/dsm-lite evaluate --probe --threads 2
+# Two lanes over both protocols (five expressions per person; the paper's neutral faces, Tables 3
+# and 4 only): every network's seed 0, then seeds 1 and 2 of DSM and its closest rival. No run is
+# in both lanes; the lanes share only the per-network results files, read again before each write.
+sweep-a: install
+	$(SWEEP) --protocol expressions --seeds 0
+	$(SWEEP) --protocol neutral --seeds 1 2 --models vgae-standardised
+sweep-b: install
+	$(SWEEP) --protocol neutral --seeds 0 --models dsm vgae-euclidean vgae-standardised vgae-dr vgae-normalised-dr
+	$(SWEEP) --protocol expressions --seeds 1 2 --models dsm vgae-standardised
+	$(SWEEP) --protocol neutral --seeds 1 2 --models dsm
+people: install
+	$(BIN)/dsm-lite evaluate --people --threads 2 --rates-from $(PROBES)
+# the shipped models are the five-expression sweep's first seeds
+ship: install
+	$(BIN)/dsm-lite ship results/evaluation/dsm/seed0 dsm-gamma1.0
+	$(BIN)/dsm-lite ship results/evaluation/dsm-gamma0.4/seed0 dsm-gamma0.4
+	$(BIN)/dsm-lite ship results/evaluation/vgae-standardised/seed0 baseline-euclidean-std
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

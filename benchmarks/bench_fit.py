@@ -63,6 +63,8 @@ ONECYCLE = dict(schedule="onecycle", lr=1e-3)
 ROWS = {
     "vgae-constant": Row("baseline", CONSTANT, change="constant lr 1e-3 (the shipped models' recipe, without decay)"),
     "vgae-onecycle": Row("baseline", ONECYCLE, against="vgae-constant", change="one-cycle, peak 1e-3"),
+    "vgae-onecycle-seed1": Row("baseline", dict(ONECYCLE, seed=1), against="vgae-onecycle",
+                               change="another seed (weights, batches, sampling): the rows' noise"),
     "vgae-onecycle-3e-3": Row("baseline", dict(ONECYCLE, lr=3e-3), against="vgae-onecycle", change="peak 3e-3"),
     "vgae-onecycle-1e-2": Row("baseline", dict(ONECYCLE, lr=1e-2), against="vgae-onecycle", change="peak 1e-2"),
     "vgae-onecycle-batch8": Row("baseline", dict(ONECYCLE, batch_size=8), against="vgae-onecycle",

@@ -9,7 +9,8 @@ Examples::
     dsm-lite features --data scans/ --workers 8                      # a folder's feature store, once
     dsm-lite train --data scans/ --out runs/scans                    # train on it
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
-    dsm-lite evaluate --all --seeds 0 1 2                            # the whole comparison (hours)
+    dsm-lite evaluate --probe                                        # each family's learning rate
+    dsm-lite evaluate --all --seeds 0 1 2 --rates-from results/evaluation/probes.json   # the comparison (hours)
     dsm-lite evaluate --all --protocol neutral                       # ... on the paper's neutral faces
     dsm-lite evaluate --tables                                       # every protocol's tables, as markdown
     dsm-lite evaluate --people                                       # held-out error against training people
@@ -134,8 +135,14 @@ def main(argv=None):
     p_eval.add_argument("--protocol", choices=("expressions", "neutral"), default="expressions",
                         help="with --all: the data set (dsm_lite.evaluation.PROTOCOLS)")
     p_eval.add_argument("--seeds", type=int, nargs="+", default=[0], help="with --all: training seeds of every network")
+    p_eval.add_argument("--probe", action="store_true",
+                        help="probe each network family's learning rate (short runs at each of --lrs) into "
+                             "--out/probes.json, resuming where a previous call stopped")
     p_eval.add_argument("--lrs", type=float, nargs="+", default=None,
-                        help="with --all: learning rates each network family probes before training at the best")
+                        help="with --probe: the rates tried (default: dsm_lite.evaluation.PROBE_RATES)")
+    p_eval.add_argument("--rates-from", default=None,
+                        help="with --all or --people: a probes file (--probe's); each family trains at its best rate")
+    p_eval.add_argument("--threads", type=int, default=2, help="with --all, --probe or --people: torch threads")
     p_eval.add_argument("--epochs", type=int, default=None, help="with --all or --people: epochs of every network (the cap)")
     p_eval.add_argument("--lr", type=float, default=None, help="with --people: DSM's learning rate (default: TrainConfig's)")
     p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
@@ -178,17 +185,30 @@ def main(argv=None):
             parser.error(f"no results in {', '.join(RESULTS_FOLDERS.values())} (run --all first, or name --out)")
         print("\n".join(f"### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(folder) for p, folder in found.items()), end="")
         return 0
+    if args.probe:
+        from dsm_lite.evaluation import EVALUATION_MODELS, PROBE_RATES, RESULTS_FOLDERS, probe_learning_rates
+        out = args.out or RESULTS_FOLDERS[args.protocol]
+        for family in dict.fromkeys(settings.get("family", name) for name, settings in EVALUATION_MODELS.items()):
+            lr = probe_learning_rates(out, family, args.lrs or PROBE_RATES, protocol=args.protocol, threads=args.threads)
+            print(f"{family}: lr {lr:g}")
+        return 0
     if args.people:
         from dsm_lite.evaluation import EVALUATION_EPOCHS, people_curve
-        config = {} if args.lr is None else {"lr": args.lr}
-        for p in people_curve(args.out or "results/people", epochs=args.epochs or EVALUATION_EPOCHS, config=config):
+        from dsm_lite.evaluation import probed_rates
+        lr = probed_rates(args.rates_from)["dsm"] if args.rates_from else args.lr
+        config = {} if lr is None else {"lr": lr}
+        for p in people_curve(args.out or "results/people", epochs=args.epochs or EVALUATION_EPOCHS, config=config,
+                              threads=args.threads):
             print(f"{p['train_people']:4d} training people: test high-band L1 {p['high_l1']['test']:.5f}, "
                   f"PCA-{p['pca_components']} {p['pca_high_l1']['test']:.5f}")
         return 0
     if args.all:
         from dsm_lite.evaluation import EVALUATION_EPOCHS, RESULTS_FOLDERS, markdown_table, run_evaluation
+        from dsm_lite.evaluation import probed_rates
+        rates = probed_rates(args.rates_from) if args.rates_from else None
         rows = run_evaluation(args.out or RESULTS_FOLDERS[args.protocol], protocol=args.protocol, seeds=args.seeds,
-                              epochs=args.epochs or EVALUATION_EPOCHS, models=args.models, lrs=args.lrs)
+                              epochs=args.epochs or EVALUATION_EPOCHS, models=args.models, rates=rates,
+                              threads=args.threads)
         for split in sorted({r.split for r in rows}):
             print(f"\n{split}\n" + markdown_table(rows, split))
         return 0

@@ -50,6 +50,7 @@ __all__ = ["Score", "score", "within_noise", "linear_references",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
+           "probed_rates", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS",
            "PEOPLE_SIZES", "people_curve", "plot_people_curve"]
 
 __getattr__ = renamed(__name__, {
@@ -714,8 +715,11 @@ EVALUATION_MODELS = {
     "vgae-dr": {"model": "baseline", "representation": "dr"},
     "vgae-normalised-dr": {"model": "baseline", "representation": "normalised_dr"},
 }
-#: Epochs of every network of :func:`run_evaluation` when no cap is given.
-EVALUATION_EPOCHS = 40
+#: Every network's epoch cap in :func:`run_evaluation` and :func:`people_curve`, and the epochs
+#: without a better validation score after which a run stops.
+EVALUATION_EPOCHS, EVALUATION_PATIENCE = 50, 10
+#: The learning rates each family probes (``dsm-lite evaluate --probe``), and the probes' epochs.
+PROBE_RATES, PROBE_EPOCHS = (5e-4, 1e-3, 2e-3), 10
 
 #: The data sets of a comparison: the bundled one, five expressions of each of 200 people, and the
 #: paper's protocol ("only the shapes with a neutral expression are used"), one neutral face of each
@@ -762,12 +766,14 @@ def _provenance(cfg, command, wall, steps=0, parameters=0):
             "parameters": int(parameters)}
 
 
-def probe_learning_rates(out, family: str, lrs, *, epochs: int, n_meshes: int, threads: int = 2,
-                         config=None, progress: bool = False, log=print) -> float:
+def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PROBE_EPOCHS,
+                         protocol: str = "expressions", threads: int = 2, config=None, progress: bool = False,
+                         log=print) -> float:
     """A network family's learning rate: the one of ``lrs`` whose short run scores best on validation.
 
-    Each rate trains the family's network (:data:`EVALUATION_MODELS`) for ``epochs`` epochs in
-    ``out/probes/FAMILY-lrRATE`` (resumed if there) under the shared settings ``config``; the
+    Each rate trains the family's network (:data:`EVALUATION_MODELS`) for ``epochs`` epochs on the
+    ``protocol``'s data set in ``out/probes/FAMILY-lrRATE`` (resumed if there), with the shared
+    settings ``config`` (the default schedule, over the probe's epochs, and no patience); the
     score is the run's best validation score (:func:`dsm_lite.train.train`'s model selection). The
     scores go to ``out/probes.json`` as each run finishes (a rate scored there is not run again),
     and the best rate is returned. A short probe favours fast rates over ones that would win in a
@@ -777,6 +783,10 @@ def probe_learning_rates(out, family: str, lrs, *, epochs: int, n_meshes: int, t
 
     from dsm_lite.checkpoint import load_history
     from dsm_lite.train import train
+    if family not in EVALUATION_MODELS or _family(family) != family:
+        raise ValueError(f"family must be one of {sorted({_family(n) for n in EVALUATION_MODELS})}, got {family!r}")
+    shared = {**PROTOCOLS[protocol], **dict(config or {})}
+    n_meshes = shared.pop("n_meshes")
     out, path = Path(out), Path(out) / "probes.json"
     lrs = [float(lr) for lr in lrs]
     if not lrs or min(lrs) <= 0:
@@ -789,7 +799,7 @@ def probe_learning_rates(out, family: str, lrs, *, epochs: int, n_meshes: int, t
         key = f"{lr:g}"
         if key in mine["scores"]:
             continue
-        cfg = _config(family, epochs, n_meshes, threads, {**(config or {}), "lr": lr})
+        cfg = _config(family, epochs, n_meshes, threads, {**shared, "lr": lr})
         run = out / "probes" / f"{family}-lr{key}"
         start = time.perf_counter()
         try:
@@ -801,13 +811,23 @@ def probe_learning_rates(out, family: str, lrs, *, epochs: int, n_meshes: int, t
         text = json.dumps(probes, indent=1) + "\n"
         atomic_write(path, lambda f: f.write(text.encode()))
         log(f"probe {family} lr {key}: best validation score {mine['scores'][key]:.4f}")
-    tried = {float(k): v for k, v in mine["scores"].items() if float(k) in lrs}
-    return min(tried, key=lambda lr: (tried[lr], lr))
+    return probed_rates(path)[family]
+
+
+def probed_rates(path) -> dict:
+    """Each family's learning rate in a probes file (:func:`probe_learning_rates`): ``{family: lr}``,
+    the rate of the best validation score (the lower rate on a tie)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no probes file {path} (dsm-lite evaluate --probe writes it)")
+    probes = json.loads(path.read_text())
+    return {family: min((float(lr) for lr in p["scores"]), key=lambda lr: (p["scores"][f"{lr:g}"], lr))
+            for family, p in probes.items()}
 
 
 def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: int = EVALUATION_EPOCHS,
-                   threads: int = 2, models=None, splits=("train", "test"), config=None, lrs=None,
-                   probe_epochs: int = 10, progress: bool = True, log=print) -> list:
+                   threads: int = 2, models=None, splits=("train", "test"), config=None, rates=None,
+                   progress: bool = True, log=print) -> list:
     """Train and score every network of :data:`EVALUATION_MODELS` and the linear references.
 
     Each network trains once per seed in ``out/NAME/seedS`` (resuming its run if one is there)
@@ -827,8 +847,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
         Training seeds (weights, batches and sampling) of every network; the data set and its
         split stay the same.
     epochs : int
-        Every network's cap; with ``config={"patience": p}`` a run stops earlier, once its
-        validation score has not improved for ``p`` epochs.
+        Every network's cap: a run stops earlier once its validation score has not improved for
+        :data:`EVALUATION_PATIENCE` epochs (``config={"patience": p}`` changes that).
     threads : int
         torch threads.
     models : sequence of str, optional
@@ -838,10 +858,9 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
     config : dict, optional
         Further :class:`~dsm_lite.config.TrainConfig` settings shared by every network (the recipe:
         ``schedule``, ``patience``, ...; the tests train tiny ones: ``n_vertices``, ``channels``, ...).
-    lrs : sequence of float, optional
-        Learning rates each family probes (:func:`probe_learning_rates`, ``probe_epochs`` epochs
-        each) before its networks train at the winner; without it every network trains at
-        ``config``'s ``lr`` (1e-3 by default).
+    rates : dict of str -> float, optional
+        Each family's learning rate (:func:`probed_rates` of a :func:`probe_learning_rates` file);
+        without it every network trains at ``config``'s ``lr`` (1e-3 by default).
 
     Returns
     -------
@@ -854,14 +873,18 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {tuple(PROTOCOLS)}, got {protocol!r}")
     out = Path(out)
-    shared = {**PROTOCOLS[protocol], **dict(config or {})}
+    shared = {**PROTOCOLS[protocol], "patience": EVALUATION_PATIENCE, **dict(config or {})}
     n_meshes = shared.pop("n_meshes")
     epochs = check_int(epochs, "epochs", 1)
+    rates = dict(rates or {})
     seeds = [check_int(s, "seeds", 0) for s in seeds]
     names = list(EVALUATION_MODELS) if models is None else list(models)
     unknown = [n for n in names if n not in EVALUATION_MODELS]
     if unknown:
         raise ValueError(f"unknown model {unknown[0]!r}; the comparison has {tuple(EVALUATION_MODELS)}")
+    missing = sorted({_family(n) for n in names} - set(rates)) if rates else []
+    if missing:
+        raise ValueError(f"rates has no learning rate for the families {missing}")
     command = (f"dsm-lite evaluate --all --out {out} --protocol {protocol} --epochs {epochs} "
                f"--seeds {' '.join(map(str, seeds))}")
     rows = []
@@ -884,17 +907,12 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
                               for name in LINEAR_MODELS for split, s in scores[name].items()])
         log(f"linear references: {len(LINEAR_MODELS) * len(splits)} rows -> {linear}")
     rows += load_results(linear)
-    rates = {}
     for name in names:
         path = out / f"{name}.json"
         done = load_results(path) if path.is_file() else []
         have = {r.seed for r in done}
-        missing = [s for s in seeds if s not in have or not _scores_path(out, name, s).is_file()]
-        if missing and lrs is not None and _family(name) not in rates:
-            rates[_family(name)] = probe_learning_rates(out, _family(name), lrs, epochs=probe_epochs, n_meshes=n_meshes,
-                                                        threads=threads, config=shared, log=log)
-        for seed in missing:
-            settings = {**shared, "seed": seed} | ({"lr": rates[_family(name)]} if lrs is not None else {})
+        for seed in [s for s in seeds if s not in have or not _scores_path(out, name, s).is_file()]:
+            settings = {**shared, "seed": seed} | ({"lr": rates[_family(name)]} if rates else {})
             cfg = _config(name, epochs, n_meshes, threads, settings)
             run = out / name / f"seed{seed}"
             train(cfg, run, resume=True, progress=progress, log=log)
@@ -912,12 +930,13 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
             steps = len(history["epoch"]) * math.ceil(len(data.meshes["train"]) / cfg.batch_size)
             parameters = sum(p.numel() for p in model.net.parameters())
             provenance = _provenance(cfg, command, wall, steps, parameters) | {"epochs": len(history["epoch"])}
-            done = [r for r in done if r.seed != seed] + [result_row(name, split, s, latent_size(model), **provenance)
-                                                          for split, s in scores.items()]
+            # read again just before writing: another lane may have added its seeds meanwhile
+            done = [r for r in (load_results(path) if path.is_file() else []) if r.seed != seed]
+            done += [result_row(name, split, s, latent_size(model), **provenance) for split, s in scores.items()]
             save_results(path, sorted(done, key=lambda r: r.seed))
             log(f"{name} seed {seed}: scored -> {path}")
         rows += load_results(path)
-    save_results(out / "results", rows)
+    save_results(out / "results", load_sweep(out)[0])          # every network's rows so far, this call's or not
     return rows
 
 
@@ -959,7 +978,7 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
     from dsm_lite.train import prepare_data, train
     out, path = Path(out), Path(out) / "people.json"
     points = {p["n_meshes"]: p for p in (json.loads(path.read_text()) if path.is_file() else [])}
-    shared = {**PROTOCOLS["neutral"], **dict(config or {})}
+    shared = {**PROTOCOLS["neutral"], "patience": EVALUATION_PATIENCE, **dict(config or {})}
     shared.pop("n_meshes")
     for n in [check_int(n, "sizes", 10) for n in sizes]:
         if n in points:

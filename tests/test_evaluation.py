@@ -270,7 +270,8 @@ def load_model_net(run):
 def test_a_probe_picks_the_rate_with_the_best_validation_score_and_records_each(tmp_path):
     from dsm_lite.checkpoint import load_history
     from dsm_lite.evaluation import probe_learning_rates
-    kw = dict(epochs=2, n_meshes=20, threads=1, config=TINY, log=lambda *a: None)
+    from dsm_lite.evaluation import probed_rates, run_evaluation
+    kw = dict(epochs=2, threads=1, config=TINY | {"n_meshes": 20}, log=lambda *a: None)
     best = probe_learning_rates(tmp_path, "vgae-dr", [1e-3, 1e4], **kw)      # 1e4 diverges at once
     probes = json.loads((tmp_path / "probes.json").read_text())["vgae-dr"]
     assert probes["scores"]["10000"] == float("inf") and best == 1e-3
@@ -281,6 +282,17 @@ def test_a_probe_picks_the_rate_with_the_best_validation_score_and_records_each(
     assert again == min((1e-3, 1e-2), key=lambda lr: probes["scores"][f"{lr:g}"])
     with pytest.raises(ValueError, match="probed vgae-dr over 2 epochs, not 3"):
         probe_learning_rates(tmp_path, "vgae-dr", [1e-3], **kw | {"epochs": 3})
+    with pytest.raises(ValueError, match="family must be one of .* got 'dsm-k2'"):
+        probe_learning_rates(tmp_path, "dsm-k2", [1e-3], **kw)            # DSM's variants share DSM's probe
+    assert probed_rates(tmp_path / "probes.json") == {"vgae-dr": again}
+    # the sweep trains each family at its rate, and needs one for every family it trains
+    with pytest.raises(ValueError, match=r"no learning rate for the families \['dsm'\]"):
+        run_evaluation(tmp_path / "sweep", epochs=1, models=["dsm-k2", "vgae-dr"], rates={"vgae-dr": 1e-3})
+    rows = run_evaluation(tmp_path / "sweep", epochs=1, threads=1, models=["vgae-dr"], config=TINY | {"n_meshes": 20},
+                          rates=probed_rates(tmp_path / "probes.json"), progress=False, log=lambda *a: None)
+    from dsm_lite.checkpoint import load_model
+    assert load_model(tmp_path / "sweep" / "vgae-dr" / "seed0" / "best.pt").config["lr"] == again
+    assert {r.model for r in rows} >= {"vgae-dr"}
 
 
 @pytest.mark.slow
