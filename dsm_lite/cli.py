@@ -176,14 +176,14 @@ def main(argv=None):
     if args.command == "ship":
         return _ship(args, parser)
     if args.tables:
-        from dsm_lite.evaluation import PROTOCOL_TITLES, RESULTS_FOLDERS, results_markdown
+        from dsm_lite.evaluation import protocols_markdown, results_markdown
         if args.out is not None:
             print(results_markdown(args.out), end="")
             return 0
-        found = {p: folder for p, folder in RESULTS_FOLDERS.items() if (Path(folder) / "linear.json").is_file()}
-        if not found:
-            parser.error(f"no results in {', '.join(RESULTS_FOLDERS.values())} (run --all first, or name --out)")
-        print("\n".join(f"### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(folder) for p, folder in found.items()), end="")
+        try:
+            print(protocols_markdown(), end="")
+        except FileNotFoundError as err:
+            parser.error(f"{err} (run --all first, or name --out)")
         return 0
     if args.probe:
         from dsm_lite.evaluation import EVALUATION_MODELS, PROBE_RATES, RESULTS_FOLDERS, probe_learning_rates

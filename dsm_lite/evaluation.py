@@ -51,7 +51,7 @@ __all__ = ["Score", "score", "within_noise", "linear_references",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
            "probed_rates", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS",
-           "PEOPLE_SIZES", "people_curve", "plot_people_curve"]
+           "PEOPLE_SIZES", "people_curve", "plot_people_curve", "protocols_markdown"]
 
 __getattr__ = renamed(__name__, {
     "pca_model": "dsm_lite.linear.PCA(n_components).fit(X_train), then inverse_transform(transform(X))",
@@ -696,6 +696,15 @@ def results_markdown(out, reference: str = "pca-euclidean") -> str:
     for split in dict.fromkeys(r.split for r in rows):
         parts += [f"**{split} split**", markdown_table(rows, split), comparison_table(scores, reference, split, networks)]
     return "\n\n".join(parts) + "\n"
+
+
+def protocols_markdown(root=".") -> str:
+    """``dsm-lite evaluate --tables``: under a heading per protocol, :func:`results_markdown` of each
+    protocol's folder (:data:`RESULTS_FOLDERS`, relative to ``root``) that holds results."""
+    found = {p: Path(root) / folder for p, folder in RESULTS_FOLDERS.items() if (Path(root) / folder / "linear.json").is_file()}
+    if not found:
+        raise FileNotFoundError(f"no results in {', '.join(RESULTS_FOLDERS.values())} under {root}")
+    return "\n".join(f"#### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(folder) for p, folder in found.items())
 
 
 # --------------------------------------------------------------------------------------------

@@ -367,12 +367,12 @@ def test_the_readme_tables_are_the_results_files():
     """The README's results section is ``dsm-lite evaluate --tables`` of the committed results."""
     from pathlib import Path
 
-    from dsm_lite.evaluation import results_markdown
+    from dsm_lite.evaluation import protocols_markdown
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
     begin, end = "<!-- results: dsm-lite evaluate --tables -->\n", "<!-- end results -->"
     assert begin in readme and end in readme, "README.md lacks the results section's markers"
-    assert readme.split(begin, 1)[1].split(end, 1)[0] == results_markdown(root / "results" / "evaluation")
+    assert readme.split(begin, 1)[1].split(end, 1)[0] == protocols_markdown(root)
 
 
 def test_group_means_and_pareto_models():
@@ -484,6 +484,8 @@ def test_an_ablation_table_compares_each_model_with_its_own_reference():
 
 
 def test_the_cli_prints_every_protocol_s_tables(tmp_path, capsys, monkeypatch):
+    import shutil
+
     from dsm_lite.cli import main
     from dsm_lite.evaluation import PROTOCOL_TITLES, RESULTS_FOLDERS, results_markdown
     monkeypatch.chdir(tmp_path)
@@ -500,5 +502,7 @@ def test_the_cli_prints_every_protocol_s_tables(tmp_path, capsys, monkeypatch):
             save_results(out / ("linear" if linear else name), [result_row(name, "test", scores["test"], 8, epochs=0 if linear else 4)])
     assert main(["evaluate", "--tables"]) == 0
     text = capsys.readouterr().out
-    first, second = (f"### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(RESULTS_FOLDERS[p]) for p in ("expressions", "neutral"))
+    first, second = (f"#### {PROTOCOL_TITLES[p]}\n\n" + results_markdown(RESULTS_FOLDERS[p]) for p in ("expressions", "neutral"))
     assert text == first + "\n" + second
+    shutil.rmtree(tmp_path / RESULTS_FOLDERS["neutral"])                  # only the protocols that have results
+    assert main(["evaluate", "--tables"]) == 0 and capsys.readouterr().out == first
