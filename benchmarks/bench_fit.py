@@ -205,7 +205,7 @@ def table() -> str:
     rows = [json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))]
     order = {name: i for i, name in enumerate(ROWS)}
     rows.sort(key=lambda r: order.get(r["name"], len(order)))
-    lines = ["| row | changes (against) | parameters | L1 at 400 | 1,000 | 2,000 steps | DAME at the end | s / step |",
+    lines = ["| row | changes (against) | parameters | L1 at 400 | 1,000 | 2,000 steps | DAME | s / step |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         end = r["curve"][-1]
@@ -216,8 +216,9 @@ def table() -> str:
                      f"{end[2] * 1e2:.2f} | {r['seconds_per_step']:.2f} |")
     for name, (l1, dame) in references().items():
         lines.append(f"| {name} | fitted on the same 64 faces |  |  |  | {l1 * 1e3:.2f} | {dame * 1e2:.2f} |  |")
-    return ("In-sample L1 (x 1e-3) and DAME (x 1e-2) of 64 training faces; "
-            f"{rows[0]['threads'] if rows else 1} thread(s) a row.\n\n" + "\n".join(lines))
+    return ("In-sample L1 (x 1e-3) and DAME (x 1e-2) of 64 training faces (DAME at the last evaluation); s / step "
+            f"is wall time with {rows[0]['threads'] if rows else 1} thread(s), beside another row and other work on "
+            "the same 2 cores: a rough guide.\n\n" + "\n".join(lines))
 
 
 def main():

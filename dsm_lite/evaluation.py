@@ -752,6 +752,13 @@ def _scores_path(out, name, seed=None):
     return Path(out) / (f"{name}.scores.npz" if seed is None else f"{name}.seed{seed}.scores.npz")
 
 
+def _protocol_settings(protocol):
+    """The data-set settings of a protocol (a fresh dict); ``ValueError`` for an unknown one."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {tuple(PROTOCOLS)}, got {protocol!r}")
+    return dict(PROTOCOLS[protocol])
+
+
 def _family(name):
     return EVALUATION_MODELS[name].get("family", name)
 
@@ -794,7 +801,7 @@ def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PRO
     from dsm_lite.train import train
     if family not in EVALUATION_MODELS or _family(family) != family:
         raise ValueError(f"family must be one of {sorted({_family(n) for n in EVALUATION_MODELS})}, got {family!r}")
-    shared = {**PROTOCOLS[protocol], **dict(config or {})}
+    shared = {**_protocol_settings(protocol), **dict(config or {})}
     n_meshes = shared.pop("n_meshes")
     out, path = Path(out), Path(out) / "probes.json"
     lrs = [float(lr) for lr in lrs]
@@ -879,10 +886,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
 
     from dsm_lite.checkpoint import load_history, load_model
     from dsm_lite.train import prepare_data, train
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {tuple(PROTOCOLS)}, got {protocol!r}")
     out = Path(out)
-    shared = {**PROTOCOLS[protocol], "patience": EVALUATION_PATIENCE, **dict(config or {})}
+    shared = {**_protocol_settings(protocol), "patience": EVALUATION_PATIENCE, **dict(config or {})}
     n_meshes = shared.pop("n_meshes")
     epochs = check_int(epochs, "epochs", 1)
     rates = dict(rates or {})

@@ -176,8 +176,9 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
             bar = tqdm(total=cfg.epochs, initial=run.start, desc=out.name, unit="epoch")
         for epoch in range(run.start, cfg.epochs):
             if cfg.patience and epoch - 1 - run.best["epoch"] >= cfg.patience:
-                log(f"{out}: stopped at epoch {epoch}: no better validation score for {cfg.patience} epochs "
-                    f"since epoch {run.best['epoch']}") if context.main else None
+                if context.main:
+                    log(f"{out}: stopped at epoch {epoch}: no better validation score for {cfg.patience} epochs "
+                        f"since epoch {run.best['epoch']}")
                 break
             started = time.perf_counter()
             sums, count = _train_epoch(run, epoch)

@@ -157,8 +157,9 @@ def test_the_features_command_builds_then_reuses_the_store(folder, tmp_path, cap
         main(args + ["--k", "30"])
 
 
+# the exponential schedule, so that a one-epoch run may resume for a second
 TINY = dict(split=SPLIT, n_levels=3, channels=(8, 8, 8, 4), n_basis=4, batch_size=4, lr=1e-2, refine=0, threads=1,
-            epochs=2, workers=1)
+            epochs=2, workers=1, schedule="exponential")
 
 
 @pytest.mark.slow
