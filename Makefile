@@ -53,7 +53,7 @@ bench: install
 FIT_A := vgae-constant vgae-onecycle-3e-3 vgae-onecycle-identity vgae-onecycle-seed1 vgae-onecycle-mix \
          vgae-onecycle-1e-2 vgae-onecycle-batch8 vgae-onecycle-latent16 vgae-onecycle-kl0
 FIT_B := vgae-onecycle dsm-onecycle dsm-constant vgae-onecycle-sigma vgae-onecycle-float64
-PROBES := results/evaluation/probes.json
+PROBES := results/comparison/expressions/probes.json
 SWEEP := $(BIN)/dsm-lite evaluate --all --threads 1 --rates-from $(PROBES)
 .PHONY: results fit-a fit-b probes sweep-a sweep-b people ship
 results: install
@@ -66,9 +66,10 @@ fit-a: install
 fit-b: install
 	$(BIN)/python benchmarks/bench_fit.py --rows $(FIT_B) --threads 1
 probes: install
-	$(BIN)/dsm-lite evaluate --probe --threads 2
+	$(BIN)/dsm-lite evaluate --probe --protocol expressions --threads 2
 # Two lanes over both protocols (five expressions per person; the paper's neutral faces, Tables 3
-# and 4 only): every network's seed 0, then seeds 1 and 2 of DSM and its closest rival. No run is
+# and 4 only), each family at the rate probed on the five-expression data: every network's seed 0,
+# then seeds 1 and 2 of DSM and its closest rival. No run is
 # in both lanes; the lanes share only the per-network results files, read again before each write.
 sweep-a: install
 	$(SWEEP) --protocol expressions --seeds 0
@@ -81,9 +82,9 @@ people: install
 	$(BIN)/dsm-lite evaluate --people --threads 2 --rates-from $(PROBES)
 # the shipped models are the five-expression sweep's first seeds
 ship: install
-	$(BIN)/dsm-lite ship results/evaluation/dsm/seed0 dsm-gamma1.0
-	$(BIN)/dsm-lite ship results/evaluation/dsm-gamma0.4/seed0 dsm-gamma0.4
-	$(BIN)/dsm-lite ship results/evaluation/vgae-standardised/seed0 baseline-euclidean-std
+	$(BIN)/dsm-lite ship results/comparison/expressions/dsm/seed0 dsm-gamma1.0
+	$(BIN)/dsm-lite ship results/comparison/expressions/dsm-gamma0.4/seed0 dsm-gamma0.4
+	$(BIN)/dsm-lite ship results/comparison/expressions/vgae-standardised/seed0 baseline-euclidean-std
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

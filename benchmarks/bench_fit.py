@@ -25,7 +25,7 @@ import io
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -141,6 +141,9 @@ def run_row(name: str, steps: int, threads: int, log=print) -> dict:
         if saved["steps"] != steps:
             raise ValueError(f"{name} was started with --steps {saved['steps']} (its schedule spans them); "
                              f"delete {work} to start it again with {steps}")
+        if saved.get("row", asdict(row)) != asdict(row):
+            raise ValueError(f"{name}'s settings changed since its run started ({saved['row']} -> {asdict(row)}); "
+                             f"delete {work} to start it again")
         log(f"{name}: resuming at step {state['step']}")
     if not state["curve"]:
         state["curve"].append((0,) + in_sample_fit(net, data, F, P))
@@ -171,7 +174,7 @@ def run_row(name: str, steps: int, threads: int, log=print) -> dict:
             blob = io.BytesIO()
             torch.save(dict(net=net.state_dict(), opts={k: o.state_dict() for k, o in opts.items()},
                             scheds={k: s.state_dict() for k, s in scheds.items()},
-                            rng=torch.get_rng_state(), state=state, steps=steps), blob)
+                            rng=torch.get_rng_state(), state=state, steps=steps, row=asdict(row)), blob)
             atomic_write(work, lambda f: f.write(blob.getvalue()))
     result = dict(name=name, model=row.model, flags=config_flags(cfg), kl_weight=row.kl_weight,
                   log_sigma_bias=row.log_sigma_bias, dtype=row.dtype, against=row.against, change=row.change,

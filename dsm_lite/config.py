@@ -84,7 +84,8 @@ class TrainConfig:
                                      "1 - lr_decay after every epoch (paper: 1%)")
     warmup: float = _setting(0.3, "the one-cycle schedule's rising share of all steps, in (0, 1)")
     patience: int = _setting(0, "stop once the validation score that picks best.pt (dsm_lite.train) has not "
-                                "improved for this many epochs (0: train all `epochs`)")
+                                "improved for this many epochs, counted from the end of a one-cycle warm-up at the "
+                                "earliest (0: train all `epochs`)")
     betas: tuple = _setting((0.9, 0.999), "Adam's betas")
     channels: tuple = _setting(PAPER_CHANNELS, "encoder output channels, the last the latent channels per band")
     n_basis: int = _setting(PAPER_BASIS, "matrices in each layer's weight basis")

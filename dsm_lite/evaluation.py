@@ -194,11 +194,13 @@ def paired_test(a: Score, b: Score, metric: str) -> PairedTest:
     -----
     With people (``a.groups``) the test is over each person's mean difference: :math:`t = \bar d /
     (s_d / \sqrt{N})` on :math:`N - 1` degrees of freedom for :math:`N` people (one person's
-    meshes are not independent), else over the meshes. The difference and its standard error are
+    meshes are not independent), else over the meshes. The difference is the mean of the people's
+    mean differences (the meshes' mean when every person has as many), its standard error
     :func:`paired_difference`'s; ``p`` is two-sided, from Student's t distribution.
     """
     from scipy.stats import t as student
-    d, se = paired_difference(a, b, metric)
+    _, se = paired_difference(a, b, metric)
+    d = float(np.mean(_group_means(a.values(metric) - b.values(metric), a.groups)))   # the people's mean
     dof = a.n_groups - 1
     if dof < 1:
         raise ValueError(f"a paired test needs at least two people (or meshes), got {a.n_groups}")
@@ -416,7 +418,8 @@ class ResultRow:
     ``n_people`` is the number of people the standard errors are taken over (0 in rows written
     before they were; those errors are over the meshes). ``seed`` is the training seed: a network
     trained with several has one row per seed and split. ``epochs`` and ``steps`` are what it
-    trained, ``parameters`` its size (0 for the linear references and rows written before). ``units`` is ``"raw"``: rows written before
+    trained, ``parameters`` its size, ``lr``, ``schedule`` and ``patience`` its recipe (0 and "" for
+    the linear references and rows written before). ``units`` is ``"raw"``: rows written before
     the package kept raw values held the paper's units and no ``units`` field, and
     :func:`load_results` refuses them.
     """
@@ -438,6 +441,9 @@ class ResultRow:
     units: str = "raw"
     steps: int = 0
     parameters: int = 0
+    lr: float = 0.0
+    schedule: str = ""
+    patience: int = 0
 
 
 def result_row(model: str, split: str, s: Score, latent_size: int, **provenance) -> ResultRow:
@@ -737,7 +743,7 @@ PROTOCOLS = {"expressions": {"n_meshes": 1000, "n_expressions": 5},
              "neutral": {"n_meshes": 800, "n_expressions": 1}}
 
 #: Where ``dsm-lite evaluate --all`` writes each protocol's comparison (relative to the working folder).
-RESULTS_FOLDERS = {"expressions": "results/evaluation", "neutral": "results/evaluation-neutral"}
+RESULTS_FOLDERS = {"expressions": "results/comparison/expressions", "neutral": "results/comparison/neutral"}
 #: Each protocol's heading in ``dsm-lite evaluate --tables``.
 PROTOCOL_TITLES = {"expressions": "Five expressions per person (200 people)",
                    "neutral": "Neutral faces only, one per person (800 people: the paper's protocol)"}
@@ -775,7 +781,8 @@ def _config(name, epochs, n_meshes, threads, shared):
 
 
 def _provenance(cfg, command, wall, steps=0, parameters=0):
-    return {"command": command, "seed": cfg.seed,
+    recipe = {"lr": cfg.lr, "schedule": cfg.schedule, "patience": cfg.patience} if parameters else {}
+    return recipe | {"command": command, "seed": cfg.seed,
             "dataset": f"synthetic_faces(n_meshes={cfg.n_meshes}, n_vertices={cfg.n_vertices}, "
                        f"seed={cfg.data_seed}, n_expressions={cfg.n_expressions})",
             "epochs": cfg.epochs, "wall_seconds": round(float(wall), 1), "steps": int(steps),
@@ -900,7 +907,7 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
     if missing:
         raise ValueError(f"rates has no learning rate for the families {missing}")
     command = (f"dsm-lite evaluate --all --out {out} --protocol {protocol} --epochs {epochs} "
-               f"--seeds {' '.join(map(str, seeds))}")
+               f"--seeds {' '.join(map(str, seeds))}" + (f" --models {' '.join(models)}" if models else ""))
     rows = []
     linear = out / "linear.json"
     if not (linear.is_file() and all(_scores_path(out, name).is_file() for name in LINEAR_MODELS)):

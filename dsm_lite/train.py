@@ -149,7 +149,8 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
     coordinates, raw DR), so a plain sum would let the larger decide; relative to the mean, each
     counts as much. The bands are selected together, at one epoch: each decoder reads the other
     band's code, so the two halves of one epoch belong together. With ``cfg.patience`` the run
-    stops once the score has not improved for that many epochs (``epochs`` is then a cap).
+    stops once the score has not improved for that many epochs (``epochs`` is then a cap); under
+    the one-cycle schedule the count starts at the end of the warm-up at the earliest.
 
     Returns
     -------
@@ -174,8 +175,11 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
         if progress and context.main:
             from tqdm.auto import tqdm
             bar = tqdm(total=cfg.epochs, initial=run.start, desc=out.name, unit="epoch")
+        # patience counts from the later of the best epoch and the end of a one-cycle warm-up: the
+        # rate must have begun to fall before a plateau can end the run
+        rising = math.ceil(cfg.warmup * cfg.epochs) - 1 if cfg.schedule == "onecycle" else -1
         for epoch in range(run.start, cfg.epochs):
-            if cfg.patience and epoch - 1 - run.best["epoch"] >= cfg.patience:
+            if cfg.patience and epoch - 1 - max(run.best["epoch"], rising) >= cfg.patience:
                 if context.main:
                     log(f"{out}: stopped at epoch {epoch}: no better validation score for {cfg.patience} epochs "
                         f"since epoch {run.best['epoch']}")
@@ -227,6 +231,10 @@ def _start(cfg, out, data, state, static, context, device, log) -> _Run:
     run = _Run(cfg, out, data, context, device, net, net, opts, scheds, static,
                reference=mean_l1(net, data.features["train"], data.features["val"]))
     if state is not None:
+        if any("lr_lambdas" not in state["schedulers"][name] for name in opts):
+            raise ValueError(f"cannot resume {out}: it was trained by an older dsm_lite, whose schedule stepped once an "
+                             "epoch and whose model selection summed raw L1s; its best.pt loads, but a new run is needed "
+                             "to train on")
         net.load_state_dict(state["net"])
         for name in opts:
             opts[name].load_state_dict(state["optimisers"][name])

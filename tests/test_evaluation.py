@@ -367,12 +367,12 @@ def test_the_readme_tables_are_the_results_files():
     """The README's results section is ``dsm-lite evaluate --tables`` of the committed results."""
     from pathlib import Path
 
-    from dsm_lite.evaluation import protocols_markdown
+    from dsm_lite.evaluation import results_markdown
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
     begin, end = "<!-- results: dsm-lite evaluate --tables -->\n", "<!-- end results -->"
     assert begin in readme and end in readme, "README.md lacks the results section's markers"
-    assert readme.split(begin, 1)[1].split(end, 1)[0] == protocols_markdown(root)
+    assert readme.split(begin, 1)[1].split(end, 1)[0] == results_markdown(root / "results" / "evaluation")
 
 
 def test_group_means_and_pareto_models():
@@ -491,7 +491,7 @@ def test_the_cli_prints_every_protocol_s_tables(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit):
         main(["evaluate", "--tables"])
-    assert "no results in results/evaluation" in capsys.readouterr().err
+    assert "no results in results/comparison/expressions" in capsys.readouterr().err
     people = np.repeat(np.arange(3), 2)
     for protocol, folder in RESULTS_FOLDERS.items():
         out = tmp_path / folder

@@ -72,17 +72,18 @@ def test_learning_rate_schedules_by_hand():
 @pytest.mark.slow
 def test_one_cycle_runs_step_their_rate_every_step_and_patience_stops_them(tmp_path, monkeypatch):
     cfg = tiny(epochs=6, schedule="onecycle", warmup=0.5, patience=1)
-    # a validation score that improves only at epoch 1: patience 1 stops after epoch 2
+    # a validation score that improves only at epoch 1; the rate rises over epochs 0-2, so patience 1
+    # counts from epoch 2 and stops the run after epoch 3 (not after epoch 2, within the warm-up)
     scores = iter([3.0, 2.0, 2.5, 2.4, 2.3, 2.2])
     real = train_mod.validation_loss
     monkeypatch.setattr(train_mod, "validation_loss", lambda *a, **k: {
         key: value * 0 + next(scores) * 1e-3 if key == "l1_low" else 0.0 for key, value in real(*a, **k).items()})
     train(cfg, tmp_path, progress=False, log=lambda *a: None)
     h = load_history(tmp_path)
-    assert list(h["epoch"]) == [0, 1, 2]
+    assert list(h["epoch"]) == [0, 1, 2, 3]
     steps = 4  # 15 training meshes, batches of 4
     np.testing.assert_allclose(h["lr"], [1e-2 * train_mod.LearningRate("onecycle", steps, 6, warmup=0.5)(e * steps)
-                                         for e in range(3)])
+                                         for e in range(4)])
     with pytest.raises(ValueError, match="one-cycle schedule spans the run's 6 epochs"):
         train(tiny(epochs=8, schedule="onecycle", warmup=0.5, patience=1), tmp_path, resume=True, progress=False)
 
@@ -365,3 +366,17 @@ def test_a_stored_config_without_the_newer_settings_keeps_what_its_run_had():
     assert TrainConfig.from_dict(TrainConfig().to_dict()) == TrainConfig()      # a complete dict: as saved
     with pytest.raises(ValueError, match=r"unknown TrainConfig settings \['colour'\]"):
         TrainConfig.from_dict({"colour": 1})
+
+
+def test_a_run_of_the_older_trainer_is_refused_for_resuming_but_its_best_model_loads(run, tmp_path):
+    import shutil
+    out, _ = run
+    shutil.copytree(out, tmp_path / "old")
+    state = torch.load(tmp_path / "old" / "last.pt", weights_only=True)
+    for name in state["schedulers"]:              # an ExponentialLR's state, as the older trainer saved
+        state["schedulers"][name] = {"gamma": 0.99, "base_lrs": [1e-2], "last_epoch": 8, "_step_count": 9}
+    from dsm_lite.checkpoint import save_checkpoint
+    save_checkpoint(tmp_path / "old" / "last.pt", state)
+    with pytest.raises(ValueError, match="trained by an older dsm_lite"):
+        train(tiny(epochs=8), tmp_path / "old", resume=True, progress=False)
+    assert load_model(tmp_path / "old" / "best.pt").info["epoch"] == load_model(out / "best.pt").info["epoch"]
