@@ -2,15 +2,15 @@
 
 Examples::
 
-    dsm-lite train --model dsm --gamma 0.4 --out runs/dsm-gamma0.4 --epochs 200
-    dsm-lite train --out runs/dsm-gamma0.4 --resume --epochs 300     # continue, train longer
+    dsm-lite train --model dsm --gamma 0.4 --out runs/dsm-gamma0.4 --epochs 50 --patience 10
+    dsm-lite train --out runs/dsm-gamma0.4 --resume                  # continue after an interruption
     dsm-lite train --nproc 2 --out runs/dsm --noise per_mesh         # two processes (DDP)
     torchrun --nproc_per_node 4 -m dsm_lite.cli train --out runs/dsm # the same, launched by torchrun
     dsm-lite features --data scans/ --workers 8                      # a folder's feature store, once
     dsm-lite train --data scans/ --out runs/scans                    # train on it
     dsm-lite evaluate runs/dsm-gamma0.4                              # L1 and DAME per split
     dsm-lite evaluate --probe                                        # each family's learning rate
-    dsm-lite evaluate --all --seeds 0 1 2 --rates-from results/evaluation/probes.json   # the comparison (hours)
+    dsm-lite evaluate --all --seeds 0 1 2 --rates-from results/comparison/expressions/probes.json   # hours
     dsm-lite evaluate --all --protocol neutral                       # ... on the paper's neutral faces
     dsm-lite evaluate --tables                                       # every protocol's tables, as markdown
     dsm-lite evaluate --people                                       # held-out error against training people
@@ -101,9 +101,9 @@ def main(argv=None):
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--resume", action="store_true",
                          help="continue the run in --out from its last checkpoint (settings are "
-                         "read from it; only --epochs, --threads, --device and the feature store's "
-                         "--features, --workers and --chunk may change; with no "
-                         "checkpoint there, a new run starts from the flags given)")
+                         "read from it; only --epochs (under the exponential schedule), --patience, "
+                         "--threads, --device and the feature store's --features, --workers and --chunk "
+                         "may change; with no checkpoint there, a new run starts from the flags given)")
     p_train.add_argument("--quiet", action="store_true", help="no progress bar")
     p_train.add_argument("--nproc", type=int, default=None,
                          help="train on this many processes on this machine (torchrun --standalone "
