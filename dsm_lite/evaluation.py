@@ -781,8 +781,7 @@ def _config(name, epochs, n_meshes, threads, shared):
 
 
 def _provenance(cfg, command, wall, steps=0, parameters=0):
-    recipe = {"lr": cfg.lr, "schedule": cfg.schedule, "patience": cfg.patience} if parameters else {}
-    return recipe | {"command": command, "seed": cfg.seed,
+    return {"command": command, "seed": cfg.seed,
             "dataset": f"synthetic_faces(n_meshes={cfg.n_meshes}, n_vertices={cfg.n_vertices}, "
                        f"seed={cfg.data_seed}, n_expressions={cfg.n_expressions})",
             "epochs": cfg.epochs, "wall_seconds": round(float(wall), 1), "steps": int(steps),
@@ -950,7 +949,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
             save_scores(_scores_path(out, name, seed), scores)
             steps = len(history["epoch"]) * math.ceil(len(data.meshes["train"]) / cfg.batch_size)
             parameters = sum(p.numel() for p in model.net.parameters())
-            provenance = _provenance(cfg, command, wall, steps, parameters) | {"epochs": len(history["epoch"])}
+            provenance = _provenance(cfg, command, wall, steps, parameters) | {
+                "epochs": len(history["epoch"]), "lr": cfg.lr, "schedule": cfg.schedule, "patience": cfg.patience}
             # read again just before writing: another lane may have added its seeds meanwhile
             done = [r for r in (load_results(path) if path.is_file() else []) if r.seed != seed]
             done += [result_row(name, split, s, latent_size(model), **provenance) for split, s in scores.items()]
@@ -999,7 +999,7 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
     from dsm_lite.train import prepare_data, train
     out, path = Path(out), Path(out) / "people.json"
     points = {p["n_meshes"]: p for p in (json.loads(path.read_text()) if path.is_file() else [])}
-    shared = {**PROTOCOLS["neutral"], "patience": EVALUATION_PATIENCE, **dict(config or {})}
+    shared = {**_protocol_settings("neutral"), "patience": EVALUATION_PATIENCE, **dict(config or {})}
     shared.pop("n_meshes")
     for n in [check_int(n, "sizes", 10) for n in sizes]:
         if n in points:
