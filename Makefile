@@ -82,9 +82,9 @@ people: install
 	$(BIN)/dsm-lite evaluate --people --threads 2 --rates-from $(PROBES)
 # the shipped models are the five-expression sweep's first seeds
 ship: install
-	$(BIN)/dsm-lite ship results/comparison/expressions/dsm/seed0 dsm-gamma1.0
-	$(BIN)/dsm-lite ship results/comparison/expressions/dsm-gamma0.4/seed0 dsm-gamma0.4
-	$(BIN)/dsm-lite ship results/comparison/expressions/vgae-standardised/seed0 baseline-euclidean-std
+	$(BIN)/dsm-lite ship --force results/comparison/expressions/dsm/seed0 dsm-gamma1.0
+	$(BIN)/dsm-lite ship --force results/comparison/expressions/dsm-gamma0.4/seed0 dsm-gamma0.4
+	$(BIN)/dsm-lite ship --force results/comparison/expressions/vgae-standardised/seed0 baseline-euclidean-std
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -2,8 +2,10 @@
 
 A run directory holds ``last.pt`` (everything needed to continue: parameters, optimiser and
 schedule state, every process's random stream, the loss history), ``best.pt`` (the parameters of
-the lowest validation loss), ``history.csv``, ``losses.png`` and ``config.json``. Checkpoints are
-dicts of tensors, numbers and strings, written atomically and read with
+the lowest validation loss), ``history.csv``, ``losses.png`` and ``config.json`` (:data:`RUN_FILES`),
+beside the marker :data:`RUN_MARKER` and the lock file :data:`RUN_LOCK` of :func:`claim_run`, which
+keep a second training and other people's files out of it. Checkpoints are dicts of tensors,
+numbers and strings, written atomically with a checksum of their contents and read with
 ``torch.load(..., weights_only=True)``, so loading one can never run code:
 
 ==================  =====================================================================
@@ -19,7 +21,11 @@ dicts of tensors, numbers and strings, written atomically and read with
 ``best``            epoch, validation score and parameters of the best epoch so far
 ``history``         one dict per epoch (what ``history.csv`` holds)
 ``optimisers``, ``schedulers``, ``rank_rngs``   the rest of the training state
+``code_range``      ``best.pt`` of a finished run, and shipped files: per band, the element-wise
+                    ``min`` and ``max`` (n_latent, c) of the training set's codes (their means)
 ``meta``, ``metrics``   shipped files: provenance and the recorded evaluation
+``checksum``        ``"sha256:..."`` of everything else (:func:`checkpoint_checksum`); files
+                    written before it (the shipped models, older runs) have none
 ==================  =====================================================================
 
 A command reads a checkpoint once (:func:`load_checkpoint`) and builds what it needs from the
@@ -31,8 +37,16 @@ Used in: notebooks/04_vgae_training.ipynb
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
+import numbers
+import os
+import re
+import socket
+import time
+from collections.abc import Mapping
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +63,8 @@ from dsm_lite.nn import VcConv, connectivity_hash
 from dsm_lite.spectral import SpectralBasis
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
-           "run_state", "model_from_checkpoint", "load_model", "shipped_checkpoint", "save_shipped", "export_model",
+           "checkpoint_checksum", "RUN_FILES", "RUN_MARKER", "RUN_LOCK", "claim_run", "foreign_files", "run_state",
+           "model_from_checkpoint", "load_model", "shipped_checkpoint", "refuse_existing", "save_shipped", "export_model",
            "pipeline_state", "pipeline_from_state", "representation_state", "representation_from_state", "fitted_parts",
            "save_history", "load_history", "plot_history"]
 
@@ -58,15 +73,78 @@ CHECKPOINT_VERSION = 1
 
 
 class CheckpointError(ValueError):
-    """A checkpoint file that is missing, corrupt, truncated, or for other data."""
+    """A checkpoint file that is missing, corrupt, truncated, unsafe, or for other data."""
+
+
+#: What a run writes into its folder; a folder holding any of them without :data:`RUN_MARKER`
+#: (or a ``last.pt``) belongs to someone else (:func:`foreign_files`).
+RUN_FILES = ("config.json", "history.csv", "losses.png", "best.pt", "last.pt")
+#: Written into a run folder before a run writes anything else there: the folder is a run's.
+RUN_MARKER = ".dsm_lite_run"
+#: The file of a run folder that the training writing to it holds locked (:func:`claim_run`).
+RUN_LOCK = ".dsm_lite_run.lock"
+
+#: torch's words for a pickle that ``weights_only=True`` refuses for what it would build or call
+#: (not for bytes it cannot parse, which are corrupt)
+_UNSAFE = re.compile(r"GLOBAL|unrecognized function|Can only (create|build)")
 
 
 # --------------------------------------------------------------------------------------------
 # files
 
 
+def checkpoint_checksum(state: dict) -> str:
+    """The checksum of a checkpoint dict: ``"sha256:<hex>"`` over everything but its ``checksum``.
+
+    Every tensor contributes its dtype, shape and bytes (copied to the CPU, contiguous); dicts,
+    lists and tuples their length and items in order (pickling keeps a dict's order); ``None``,
+    booleans, numbers and strings their type and ``repr``. The cost, measured on a 120 MB checkpoint
+    on two busy CPU cores: 0.17 s, beside 0.3-1.2 s for ``torch.save`` and the write, and 0.2 s for
+    ``torch.load`` (which the check on load follows).
+
+    Raises
+    ------
+    TypeError
+        For a value that is none of these (which a safe load would refuse anyway).
+    """
+    h = hashlib.sha256()
+    _feed(h, {k: v for k, v in state.items() if k != "checksum"})
+    return f"sha256:{h.hexdigest()}"
+
+
+def _feed(h, value):
+    if torch.is_tensor(value):
+        t = value.detach().cpu().contiguous().reshape(-1)
+        h.update(f"tensor {t.dtype} {tuple(value.shape)};".encode())
+        h.update(t.view(torch.uint8).numpy())
+    elif isinstance(value, Mapping):
+        h.update(f"dict {len(value)};".encode())
+        for key, item in value.items():
+            _feed(h, key)
+            _feed(h, item)
+    elif isinstance(value, (list, tuple)):
+        h.update(f"list {len(value)};".encode())
+        for item in value:
+            _feed(h, item)
+    elif value is None or isinstance(value, (str, bytes)):
+        text = repr(value)
+        h.update(f"{type(value).__name__} {len(text)} {text};".encode())
+    elif isinstance(value, (bool, np.bool_)):
+        h.update(f"bool {bool(value)};".encode())
+    elif isinstance(value, numbers.Real):
+        # numpy scalars hash as the Python numbers they equal
+        text = repr(int(value) if isinstance(value, numbers.Integral) else float(value))
+        h.update(f"number {text};".encode())
+    else:
+        raise TypeError(f"a checkpoint holds tensors, dicts, lists, numbers, strings and None, got a "
+                        f"{type(value).__name__}: {value!r:.80}")
+
+
 def save_checkpoint(path, state: dict) -> Path:
-    """Write a checkpoint dict atomically (temporary file, then rename)."""
+    """Write a checkpoint dict atomically (temporary file, then rename), with its
+    :func:`checkpoint_checksum` under ``checksum`` (``state`` itself is left as it is)."""
+    state = {**state, "checksum": checkpoint_checksum(state)}
+
     def write(f):
         buffer = io.BytesIO()
         torch.save(state, buffer)
@@ -75,14 +153,15 @@ def save_checkpoint(path, state: dict) -> Path:
 
 
 def load_checkpoint(path) -> dict:
-    """A checkpoint's dict, read without unpickling code.
+    """A checkpoint's dict, read without unpickling code, its checksum verified where it has one.
 
     Raises
     ------
     FileNotFoundError
         For no file at ``path``.
     CheckpointError
-        For a file that is not a dsm_lite checkpoint of this version (corrupt, truncated, foreign).
+        For a file that is not a dsm_lite checkpoint of this version (corrupt, truncated, foreign),
+        one that fails its checksum, or one that holds pickled Python objects (unsafe).
     """
     path = Path(path)
     if not path.is_file():
@@ -90,6 +169,11 @@ def load_checkpoint(path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:   # torch raises several types for truncated or foreign files
+        unsafe = _UNSAFE.search(str(err))
+        if unsafe:
+            line = next(line for line in str(err).splitlines() if unsafe.group(0) in line)
+            raise CheckpointError(f"{path} holds pickled Python objects that a safe load refuses ({line.strip()}); "
+                                  "dsm_lite never unpickles code, so it cannot be read") from None
         raise CheckpointError(f"could not read {path} as a dsm_lite checkpoint (corrupt or truncated?): "
                               f"{type(err).__name__}: {err}") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
@@ -97,7 +181,102 @@ def load_checkpoint(path) -> dict:
     if state.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint version {state.get('version')}, this dsm_lite reads "
                               f"version {CHECKPOINT_VERSION}")
+    if "checksum" in state:
+        try:
+            found = checkpoint_checksum(state)
+        except TypeError:
+            found = None
+        if found != state["checksum"]:
+            raise CheckpointError(f"{path} fails its checksum: corrupt (its contents changed after dsm_lite wrote "
+                                  "it); use a good copy, or train again")
     return state
+
+
+# --------------------------------------------------------------------------------------------
+# run folders
+
+
+def foreign_files(out) -> list:
+    """The names of :data:`RUN_FILES` in folder ``out`` that no dsm_lite run wrote: all those present
+    when ``out`` holds neither :data:`RUN_MARKER`, nor a ``last.pt``, nor a ``config.json`` that
+    reads as a :class:`~dsm_lite.config.TrainConfig` (a run from before the marker, stopped in its
+    first epoch or later), else none. Returns a list of file names."""
+    out = Path(out)
+    if (out / RUN_MARKER).is_file() or (out / "last.pt").is_file() or _is_run_config(out / "config.json"):
+        return []
+    return [name for name in RUN_FILES if (out / name).exists()]
+
+
+def _is_run_config(path) -> bool:
+    try:
+        TrainConfig.from_dict(json.loads(Path(path).read_text()))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return False
+    return True
+
+
+@contextmanager
+def claim_run(out):
+    """Hold run folder ``out`` for one training, while the ``with`` block runs.
+
+    Refuses a folder holding :func:`foreign_files`, then takes an exclusive, non-blocking
+    ``fcntl.flock`` on ``out/``:data:`RUN_LOCK` (creating the folder), writes this process's id,
+    host and start time into it, and marks the folder with :data:`RUN_MARKER`. The lock goes
+    with the open file: leaving the block, an exception, or the process being killed all release
+    it, so a lock is never left stale. A block that fails in a folder the claim created, before
+    anything but the marker and the lock was written there, leaves no folder behind.
+    :func:`dsm_lite.train.train` claims its ``out`` (on rank 0 under torchrun); a script that
+    writes into a run folder can claim it the same way.
+
+    Parameters
+    ----------
+    out : str or os.PathLike
+        The run folder.
+
+    Yields
+    ------
+    out : pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        If another process holds ``out`` (naming its id and start time), or ``out`` holds files
+        that no run wrote (naming them).
+    """
+    out = Path(out)
+    foreign = foreign_files(out)
+    if foreign:
+        raise ValueError(f"{out} holds {', '.join(foreign)}, which no dsm_lite run wrote (there is no {RUN_MARKER}); "
+                         "a run would overwrite them: move them away, or give another run folder (--out)")
+    import fcntl
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    handle = open(out / RUN_LOCK, "a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "its lock file names no process yet"
+            raise ValueError(f"{out} is in use by another training ({holder}); wait for it to end, or give "
+                             "another run folder (--out)") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} on {socket.gethostname()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        handle.flush()
+        marker = out / RUN_MARKER
+        if not marker.is_file():
+            marker.write_text(f"a dsm_lite run folder: runs write {', '.join(RUN_FILES)} here\n")
+        yield out
+    except BaseException:
+        handle.close()
+        if created and {p.name for p in out.iterdir()} <= {RUN_MARKER, RUN_LOCK}:
+            for name in (RUN_MARKER, RUN_LOCK):
+                (out / name).unlink(missing_ok=True)
+            out.rmdir()
+        raise
+    finally:
+        handle.close()                     # releases the lock (closing twice is harmless)
 
 
 def run_state(cfg: TrainConfig, pipeline: BandPipeline, representation, alignment: Alignment) -> dict:
@@ -268,6 +447,12 @@ def model_from_checkpoint(state: dict, path="the checkpoint", faces=None, which:
     which : {"best", "last"}
         For a run's checkpoint: the best-validation parameters or the latest.
 
+    Returns
+    -------
+    MeshModel
+        With ``info`` (the checkpoint's epoch, history, metrics and meta) and ``code_range``
+        (its ``code_range`` as float64 arrays, None where it has none).
+
     Raises
     ------
     CheckpointError
@@ -300,7 +485,10 @@ def model_from_checkpoint(state: dict, path="the checkpoint", faces=None, which:
         net.load_state_dict(params)
     except RuntimeError as err:
         raise CheckpointError(f"{path}: its parameters do not fit the network its config describes: {err}") from None
-    model = MeshModel(net, pipeline, alignment, rep, cfg.to_dict())
+    ranges = state.get("code_range")
+    code_range = None if ranges is None else {band: (r["min"].double().numpy(), r["max"].double().numpy())
+                                              for band, r in ranges.items()}
+    model = MeshModel(net, pipeline, alignment, rep, cfg.to_dict(), code_range=code_range)
     model.info = {k: state.get(k) for k in ("epoch", "history", "metrics", "meta")}
     return model
 
@@ -326,17 +514,36 @@ def shipped_checkpoint(state: dict, model: MeshModel, *, meta=None, metrics=None
     them), and the pipeline without its eigenvectors: loading rebuilds the eigenbasis from the
     stored mean and checks it against the stored eigenvalues. Record ``metrics`` from the
     *shipped* model (:func:`load_model` on the written file), since float16 rounding changes them
-    slightly.
+    slightly. The training codes' ``code_range``, where the run recorded one, is carried over as
+    it is (the full-precision network's).
     """
     shipped = {k: state[k] for k in ("format", "version", "faces_hash", "representation", "alignment", "config")}
     shipped.update(epoch=state["epoch"], history=state["history"], pipeline_compact=_compact_pipeline(model.pipeline),
                    net=_compact_parameters(model.net, state["best"]["net"] if "best" in state else state["net"]),
                    meta=dict(meta or {}), metrics=dict(metrics or {}))
+    if state.get("code_range") is not None:
+        shipped["code_range"] = state["code_range"]
     return shipped
 
 
-def save_shipped(dest, shipped: dict) -> Path:
-    """Write a shipped checkpoint to ``dest`` (.pt) and its config, epoch, meta and metrics beside it (.json)."""
+def refuse_existing(dest, force: bool = False) -> None:
+    """Refuse a shipped file ``dest`` (.pt) or its .json that exists already, unless ``force``.
+
+    Raises
+    ------
+    FileExistsError
+        Naming the file and saying how to replace it.
+    """
+    taken = [p for p in (Path(dest), Path(dest).with_suffix(".json")) if p.exists()]
+    if taken and not force:
+        raise FileExistsError(f"{taken[0]} exists already; ship to another name, or pass force=True (--force) "
+                              "to replace it")
+
+
+def save_shipped(dest, shipped: dict, *, force: bool = False) -> Path:
+    """Write a shipped checkpoint to ``dest`` (.pt) and its config, epoch, meta and metrics beside it
+    (.json); an existing ``dest`` or .json is refused unless ``force`` (:func:`refuse_existing`)."""
+    refuse_existing(dest, force)
     dest = save_checkpoint(dest, shipped)
     text = json.dumps({"config": shipped["config"], "epoch": shipped["epoch"], "meta": shipped["meta"],
                        "metrics": shipped["metrics"]}, indent=2) + "\n"
@@ -344,12 +551,15 @@ def save_shipped(dest, shipped: dict) -> Path:
     return Path(dest)
 
 
-def export_model(run, dest, *, meta=None, metrics=None) -> Path:
+def export_model(run, dest, *, meta=None, metrics=None, force: bool = False) -> Path:
     """Write a run's best model (a run directory's ``best.pt``, or a checkpoint) as a shipped file
-    ``dest`` with a JSON beside it (:func:`shipped_checkpoint`, :func:`save_shipped`)."""
+    ``dest`` with a JSON beside it (:func:`shipped_checkpoint`, :func:`save_shipped`; an existing
+    ``dest`` is refused unless ``force``)."""
+    refuse_existing(dest, force)
     path = Path(run) / "best.pt" if Path(run).is_dir() else Path(run)
     state = load_checkpoint(path)
-    return save_shipped(dest, shipped_checkpoint(state, model_from_checkpoint(state, path), meta=meta, metrics=metrics))
+    return save_shipped(dest, shipped_checkpoint(state, model_from_checkpoint(state, path), meta=meta, metrics=metrics),
+                        force=force)
 
 
 __getattr__ = renamed(__name__, {"read_checkpoint": "dsm_lite.checkpoint.load_checkpoint(path)",

@@ -15,6 +15,11 @@ Examples::
     dsm-lite evaluate --tables                                       # every protocol's tables, as markdown
     dsm-lite evaluate --people                                       # held-out error against training people
     dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4                     # export as a shipped model
+    dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4 --force             # ... replacing the one of that name
+    dsm-lite train --out runs/x --gamma 2 --debug                    # an error with its traceback
+
+An error that is the user's to fix (a bad value, a missing file, a store or checkpoint that does not
+fit) is one line, ``dsm-lite: error: ...``, with exit status 2; ``--debug`` shows its traceback.
 """
 
 from __future__ import annotations
@@ -30,28 +35,86 @@ from pathlib import Path
 # store spawns import this module again as their __main__, and should not pay for torch.
 
 
+#: Errors that are the user's to fix, not the package's: bad values (ValueError, with its
+#: subclasses CheckpointError, StoreMismatch, FolderRunError, and TypeError), missing files and
+#: folders, a file that ship would overwrite, a run that diverged, a feature store locked by another
+#: process for too long; with :class:`dsm_lite.store.WorkerError` (a script that spawns workers without
+#: its ``__main__`` guard, workers killed). ``dsm-lite`` reports them in one line (with the traceback
+#: under ``--debug``); anything else is a bug and keeps its traceback. (A bug that raises one of
+#: these, a numpy ValueError say, is one line too: ``--debug`` shows where it came from.)
+USER_ERRORS = (ValueError, TypeError, FileNotFoundError, NotADirectoryError, FileExistsError, FloatingPointError,
+               TimeoutError)
+
+def _option_groups() -> dict:
+    """``--help``'s headings of the settings: title -> (description, setting names); every other
+    setting is listed under "network and training"."""
+    from dsm_lite.config import SYNTHETIC_ONLY
+    return {
+        "the synthetic faces (without --data)": (None, SYNTHETIC_ONLY),
+        "a folder of meshes (--data)": ("encoded once into its feature store, which later runs reuse; where the "
+                                        "store exists, its settings ({}) are taken from it unless given",
+                                        ("data", "pattern", "fix_winding", "features", "workers", "chunk")),
+        "the split and the bands (either data)": (None, ("split", "split_seed", "k", "refine")),
+    }
+
+
 def _add_config_options(parser):
-    """One option per :class:`~dsm_lite.config.TrainConfig` field, its help from the field's own."""
+    """One option per :class:`~dsm_lite.config.TrainConfig` field, its help from the field's own.
+
+    A bool field is a flag pair (``--x`` / ``--no-x``): ``type=bool`` would read any word,
+    ``False`` included, as true. Every option defaults to None, "not given", so that
+    :func:`_config_from` can tell a given value from the config's default.
+    """
     from dsm_lite.config import TrainConfig
+    from dsm_lite.store import FeatureSettings
+    stored = ", ".join("--" + f.name.replace("_", "-") for f in dataclasses.fields(FeatureSettings))
+    groups_spec = _option_groups()
+    groups = {title: parser.add_argument_group(title, description and description.format(stored))
+              for title, (description, _) in groups_spec.items()}
+    group_of = {name: groups[title] for title, (_, names) in groups_spec.items() for name in names}
+    others = parser.add_argument_group("network and training")
     for f in dataclasses.fields(TrainConfig):
         default = f.default
         kwargs = {"help": f"{f.metadata['help']} (default: {default})".replace("%", "%%"), "default": None}
-        if isinstance(default, tuple):
+        if isinstance(default, bool):
+            kwargs.update(action=argparse.BooleanOptionalAction)
+        elif isinstance(default, tuple):
             kwargs.update(nargs="+" if f.name == "channels" else len(default), type=type(default[0]))
         else:
             kwargs.update(type=f.metadata["type"] or type(default))
-        parser.add_argument("--" + f.name.replace("_", "-"), **kwargs)
+        group_of.get(f.name, others).add_argument("--" + f.name.replace("_", "-"), **kwargs)
 
 
-def _config_from(args, base=None):
+def _given(args) -> dict:
+    """The :class:`~dsm_lite.config.TrainConfig` settings given on the command line."""
     from dsm_lite.config import TrainConfig
-    values = dict(base or {})
+    values = {}
     for f in dataclasses.fields(TrainConfig):
         given = getattr(args, f.name)
         if given is not None:
             values[f.name] = tuple(given) if isinstance(given, list) else given
-    # a resumed run's stored settings (an older run's may lack newer ones); a new run's flags
-    return TrainConfig.from_dict(values) if base is not None else TrainConfig(**values)
+    return values
+
+
+def _config_from(args, base=None):
+    """The run's settings: a resumed run's stored ``base`` with the flags given over it, or a new
+    run's flags, the feature settings not given taken from an existing feature store of ``--data``."""
+    from dsm_lite.config import TrainConfig
+    given = _given(args)
+    if base is not None:
+        # an older run's stored settings may lack newer ones: from_dict fills them in
+        return TrainConfig.from_dict({**base, **given})
+    cfg = TrainConfig(**given)
+    if cfg.data is None:
+        return cfg
+    from dsm_lite.store import stored_settings
+    stored = stored_settings(cfg.store_folder)
+    if stored is None:
+        return cfg
+    # the store's split, k, ...: a store built by `dsm-lite features --split ...` is reused without
+    # repeating them, while a flag given that disagrees is still the store's StoreMismatch
+    taken = {f.name: getattr(stored, f.name) for f in dataclasses.fields(stored) if f.name not in given}
+    return TrainConfig(**{**given, **taken})
 
 
 def _without_nproc(argv):
@@ -92,12 +155,26 @@ def _stored_config(out):
 
 
 def main(argv=None):
+    """Run ``dsm-lite`` with ``argv`` (default: the process's arguments).
+
+    Returns 0 when the command succeeds. A bad command line, and any of :data:`USER_ERRORS` that
+    the command raises, print ``dsm-lite: error: MESSAGE`` on stderr and raise ``SystemExit(2)``
+    (argparse's own convention); with ``--debug`` the error is raised with its traceback instead.
+    """
     parser = argparse.ArgumentParser(prog="dsm-lite", allow_abbrev=False, description="Deep Spectral Meshes, taught and "
                                      "reproduced: train and evaluate models on the synthetic faces or a folder of meshes.")
+    debug_help = "on an error, show its full traceback instead of the one-line message"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
+    # also accepted after the command; SUPPRESS keeps a subcommand from resetting one given before it
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True)
-    p_train = sub.add_parser("train", allow_abbrev=False, help="train a model (or continue a run with --resume)",
-                             description="Train DSM or the baseline on the synthetic faces (or a folder of meshes, "
-                             "--data), writing checkpoints (last.pt, best.pt), history.csv and losses.png to --out.")
+    p_train = sub.add_parser("train", allow_abbrev=False, parents=[debug],
+                             help="train a model (or continue a run with --resume)",
+                             description="Train DSM or the baseline on the synthetic faces, or DSM on a folder of "
+                             "meshes (--data), writing checkpoints (last.pt, best.pt), history.csv and losses.png "
+                             "to --out. A folder is encoded once into its feature store (as `dsm-lite features` "
+                             "does); where that store exists, the feature settings not given are its own.")
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--resume", action="store_true",
                          help="continue the run in --out from its last checkpoint (settings are "
@@ -109,17 +186,22 @@ def main(argv=None):
                          help="train on this many processes on this machine (torchrun --standalone "
                          "--nproc_per_node N); one per GPU on CUDA, gloo processes on the CPU")
     _add_config_options(p_train)
-    p_feat = sub.add_parser("features", allow_abbrev=False, help="build (or check) the feature store of a folder of meshes",
+    p_feat = sub.add_parser("features", allow_abbrev=False, parents=[debug],
+                            help="build (or check) the feature store of a folder of meshes",
                             description="Align and encode a folder data set (--data) into its feature store "
                             "once, in chunks over worker processes, as `dsm-lite train` with the same flags "
-                            "would on first use; an existing store is checked against the files and settings.")
+                            "would on first use; an existing store is checked against the files and against the "
+                            "settings given (those not given are the store's). The other settings are accepted, so "
+                            "that train's flags may be repeated, and ignored.")
     p_feat.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_options(p_feat)
-    p_eval = sub.add_parser("evaluate", help="L1 and DAME of a run or checkpoint on each split",
-                            description="Reconstruct the run's train/validation/test meshes and print L1 and "
-                            "DAME, each with its standard error over people, beside the mean face and PCA of the "
-                            "same latent size (the units and tables of --all).")
+    p_eval = sub.add_parser("evaluate", parents=[debug], help="L1 and DAME of a run or checkpoint on each split",
+                            description="Reconstruct the run's train/validation/test meshes (the synthetic faces' "
+                            "or its folder's) and print L1 and DAME, each with its standard error over people, "
+                            "beside the mean face and PCA of the same latent size (the units and tables of --all).")
     p_eval.add_argument("run", nargs="?", help="a run directory (its best.pt) or a checkpoint file")
+    p_eval.add_argument("--data", default=None,
+                        help="a folder run's data folder where it is now, if it moved since the run")
     p_eval.add_argument("--json", help="also write the scores (raw units, with standard errors) to this file")
     p_eval.add_argument("--all", action="store_true",
                         help="train and score the whole comparison (dsm_lite.evaluation.EVALUATION_MODELS and "
@@ -146,15 +228,34 @@ def main(argv=None):
     p_eval.add_argument("--epochs", type=int, default=None, help="with --all or --people: epochs of every network (the cap)")
     p_eval.add_argument("--lr", type=float, default=None, help="with --people: DSM's learning rate (default: TrainConfig's)")
     p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
-    p_ship = sub.add_parser("ship", help="export a run's best model as a shipped float16 file with its metrics",
-                            description="Write the run's best model to dsm_lite/pretrained/NAME.pt (or --to), "
-                            "evaluate the written file and record its metrics in NAME.json beside it.")
+    p_ship = sub.add_parser("ship", parents=[debug],
+                            help="export a run's best model as a shipped float16 file with its metrics",
+                            description="Write the best model of a run on the synthetic faces to "
+                            "dsm_lite/pretrained/NAME.pt (or --to), evaluate the written file and record its "
+                            "metrics in NAME.json beside it. A run on a folder of meshes is refused: its best.pt "
+                            "is the model to use.")
     p_ship.add_argument("run", help="a run directory")
     p_ship.add_argument("name", help="the shipped name, e.g. dsm-gamma1.0")
     p_ship.add_argument("--to", help="folder to write to (default: the package's pretrained/ folder)")
+    p_ship.add_argument("--force", action="store_true", help="replace an existing NAME.pt and NAME.json")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    from dsm_lite.store import WorkerError
+    try:
+        return _run(args, argv, parser)
+    except (*USER_ERRORS, WorkerError) as err:
+        if args.debug:
+            raise
+        parser.exit(2, f"{parser.prog}: error: {_one_line(err)}\n")
 
+
+def _one_line(err) -> str:
+    """The message of ``err`` on one line (a message may quote a library's of several lines)."""
+    return " ".join(line.strip() for line in str(err).splitlines() if line.strip()) or type(err).__name__
+
+
+def _run(args, argv, parser):
+    """The command that ``args`` names; 0 once it is done."""
     if args.command == "train" and args.nproc is not None:
         return _torchrun(args.nproc, argv, parser)
     if args.command == "train":
@@ -174,7 +275,7 @@ def main(argv=None):
               f"({counts}), k = {store.pipeline.k}, {size / 1e6:.0f} MB")
         return 0
     if args.command == "ship":
-        return _ship(args, parser)
+        return _ship(args)
     if args.tables:
         from dsm_lite.evaluation import protocols_markdown, results_markdown
         if args.out is not None:
@@ -183,7 +284,7 @@ def main(argv=None):
         try:
             print(protocols_markdown(), end="")
         except FileNotFoundError as err:
-            parser.error(f"{err} (run --all first, or name --out)")
+            raise FileNotFoundError(f"{err} (run --all first, or name --out)") from err
         return 0
     if args.probe:
         from dsm_lite.evaluation import EVALUATION_MODELS, PROBE_RATES, RESULTS_FOLDERS, probe_learning_rates
@@ -214,32 +315,29 @@ def main(argv=None):
         return 0
     if args.run is None:
         parser.error("evaluate needs a run (or --all)")
-    return _evaluate(Path(args.run), args.json)
+    return _evaluate(Path(args.run), args.json, args.data)
 
 
-def _ship(args, parser):
+def _ship(args):
     from dsm_lite.metrics import DAME_SCALE, L1_SCALE
-    from dsm_lite.pretrained import PRETRAINED_DIR, FolderRunError, ship
+    from dsm_lite.pretrained import PRETRAINED_DIR, ship
     dest = Path(args.to or PRETRAINED_DIR) / f"{args.name}.pt"
-    try:
-        metrics = ship(args.run, dest)
-    except FolderRunError as err:
-        parser.error(str(err))
+    metrics = ship(args.run, dest, force=args.force)
     test = metrics["test"]["model"]
     print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB); test L1 {test['l1'] * L1_SCALE:.3f}e-3, "
           f"DAME {test['dame'] * DAME_SCALE:.3f}e-2")
     return 0
 
 
-def _evaluate(path, json_path):
-    """``dsm-lite evaluate RUN``: the run's splits scored by :func:`dsm_lite.evaluation.evaluate_model`."""
+def _evaluate(path, json_path, data_folder=None):
+    """``dsm-lite evaluate RUN``: the run's splits (:func:`dsm_lite.train.run_meshes`) scored by
+    :func:`dsm_lite.evaluation.evaluate_model`."""
     from dsm_lite.checkpoint import load_model
-    from dsm_lite.config import TrainConfig
     from dsm_lite.evaluation import evaluate_model, evaluation_markdown, latent_size, reference_size
-    from dsm_lite.train import prepare_data
+    from dsm_lite.train import run_meshes
     path = path / "best.pt" if path.is_dir() else path
     model = load_model(path)
-    data = prepare_data(TrainConfig.from_dict(model.config), model.pipeline, model.representation, features=False)
+    data = run_meshes(model, data=data_folder, workers=model.config.get("workers", 0))
     scores = evaluate_model(model, data.meshes, data.faces, data.people)
     print(f"{path}\n\n" + evaluation_markdown(scores, latent_size(model)), end="")
     if json_path:

@@ -16,15 +16,18 @@ import math
 import os
 import textwrap
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from dsm_lite._checks import check_int
+from dsm_lite.datasets import DEFAULT_PATTERN
 from dsm_lite.dr import DEFAULT_REFINE
 from dsm_lite.features import REPRESENTATIONS
 from dsm_lite.model import NETWORKS
 from dsm_lite.nn import PAPER_BASIS, PAPER_CHANNELS
-from dsm_lite.store import FeatureSettings
+from dsm_lite.store import DEFAULT_STORE_NAME, FeatureSettings
 
-__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "RESIDUALS", "FORMER", "DEVICES", "RESUME_MAY_CHANGE", "config_flags"]
+__all__ = ["TrainConfig", "NOISE", "SCHEDULES", "RESIDUALS", "FORMER", "DEVICES", "RESUME_MAY_CHANGE", "SYNTHETIC_ONLY",
+           "config_flags"]
 
 NOISE = ("stream", "per_mesh")
 SCHEDULES = ("exponential", "onecycle")
@@ -34,6 +37,8 @@ DEVICES = ("auto", "cpu", "cuda")
 #: schedule; ``patience``), where and on how many threads, and where the feature store lies and how
 #: it is built (which does not change its contents).
 RESUME_MAY_CHANGE = ("epochs", "patience", "threads", "device", "features", "workers", "chunk")
+#: Settings of the synthetic data set alone: a folder run (``data`` set) does not record them.
+SYNTHETIC_ONLY = ("n_meshes", "n_expressions", "n_vertices", "data_seed")
 
 
 def _setting(default, text: str, value_type=None):
@@ -46,7 +51,16 @@ class TrainConfig:
     """Every setting of a training run; saved in each checkpoint.
 
     Raises ``ValueError`` naming the setting and its value for anything out of range.
+
+    ``data`` and ``features`` are made absolute (``~`` expanded, a relative path taken from the
+    current folder) when a config is made, so that a run's stored config finds its folders from
+    anywhere; :meth:`from_dict` keeps a stored absolute path as it is (an older run's relative one
+    is taken from the current folder, as that run itself read it), and :meth:`data_folder` says
+    when a run's folder has gone. A folder run does not record :data:`SYNTHETIC_ONLY`.
     """
+
+    #: Set by :meth:`from_dict`: these are a run's stored settings (for :meth:`data_folder`'s message).
+    _stored = False
 
     model: str = _setting("dsm", f"the network, one of {tuple(NETWORKS)}: 'dsm' (two conditioned VGAEs, low "
                                  "and high band) or 'baseline' (one whole-mesh VGAE)")
@@ -63,7 +77,9 @@ class TrainConfig:
     data: str | None = _setting(None, "a folder of OBJ/PLY/OFF meshes to train on instead of the synthetic faces "
                                       "(DSM only), encoded once into a feature store; files in subfolders are "
                                       "grouped into people by their first folder", value_type=str)
-    pattern: str = _setting("**/*", "glob pattern of the data's files, relative to the data folder")
+    pattern: str = _setting(DEFAULT_PATTERN, "glob pattern of the data's files, relative to the data folder")
+    fix_winding: bool = _setting(False, "repair inconsistently wound faces of the data's files on load "
+                                        "(trimesh.repair.fix_winding, alike in every file) instead of refusing them")
     features: str | None = _setting(None, "folder of the data's feature store (default: DATA/.dsm_lite_features), "
                                           "reused by later runs with the same files and settings", value_type=str)
     workers: int = _setting(0, "processes that build the feature store (0 = one per core, at most 8)")
@@ -117,9 +133,10 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
-        for name in ("data", "features"):            # paths are stored as strings (JSON, checkpoints)
-            if isinstance(getattr(self, name), os.PathLike):
-                setattr(self, name, os.fspath(getattr(self, name)))
+        for name in ("data", "features"):            # paths are stored as absolute strings (JSON, checkpoints)
+            value = getattr(self, name)
+            if isinstance(value, (str, os.PathLike)):
+                setattr(self, name, os.path.abspath(os.path.expanduser(os.fspath(value))))
         self.betas = tuple(float(b) for b in self.betas)
         self.split = tuple(float(f) for f in self.split)
         self.channels = tuple(check_int(c, "channels", 1) for c in self.channels)
@@ -149,7 +166,8 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
-        self.feature_settings                        # checks pattern, k, refine and split
+        # FeatureSettings checks pattern, k, refine, split and fix_winding, which it keeps as a plain bool
+        self.fix_winding = self.feature_settings.fix_winding
 
     @property
     def block_options(self) -> dict:
@@ -160,11 +178,51 @@ class TrainConfig:
     def feature_settings(self) -> FeatureSettings:
         """The feature pipeline's settings (what a feature store is built with and records)."""
         return FeatureSettings(pattern=self.pattern, k=self.k, refine=self.refine, split=self.split,
-                               split_seed=self.split_seed)
+                               split_seed=self.split_seed, fix_winding=self.fix_winding)
+
+    def data_folder(self) -> Path:
+        """The folder of a folder run's meshes, checked to exist.
+
+        Returns
+        -------
+        pathlib.Path
+            :attr:`data`.
+
+        Raises
+        ------
+        ValueError
+            For a synthetic run (``data`` is None).
+        FileNotFoundError
+            If the folder is missing; for a run's stored config (:meth:`from_dict`) saying that it
+            was the run's data folder and may have moved.
+        """
+        if self.data is None:
+            raise ValueError("this run trains on the synthetic faces: it has no data folder")
+        folder = Path(self.data)
+        if not folder.is_dir():
+            if self._stored:
+                store = "" if self.features is None else f" (and 'features': NEW_STORE if {self.features} moved too)"
+                raise FileNotFoundError(
+                    f"the run's data folder {folder} is missing: it may have moved or been removed. Move it back to "
+                    f"{folder}, or give its new place: `dsm-lite evaluate RUN --data NEW` or `dsm-lite train "
+                    f"--out RUN --resume --data NEW`; from Python run_meshes(model, data=NEW) or "
+                    f"TrainConfig.from_dict({{**model.config, 'data': NEW}}){store}")
+            raise FileNotFoundError(f"no folder at {folder} (data): give the folder of the meshes")
+        return folder
+
+    @property
+    def store_folder(self) -> str | None:
+        """The folder of a folder run's feature store: :attr:`features`, or ``DATA/.dsm_lite_features``
+        (:data:`~dsm_lite.store.DEFAULT_STORE_NAME`) when that is None; None for a synthetic run."""
+        if self.data is None:
+            return None
+        return self.features or os.path.join(self.data, DEFAULT_STORE_NAME)
 
     def to_dict(self) -> dict:
-        """The settings as a JSON-ready dict (tuples as lists)."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        """The settings as a JSON-ready dict (tuples as lists); a folder run's without :data:`SYNTHETIC_ONLY`."""
+        skip = SYNTHETIC_ONLY if self.data is not None else ()
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
+                if k not in skip}
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -172,13 +230,20 @@ class TrainConfig:
 
         A setting missing from ``d`` (a config saved before the setting existed) takes the value
         that such a run had, :data:`FORMER`, not today's default: a shipped model trained under the
-        exponential schedule stays described as one.
+        exponential schedule stays described as one. A folder run's :data:`SYNTHETIC_ONLY` take
+        their defaults (an older folder run recorded the synthetic set's, which it never used).
+        Paths are kept as stored (absolute since they are stored so; an older run's relative path
+        is taken from the current folder).
         """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown TrainConfig settings {unknown}")
-        return cls(**{**{k: v for k, v in FORMER.items() if k not in d}, **d})
+        if d.get("data") is not None:
+            d = {k: v for k, v in d.items() if k not in SYNTHETIC_ONLY}
+        cfg = cls(**{**{k: v for k, v in FORMER.items() if k not in d}, **d})
+        cfg._stored = True
+        return cfg
 
 
 #: What a run whose stored config lacks a setting trained with: the settings added since the first
@@ -193,9 +258,13 @@ def config_flags(cfg: TrainConfig) -> list:
     flags = []
     for f in dataclasses.fields(TrainConfig):
         value = getattr(cfg, f.name)
-        if value != getattr(default, f.name):
-            shown = " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
-            flags.append(f"--{f.name.replace('_', '-')} {shown}")
+        if value == getattr(default, f.name):
+            continue
+        flag = f"--{f.name.replace('_', '-')}"
+        if isinstance(value, bool):                 # the command line's flag pair (--x / --no-x)
+            flags.append(flag if value else f"--no-{flag[2:]}")
+        else:
+            flags.append(f"{flag} {' '.join(map(str, value)) if isinstance(value, tuple) else value}")
     return flags
 
 

@@ -11,6 +11,7 @@ Used in: ``00_synthetic_faces.ipynb`` and every later notebook (their default da
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -28,6 +29,9 @@ __all__ = [
     "synthetic_faces",
     "load_mesh_folder",
     "mesh_files",
+    "check_mesh_sizes",
+    "DEFAULT_PATTERN",
+    "SIZE_FACTOR",
     "train_val_test_split",
     "sample_identities",
     "sample_expressions",
@@ -55,6 +59,13 @@ EXCLUSIVE_EXPRESSIONS = (
 )
 #: Chance that a drawn expression uses each expression factor, and the range of its intensity.
 EXPRESSION_RATE, EXPRESSION_RANGE = 0.4, (0.25, 1.0)
+#: The files of a data folder that count, from Python (:func:`load_mesh_folder`, :func:`mesh_files`)
+#: and from the CLI (``TrainConfig.pattern``, ``FeatureSettings.pattern``) alike: every mesh file in
+#: the folder and its subfolders (one subfolder per person).
+DEFAULT_PATTERN = "**/*"
+#: A mesh more than this factor larger or smaller than the median of its data set is refused
+#: (:func:`check_mesh_sizes`): a scan in other units, not a bigger face.
+SIZE_FACTOR = 10.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -383,8 +394,15 @@ def synthetic_faces(
     )
 
 
-def mesh_files(folder, pattern: str = "*") -> list:
+def mesh_files(folder, pattern: str = DEFAULT_PATTERN) -> list:
     """The mesh files (OBJ/PLY/OFF) of a folder that match ``pattern``, as paths relative to it.
+
+    Parameters
+    ----------
+    folder : str or os.PathLike
+    pattern : str
+        Glob pattern relative to ``folder`` (:data:`DEFAULT_PATTERN`, every mesh file in it and its
+        subfolders; ``"*.ply"`` for the PLY files at its top); only mesh suffixes count.
 
     Returns
     -------
@@ -398,7 +416,8 @@ def mesh_files(folder, pattern: str = "*") -> list:
     NotADirectoryError
         If ``folder`` is a file.
     ValueError
-        If no mesh file matches.
+        If no mesh file matches, or two differ only in their suffix (the same mesh in two formats,
+        which would count twice).
     """
     folder = Path(folder)
     if not folder.exists():
@@ -408,10 +427,61 @@ def mesh_files(folder, pattern: str = "*") -> list:
     files = sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
     if not files:
         raise ValueError(f"no {'/'.join(MESH_SUFFIXES)} files matching {pattern!r} in {folder}")
-    return [p.relative_to(folder).as_posix() for p in files]
+    relative = [p.relative_to(folder) for p in files]
+    first_with = {}
+    for r in relative:
+        name = r.with_suffix("").as_posix()
+        if first_with.setdefault(name, r) != r:
+            raise ValueError(f"{first_with[name]} and {r} would both be named {name!r} (the same mesh in two "
+                             "formats?); pick one with pattern= (--pattern), or move one out of the folder")
+    return [r.as_posix() for r in relative]
 
 
-def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> FaceDataset:
+def check_mesh_sizes(sizes, names, max_factor: float = SIZE_FACTOR) -> None:
+    """Refuse a data set in which one mesh's size is far from the others': a scan in other units.
+
+    Parameters
+    ----------
+    sizes : (B,) float array_like
+        Each mesh's size: the root-mean-square distance of its vertices from its centroid, or any
+        fixed multiple of it (the store passes the norm of the centred vertices, which is
+        :math:`\\sqrt n` times as large for every mesh of ``n`` vertices).
+    names : sequence of B str
+        The meshes' names (file paths), for the message.
+    max_factor : float
+        The most a mesh may be larger or smaller than the median mesh (:data:`SIZE_FACTOR`).
+
+    Raises
+    ------
+    ValueError
+        Naming the mesh furthest from the median, its factor, and how many meshes are beyond
+        ``max_factor``; or a mesh whose vertices all lie at one point.
+
+    Notes
+    -----
+    Alignment scales the whole data set by one factor, so a mesh at :math:`10^6` times the others'
+    size stays :math:`10^6` times larger, and its features :math:`10^6` times the others'. A mesh
+    :math:`b` is refused when :math:`\\max(r_b, 1 / r_b) > \\texttt{max\\_factor}`, with
+    :math:`r_b = s_b / \\operatorname{median}(s)`.
+
+    Used in: :func:`load_mesh_folder` and :func:`dsm_lite.store.build_store`.
+    """
+    sizes = np.asarray(sizes, dtype=np.float64)
+    if (sizes <= 0).any():
+        raise ValueError(f"{names[int(np.argmax(sizes <= 0))]} has all its vertices at one point; nothing to align")
+    factor = sizes / np.median(sizes)
+    off = np.maximum(factor, 1.0 / factor)
+    far = off > max_factor
+    if far.any():
+        b = int(np.argmax(off))
+        how = f"{factor[b]:.3g} times" if factor[b] > 1 else f"1/{1.0 / factor[b]:.3g} of"
+        raise ValueError(f"{names[b]} is {how} the median mesh's size (the root-mean-square distance of the "
+                         f"vertices from their centroid); {int(far.sum())} of {len(sizes)} meshes are more than "
+                         f"{max_factor:g} times larger or smaller than the median: a mesh in other units (mm "
+                         "against m)? Rescale it to the others' units, or leave it out")
+
+
+def load_mesh_folder(path, pattern: str = DEFAULT_PATTERN, *, fix_winding: bool = False) -> FaceDataset:
     """Load a folder of OBJ/PLY/OFF meshes that share one connectivity, sorted by file path.
 
     Parameters
@@ -419,8 +489,9 @@ def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> 
     path : str or os.PathLike
         The folder.
     pattern : str
-        Glob pattern, relative to the folder, the files must match (e.g. ``"*.obj"``, or
-        ``"**/*.ply"`` to take subfolders too); only mesh suffixes count.
+        Glob pattern, relative to the folder, the files must match: :data:`DEFAULT_PATTERN` (the
+        CLI's too), every mesh file in the folder and its subfolders; ``"*.obj"`` for the OBJ files
+        at its top. Only mesh suffixes count.
     fix_winding : bool
         Repair inconsistently wound faces on load instead of refusing them
         (:func:`dsm_lite.mesh.load_mesh`); every file is repaired alike, so the faces stay shared.
@@ -439,26 +510,19 @@ def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> 
     NotADirectoryError
         If ``path`` is a file.
     ValueError
-        If no mesh file matches, two files would get one name (the same mesh in two formats), a
-        mesh fails :func:`dsm_lite.mesh.load_mesh` (inconsistent winding included, unless
-        ``fix_winding``), or its vertex count or faces differ from the first file's (naming that
-        file).
+        If no mesh file matches, two files would get one name (the same mesh in two formats,
+        :func:`mesh_files`), a mesh fails :func:`dsm_lite.mesh.load_mesh` (inconsistent winding
+        included, unless ``fix_winding``), its vertex count or faces differ from the first file's
+        (naming that file), or its size is far from the others' (:func:`check_mesh_sizes`).
 
     Used in: ``00_synthetic_faces.ipynb`` (bring your own data).
     """
     folder = Path(path)
-    relative = [Path(name) for name in mesh_files(folder, pattern)]
-    files = [folder / r for r in relative]
-    names = [r.with_suffix("").as_posix() for r in relative]
-    first_with = {}
-    for r, name in zip(relative, names):
-        if first_with.setdefault(name, r) != r:
-            raise ValueError(f"{first_with[name]} and {r} would both be named {name!r} (the same mesh in "
-                             "two formats?); pick one with pattern=")
-    V0, F0 = load_mesh(files[0], fix_winding=fix_winding)
+    relative = mesh_files(folder, pattern)
+    V0, F0 = load_mesh(folder / relative[0], fix_winding=fix_winding)
     stack = [V0]
-    for file, r in zip(files[1:], relative[1:]):
-        V, F = load_mesh(file, fix_winding=fix_winding)
+    for r in relative[1:]:
+        V, F = load_mesh(folder / r, fix_winding=fix_winding)
         if V.shape[0] != V0.shape[0]:
             raise ValueError(
                 f"{r} has {V.shape[0]} vertices but {relative[0]} has {V0.shape[0]}; "
@@ -469,7 +533,50 @@ def load_mesh_folder(path, pattern: str = "*", *, fix_winding: bool = False) -> 
         except ValueError as error:
             raise ValueError(f"{r}: {error}; all meshes must share one connectivity") from None
         stack.append(V)
-    return FaceDataset(vertices=np.stack(stack), faces=F0, names=names)
+    P = np.stack(stack)
+    centred = P - P.mean(axis=1, keepdims=True)
+    check_mesh_sizes(np.sqrt((centred ** 2).sum(axis=-1).mean(axis=-1)), relative)
+    return FaceDataset(vertices=P, faces=F0, names=[Path(r).with_suffix("").as_posix() for r in relative])
+
+
+def _people_needed(share: float) -> int:
+    """The fewest people of whom ``share`` rounds (halves up) to one person at least."""
+    n = max(1, math.ceil(0.5 / share) - 1)
+    while math.floor(share * n + 0.5) < 1:
+        n += 1
+    return n
+
+
+def _part_sizes(shares, n: int) -> list:
+    """People in the validation and test parts: ``floor(share * n + 0.5)`` each (halves up)."""
+    return [math.floor(f * n + 0.5) for f in shares]
+
+
+def _split_advice(fractions, n: int) -> str:
+    """How many people ``fractions`` need, and a split of ``n`` people that gives every non-zero part one."""
+    shares = fractions[1:]
+    needs = [(name, f, _people_needed(f)) for name, f in zip(("validation", "test"), shares) if f > 0]
+    least = max([k for _, _, k in needs], default=1)
+    limit = least + 10_000                               # a training share of (nearly) 0 leaves none at any size
+    while sum(_part_sizes(shares, least)) >= least and least < limit:    # and one person left for training
+        least += 1
+    each = ", ".join(f"{name} {f:g}: {k}" for name, f, k in needs)
+    if least < limit:
+        text = f"at these shares the split needs {least} people at least ({each})"
+    else:
+        text = f"a training share of {fractions[0]:g} leaves no one to train on at any size ({each})"
+    wanted = [max(1, c) if f > 0 else 0 for c, f in zip(_part_sizes(shares, n), shares)]
+    if sum(wanted) >= n:                                 # shares that leave no training: one person each
+        wanted = [min(c, 1) for c in wanted]
+    if sum(wanted) >= n:
+        return f"{text}; {n} people are too few to leave one for training beside the others: add people"
+    for digits in range(3, 10):                          # the shortest shares that still give these parts
+        suggested = [float(f"{c / n:.{digits}g}") for c in wanted]
+        if _part_sizes(suggested, n) == wanted:
+            break
+    split = [round(1.0 - sum(suggested), 10)] + suggested
+    return (f"{text}; for {n} people try --split {' '.join(f'{f:g}' for f in split)} "
+            f"(split=({', '.join(f'{f:g}' for f in split)}) from Python)")
 
 
 def train_val_test_split(data, fractions=(0.85, 0.05, 0.10), seed: int = 0):
@@ -497,7 +604,8 @@ def train_val_test_split(data, fractions=(0.85, 0.05, 0.10), seed: int = 0):
     ------
     ValueError
         For bad fractions, or fractions that leave the training part, or a part with a non-zero
-        share, without a single person.
+        share, without a single person: then saying how many people the shares need and
+        suggesting shares for the people there are (``--split 0.75 0.125 0.125`` for 8 people).
 
     Used in: ``00_synthetic_faces.ipynb`` and every notebook that trains or evaluates.
     """
@@ -520,13 +628,14 @@ def train_val_test_split(data, fractions=(0.85, 0.05, 0.10), seed: int = 0):
         raise ValueError(f"fractions must sum to 1, got {fractions.tolist()} (sum {fractions.sum():.6g})")
     people, person = np.unique(groups, return_inverse=True)
     n = len(people)
-    n_val, n_test = (int(np.floor(f * n + 0.5)) for f in fractions[1:])
-    if n_val + n_test >= n:
-        raise ValueError(f"fractions {fractions.tolist()} leave no training people out of {n}")
+    n_val, n_test = _part_sizes(fractions[1:], n)
     for name, count, share in (("validation", n_val, fractions[1]), ("test", n_test, fractions[2])):
         if share > 0 and count == 0:
             raise ValueError(f"a {name} share of {share:g} of {n} people rounds to none; "
-                             "use more people or a larger share")
+                             f"{_split_advice(fractions.tolist(), n)}")
+    if n_val + n_test >= n:
+        raise ValueError(f"fractions {fractions.tolist()} leave no training people out of {n}; "
+                         f"{_split_advice(fractions.tolist(), n)}")
     order = np.random.default_rng(seed).permutation(n)
     parts = np.split(order, [n_val, n_val + n_test])
     val, test, train = (np.flatnonzero(np.isin(person, part)).astype(np.int64) for part in parts)

@@ -12,6 +12,7 @@ Used in: notebooks/04_vgae_training.ipynb, 05_multifrequency_editing.ipynb, 07_i
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,11 +20,11 @@ import numpy as np
 from dsm_lite._checks import check_int, renamed, renamed_keywords
 from dsm_lite.metrics import DAME_SCALE, dame_vertex_map
 from dsm_lite.linear import PCA
-from dsm_lite.mesh import as_real_array, validate_vertices
+from dsm_lite.mesh import DsmLiteWarning, as_real_array, validate_vertices
 from dsm_lite.model import MeshModel
 
-__all__ = ["EDITOR_REFINE", "EDITOR_ANDERSON", "encode", "decode", "reconstruction_frame",
-           "BANDS", "BandDirections", "band_directions", "code_directions", "latent_unit", "edit_band", "interpolate_codes",
+__all__ = ["EDITOR_REFINE", "EDITOR_ANDERSON", "encode", "decode", "CodeRangeWarning", "FAR_OUTSIDE",
+           "reconstruction_frame", "BANDS", "BandDirections", "band_directions", "code_directions", "latent_unit", "edit_band", "interpolate_codes",
            "interpolation_grid", "vertex_interpolation", "band_leakage", "band_change_ratio", "FaceEditor"]
 
 #: DR refinement of the live editor (notebooks 05 and 07): 3 steps with Anderson mixing of memory 3
@@ -39,24 +40,90 @@ def encode(model: MeshModel, P, aligned: bool = True):
     Parameters
     ----------
     model : MeshModel
-    P : (B, n, 3) or (n, 3) float array
-        Meshes with the model's connectivity.
+    P : (B, n, 3) or (n, 3) real float array
+        Meshes with the model's connectivity, B >= 1.
     aligned : bool
         Whether ``P`` is already in the model's aligned frame; if not, the model's stored
         alignment (its training mean and scale) is applied first (:meth:`MeshModel.align`).
+
+    Returns
+    -------
+    z_low, z_high : (B, n_latent, c) float64 arrays, or (n_latent, c) for one mesh (n, 3)
+
+    Raises
+    ------
+    ValueError
+        For an empty stack, complex or non-finite coordinates, or a shape other than (n, 3) or
+        (B, n, 3), naming the shape (and, for a complex array, its dtype).
 
     Notes
     -----
     The codes are the encoders' means (no sampling). A baseline model's single code is split into
     two halves of channels, which carry no frequency meaning.
+
+    One code or a batch: every function of this module that takes codes takes either, as
+    :func:`encode` returns them for one mesh or a stack, and answers in kind.
     """
-    P = np.asarray(P, dtype=np.float64)
+    if np.iscomplexobj(P):
+        # validate_vertices refuses it too, but without naming the dtype
+        raise ValueError(f"P must be real, got a {np.asarray(P).dtype} array of shape {np.shape(P)}")
+    P = validate_vertices(P, "P")
     single = P.ndim == 2
     P = P[None] if single else P
+    if len(P) == 0:
+        raise ValueError(f"no meshes to encode: P has shape {P.shape}")
     if not aligned:
         P = model.align(P)
     z_low, z_high = model.encode(P)
     return (z_low[0], z_high[0]) if single else (z_low, z_high)
+
+
+def _as_codes(z_low, z_high):
+    """The module's one convention for codes: ``(z_low, z_high, single)``, both (B, n_latent, c)
+    float64 arrays and whether they came as one code (n_latent, c) each.
+
+    The code's size (n_latent, c) is the model's own and is checked where the network reads the
+    codes; here only one code or a batch, and real numbers.
+    """
+    z_low, z_high = as_real_array(z_low, "z_low"), as_real_array(z_high, "z_high")
+    if z_low.ndim not in (2, 3) or z_high.ndim != z_low.ndim:
+        raise ValueError(f"z_low and z_high must both be one code (n_latent, c) or both a batch (B, n_latent, c), "
+                         f"got shapes {z_low.shape} and {z_high.shape}")
+    single = z_low.ndim == 2
+    return (z_low[None], z_high[None], True) if single else (z_low, z_high, False)
+
+
+class CodeRangeWarning(DsmLiteWarning):
+    """Codes that lie far outside the range of a model's training codes: what they decode to is an
+    extrapolation the model never trained on (see :func:`decode`)."""
+
+
+#: How far outside the training codes' range, in widths of that range, an entry of a code may lie
+#: before :func:`decode` warns.
+FAR_OUTSIDE = 1.0
+
+
+def _warn_far_outside(model, codes):
+    """Warn (:class:`CodeRangeWarning`) if an entry of ``codes`` (a pair of (B, n_latent, c) arrays)
+    lies more than :data:`FAR_OUTSIDE` widths outside the model's ``code_range``, when it has one."""
+    code_range = getattr(model, "code_range", None)
+    if code_range is None:
+        return
+    far = []
+    for band, z in zip(BANDS, codes):
+        low, high = (np.asarray(bound, dtype=np.float64) for bound in code_range[band])
+        width = high - low
+        # an entry the training codes never varied has no width of its own: the band's widest stands in
+        width = np.where(width > 0, width, width.max())
+        outside = np.maximum(low - z, z - high).clip(min=0)
+        widths = np.divide(outside, width, out=np.where(outside > 0, np.inf, 0.0), where=width > 0)
+        if widths.max() > FAR_OUTSIDE:
+            b, vertex, channel = np.unravel_index(np.argmax(widths), widths.shape)
+            far.append(f"the {band} band's by up to {widths.max():.3g} widths of its range (code {b}, latent "
+                       f"vertex {vertex}, channel {channel})")
+    if far:
+        warnings.warn(f"codes lie far outside the range of the model's training codes: {'; '.join(far)}; the "
+                      f"decoded meshes are extrapolations", CodeRangeWarning, stacklevel=3)
 
 
 def decode(model: MeshModel, z_low, z_high, refine=None, anderson=0):
@@ -76,11 +143,17 @@ def decode(model: MeshModel, z_low, z_high, refine=None, anderson=0):
     Returns
     -------
     P : (B, n, 3) or (n, 3) float64 array
+
+    Warns
+    -----
+    CodeRangeWarning
+        Where the model knows the range of its training codes (``model.code_range``, a dict band ->
+        (low, high), each (n_latent, c)) and an entry of a code lies outside it by more than
+        :data:`FAR_OUTSIDE` times the range's width there, naming the band and how far.
     """
-    z_low, z_high = np.asarray(z_low), np.asarray(z_high)
-    single = z_low.ndim == 2
-    P = model.decode(z_low[None] if single else z_low, z_high[None] if single else z_high, refine=refine,
-                     anderson=anderson)
+    z_low, z_high, single = _as_codes(z_low, z_high)
+    _warn_far_outside(model, (z_low, z_high))
+    P = model.decode(z_low, z_high, refine=refine, anderson=anderson)
     return P[0] if single else P
 
 
@@ -207,11 +280,22 @@ def latent_unit(z, vertex: int, channel: int):
 def edit_band(z_low, z_high, band: str, delta):
     """Codes with ``delta`` added to one band's code and the other band's code unchanged.
 
-    ``delta`` has one code's shape (n_latent, c) (for example ``BandDirections.step(i, amount)`` or
-    ``amount * latent_unit(z, vertex, channel)``) and is added to every code of a batch.
-    Returns new arrays ``(z_low, z_high)``; decode them with :func:`decode`.
+    Parameters
+    ----------
+    z_low, z_high : (B, n_latent, c) or (n_latent, c) float arrays
+        Codes, as :func:`encode` returns them.
+    band : {"low", "high"}
+        The band whose code moves.
+    delta : (n_latent, c) float array
+        One code's shape (for example ``BandDirections.step(i, amount)`` or
+        ``amount * latent_unit(z, vertex, channel)``), added to every code of a batch.
+
+    Returns
+    -------
+    z_low, z_high : new float64 arrays shaped like the codes given; decode them with :func:`decode`.
     """
-    z = [np.array(z_low, dtype=np.float64), np.array(z_high, dtype=np.float64)]
+    z_low, z_high, single = _as_codes(z_low, z_high)
+    z = [z_low.copy(), z_high.copy()]
     k = _band(band)
     delta = np.asarray(delta, dtype=np.float64)
     if delta.shape != z[k].shape[-2:]:
@@ -219,21 +303,24 @@ def edit_band(z_low, z_high, band: str, delta):
     if not np.isfinite(delta).all():
         raise ValueError("delta must be finite, got NaN or infinite entries")
     z[k] = z[k] + delta
-    return z[0], z[1]
+    return (z[0][0], z[1][0]) if single else (z[0], z[1])
 
 
 def interpolate_codes(codes_1, codes_2, alpha, beta):
     """``Z(α, β)``: the low band's code ``(1 - β) Z₁ˡ + β Z₂ˡ``, the high band's ``(1 - α) Z₁ʰ + α Z₂ʰ``.
 
-    ``codes_1``, ``codes_2`` are ``(z_low, z_high)`` pairs of single codes (n_latent, c); ``alpha``
-    weighs the high band (detail) and ``beta`` the low band (shape), as
-    notebooks/07_interpolation_and_conditioning.ipynb sets out. Weights outside [0, 1] extrapolate.
+    ``codes_1``, ``codes_2`` are ``(z_low, z_high)`` pairs as :func:`encode` returns them: one code
+    (n_latent, c) each, or batches (B, n_latent, c) (one code against a batch is applied to every
+    code of it); the answer is one code when both are. ``alpha`` weighs the high band (detail) and
+    ``beta`` the low band (shape), as notebooks/07_interpolation_and_conditioning.ipynb sets out.
+    Weights outside [0, 1] extrapolate.
     """
-    (l1, h1), (l2, h2) = codes_1, codes_2
+    (l1, h1, single_1), (l2, h2, single_2) = _as_codes(*codes_1), _as_codes(*codes_2)
     alpha, beta = float(alpha), float(beta)
     if not (np.isfinite(alpha) and np.isfinite(beta)):
         raise ValueError(f"alpha and beta must be finite, got {alpha!r}, {beta!r}")
-    return (1 - beta) * np.asarray(l1) + beta * np.asarray(l2), (1 - alpha) * np.asarray(h1) + alpha * np.asarray(h2)
+    low, high = (1 - beta) * l1 + beta * l2, (1 - alpha) * h1 + alpha * h2
+    return (low[0], high[0]) if single_1 and single_2 else (low, high)
 
 
 def interpolation_grid(model: MeshModel, P_1, P_2, alphas, betas, refine=None, anderson=0):
@@ -284,7 +371,8 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     Parameters
     ----------
     model : MeshModel
-    z_low, z_high : (B, n_latent, c) float arrays
+    z_low, z_high : (B, n_latent, c) or (n_latent, c) float arrays
+        Codes, as :func:`encode` returns them.
     band : {"low", "high"}
         The band whose code is edited.
     delta : (n_latent, c) or (K, n_latent, c) float array
@@ -295,7 +383,7 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
 
     Returns
     -------
-    ratio : (B,) or (K, B) float64 array
+    ratio : (B,) or (K, B) float64 array; () or (K,) for one code
 
     Notes
     -----
@@ -304,17 +392,18 @@ def band_leakage(model: MeshModel, z_low, z_high, band: str, delta, refine=None)
     edited code. With γ = 0 it reads none and the ratio is 0 (to rounding).
     """
     _band(band)
-    z_low, z_high = np.asarray(z_low, dtype=np.float64), np.asarray(z_high, dtype=np.float64)
+    z_low, z_high, single_code = _as_codes(z_low, z_high)
     delta = np.asarray(delta, dtype=np.float64)
-    single = delta.ndim == 2
-    deltas = delta[None] if single else delta
+    single_delta = delta.ndim == 2
+    deltas = delta[None] if single_delta else delta
     edits = [edit_band(z_low, z_high, band, d) for d in deltas]
     B = len(z_low)
     decoded = decode(model, np.concatenate([z_low] + [e[0] for e in edits]),
                      np.concatenate([z_high] + [e[1] for e in edits]), refine=refine)
     before, after = decoded[:B], decoded[B:].reshape((len(deltas),) + decoded[:B].shape)
     ratio = band_change_ratio(model.basis, before, after, band)
-    return ratio[0] if single else ratio
+    ratio = ratio[:, 0] if single_code else ratio
+    return ratio[0] if single_delta else ratio
 
 
 def band_change_ratio(basis, before, after, band: str):

@@ -401,13 +401,20 @@ def evaluation_markdown(results: dict, latent: int, n_components: int | None = N
     text : str
         Per split a bold title and :func:`markdown_table` of the model, the mean face (latent 0)
         and PCA: L1 ×10⁻³ and DAME ×10⁻², each ± its standard error, as ``dsm-lite evaluate
-        --tables`` shows the comparison.
+        --tables`` shows the comparison. Where PCA spans every training mesh (``T - 1``
+        components for ``T`` training meshes), a closing line says that its training row is zero
+        by construction, and whether its size was capped below the model's latent size.
     """
-    size = {"model": int(latent), "mean": 0,
-            "pca": reference_size(latent, n_components, len(results["train"]["pca"]))}
+    n_train = len(results["train"]["pca"])
+    size = {"model": int(latent), "mean": 0, "pca": reference_size(latent, n_components, n_train)}
     rows = [result_row(method, split, s, size[method]) for split, methods in results.items()
             for method, s in methods.items()]
-    return "\n\n".join(f"**{split} split**\n\n" + markdown_table(rows, split) for split in results) + "\n"
+    text = "\n\n".join(f"**{split} split**\n\n" + markdown_table(rows, split) for split in results) + "\n"
+    if size["pca"] == n_train - 1:
+        capped = (f", capped from the model's latent size {int(latent)}" if size["pca"] < int(latent) else "")
+        text += (f"\nPCA has {size['pca']} components{capped}: with {n_train} training meshes that is all they "
+                 "span, so PCA reproduces every training mesh and its training row is zero by construction.\n")
+    return text
 
 
 @dataclass

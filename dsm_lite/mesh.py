@@ -16,6 +16,7 @@ Conventions
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -224,7 +225,8 @@ def check_consistent_winding(F) -> None:
     the faces on the smaller side (ties: the side without the component's lowest-numbered face)
     are the ones named, and the ones to flip.  If :math:`f` and :math:`f + m`
     are connected, the component is not orientable.  ``trimesh.repair.fix_winding`` (or
-    ``load_mesh(path, fix_winding=True)``) flips them.
+    ``load_mesh(path, fix_winding=True)``, or ``--fix-winding`` for ``dsm-lite train`` and ``features``)
+    flips them.
 
     Used in: ``03_dr_features.ipynb``, through :class:`dsm_lite.dr.DeformationRepresentation`.
     """
@@ -262,7 +264,8 @@ def check_consistent_winding(F) -> None:
     raise ValueError(f"faces are not consistently wound: face {f} = {F[f].tolist()} traverses edge {edge} in "
                      f"the same direction as its neighbour, face {g} = {F[g].tolist()}; {int(against.sum())} "
                      f"of {m} faces are wound against the rest of their connected component; repair them with "
-                     "trimesh.repair.fix_winding, or load the mesh with load_mesh(path, fix_winding=True)")
+                     "trimesh.repair.fix_winding, or load the mesh with load_mesh(path, fix_winding=True) from "
+                     "Python, or pass --fix-winding to dsm-lite train/features")
 
 
 def check_same_faces(faces, stored, what: str) -> None:
@@ -437,21 +440,114 @@ def _check_suffix(path: Path) -> str:
     return suffix[1:]
 
 
-def _declared_face_count(path: Path, file_type: str) -> int | None:
-    """How many faces the file itself declares (before any triangulation), or None if unknown."""
+#: Bytes of each PLY scalar type, for the least size a binary body of the declared counts takes.
+_PLY_BYTES = {b"char": 1, b"uchar": 1, b"int8": 1, b"uint8": 1, b"short": 2, b"ushort": 2, b"int16": 2,
+              b"uint16": 2, b"int": 4, b"uint": 4, b"int32": 4, b"uint32": 4, b"float": 4, b"float32": 4,
+              b"double": 8, b"float64": 8}
+
+
+#: An OBJ vertex or face line with fewer than 3 entries (a file cut short ends in one), and a face line.
+_SHORT_OBJ_LINE = re.compile(rb"^[ \t]*(v|f)(?:[ \t]+\S+){0,2}[ \t]*\r?$", re.MULTILINE)
+_OBJ_FACE = re.compile(rb"^[ \t]*f[ \t]", re.MULTILINE)
+
+
+def _incomplete(path: Path, number: int, line: bytes, more: bool, needs: str) -> ValueError:
+    """The error for an incomplete line: truncated when nothing follows it, else damaged."""
+    text = line.strip().decode("utf-8", "replace")[:60]
+    if more:
+        return ValueError(f"{path} is damaged: line {number} {text!r} is incomplete ({needs})")
+    return ValueError(f"{path} is truncated: it ends in the incomplete line {number} {text!r} ({needs}); "
+                      "write or copy the file again")
+
+
+def _declared_obj(path: Path):
+    """(None, face lines) of an OBJ file, refusing a vertex or face line with fewer than 3 entries."""
+    data = path.read_bytes()
+    short = _SHORT_OBJ_LINE.search(data)
+    if short:
+        needs = "a face needs 3 vertex indices" if short.group(1) == b"f" else "a vertex needs 3 coordinates"
+        raise _incomplete(path, data.count(b"\n", 0, short.start()) + 1, short.group(0),
+                          bool(data[short.end():].strip()), needs)
+    return None, len(_OBJ_FACE.findall(data))
+
+
+def _declared_ply(path: Path):
+    """(vertices, faces) a PLY header declares, refusing a body too short to hold them."""
+    elements, binary = [], True              # [name, count, least bytes of one record]
     with open(path, "rb") as f:
-        if file_type == "obj":
-            return sum(1 for line in f if line.split(maxsplit=1)[:1] == [b"f"])
-        if file_type == "ply":
-            for line in f:
-                words = line.split()
-                if words[:2] == [b"element", b"face"] and len(words) == 3:
-                    return int(words[2])
-                if words[:1] == [b"end_header"]:
-                    return None
-            return None
-        words = [w for line in f for w in line.split(b"#")[0].split()][:4]  # OFF: "OFF nv nf ne"
-        return int(words[2]) if len(words) >= 3 and words[0].endswith(b"OFF") else None
+        magic = f.readline()
+        for line in f:
+            words = line.split()
+            if words[:1] == [b"format"] and len(words) > 1:
+                binary = words[1] != b"ascii"
+            elif words[:1] == [b"element"] and len(words) == 3 and words[2].isdigit():
+                elements.append([words[1], int(words[2]), 0])
+            elif words[:1] == [b"property"] and elements and len(words) >= 3:
+                if words[1] == b"list" and len(words) >= 5:
+                    # a face has 3 vertex indices at least: shorter records are not triangles either
+                    least = 3 if words[4] in (b"vertex_indices", b"vertex_index") else 0
+                    elements[-1][2] += _PLY_BYTES.get(words[2], 1) + least * _PLY_BYTES.get(words[3], 1)
+                else:
+                    elements[-1][2] += _PLY_BYTES.get(words[1], 1)
+            elif words[:1] == [b"end_header"]:
+                break
+        else:
+            if magic.strip() == b"ply":
+                raise ValueError(f"{path} is truncated: its header ends before end_header; write or copy the "
+                                 "file again")
+            return None, None                # not a PLY header: trimesh says what it is not
+        counts = {name: count for name, count, _ in elements}
+        declared = f"{counts.get(b'vertex', 0)} vertices and {counts.get(b'face', 0)} faces"
+        if binary:
+            need, have = sum(count * least for _, count, least in elements), path.stat().st_size - f.tell()
+            if have < need:
+                raise ValueError(f"{path} is truncated: its header declares {declared}, at least {need} bytes, "
+                                 f"but only {have} bytes follow it; write or copy the file again")
+        else:
+            need, have = sum(counts.values()), sum(1 for line in f if line.strip())
+            if have < need:
+                raise ValueError(f"{path} is truncated: its header declares {declared}, {need} lines, but only "
+                                 f"{have} lines follow it; write or copy the file again")
+    return counts.get(b"vertex"), counts.get(b"face")
+
+
+def _declared_off(path: Path):
+    """(vertices, faces) an OFF header declares, refusing missing lines or a last one cut short."""
+    with open(path, "rb") as f:
+        lines = [(number, line) for number, line in enumerate(f, 1) if line.split(b"#")[0].strip()]
+    words = [line.split(b"#")[0].split() for _, line in lines[:2]]
+    if not words or not words[0][0].endswith(b"OFF"):
+        return None, None
+    head, start = words[0][1:], 1                   # "OFF nv nf ne", or the counts on the next line
+    if not head and len(words) > 1:
+        head, start = words[1], 2
+    if len(head) < 2 or not (head[0].isdigit() and head[1].isdigit()):
+        return None, None                    # trimesh names what is wrong with the header
+    n_vertices, n_faces = int(head[0]), int(head[1])
+    body = lines[start:start + n_vertices + n_faces]
+    if len(body) < n_vertices + n_faces:
+        raise ValueError(f"{path} is truncated: its header declares {n_vertices} vertices and {n_faces} faces, but "
+                         f"only {len(body)} of their lines follow it; write or copy the file again")
+    if not body:
+        return n_vertices, n_faces
+    number, line = body[-1]
+    last = line.split(b"#")[0].split()
+    if n_faces:
+        short = not last[0].isdigit() or len(last) < 1 + max(3, int(last[0]))
+    else:
+        short = len(last) < 3
+    if short:
+        raise _incomplete(path, number, line, start + len(body) < len(lines),
+                          "a vertex needs 3 coordinates, a face its count and 3 vertex indices at least")
+    return n_vertices, n_faces
+
+
+def _declared_counts(path: Path, file_type: str):
+    """(vertices, faces) the file itself declares, before trimesh parses (and triangulates) it; None
+    where the format does not say (an OBJ's vertices). Raises ``ValueError`` for a truncated file:
+    trimesh would read it as fewer faces (which looks like polygons split into triangles) or fail
+    with a parser's message."""
+    return {"obj": _declared_obj, "ply": _declared_ply, "off": _declared_off}[file_type](path)
 
 
 def load_mesh(path, *, fix_winding: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -475,10 +571,11 @@ def load_mesh(path, *, fix_winding: bool = False) -> tuple[np.ndarray, np.ndarra
     FileNotFoundError
         If the file does not exist.
     ValueError
-        If the format is unsupported, the file holds no single triangle mesh, holds quads or
-        other polygons, the mesh fails :func:`validate_mesh`, or its faces are inconsistently
-        wound (:func:`check_consistent_winding`) and ``fix_winding`` is false or cannot help (a
-        non-orientable surface).
+        If the format is unsupported, the file is truncated or damaged (a last line cut short, fewer
+        vertices or faces than a PLY or OFF header declares: named so, not as polygons), holds no
+        single triangle mesh, holds quads or other polygons, the mesh fails :func:`validate_mesh`,
+        or its faces are inconsistently wound (:func:`check_consistent_winding`) and
+        ``fix_winding`` is false or cannot help (a non-orientable surface).
 
     Notes
     -----
@@ -497,20 +594,24 @@ def load_mesh(path, *, fix_winding: bool = False) -> tuple[np.ndarray, np.ndarra
     if not path.is_file():
         raise FileNotFoundError(f"no mesh file at {path}")
     file_type = _check_suffix(path)
+    n_vertices, n_faces = _declared_counts(path, file_type)
     try:
         mesh = trimesh.load(path, file_type=file_type, process=False, maintain_order=True, force="mesh")
     except Exception as err:  # trimesh raises many types for unreadable files
         raise ValueError(f"could not read {path} as a {file_type.upper()} mesh: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{path} holds no triangle mesh")
-    declared = _declared_face_count(path, file_type)
-    if declared is not None and declared != len(mesh.faces):
+    if n_faces is not None and n_faces < len(mesh.faces):
         # trimesh splits quads and polygons into triangles, which would silently change the
         # connectivity (and differ from how other tools triangulate them).
         raise ValueError(
-            f"{path} has polygons with more than 3 vertices ({declared} faces read as "
+            f"{path} has polygons with more than 3 vertices ({n_faces} faces read as "
             f"{len(mesh.faces)} triangles); only triangle meshes are supported: triangulate it first"
         )
+    for what, declared, read in (("faces", n_faces, len(mesh.faces)), ("vertices", n_vertices, len(mesh.vertices))):
+        if declared is not None and declared != read:
+            raise ValueError(f"{path} is damaged: it declares {declared} {what} but {read} could be read; write "
+                             "or copy the file again")
     try:
         V, F = validate_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
         if fix_winding:

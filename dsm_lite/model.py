@@ -342,15 +342,23 @@ class MeshModel:
         The training alignment: mean and scale of the aligned frame.
     config : dict
         The training configuration it came from.
+    code_range : dict or None
+        Where the training set's codes lie: ``{"low": (lo, hi), "high": (lo, hi)}``, each an
+        array shaped like one code (n_latent, channels[-1]) holding the element-wise minimum and
+        maximum of that band's code means over the training meshes (from the checkpoint of a
+        finished run, :func:`dsm_lite.checkpoint.model_from_checkpoint`); None where unknown (a
+        model built in memory, a checkpoint written before it was recorded). Decoding reads it to
+        warn about codes far outside it.
 
     Codes: ``encode`` gives (z_low, z_high), each (B, n_latent, channels[-1]) (the baseline's one
     code split in two halves), and ``decode`` takes them back to meshes (B, n, 3).
     """
 
     def __init__(self, net, pipeline: BandPipeline, alignment: Alignment,
-                 representation: Representation | None = None, config=None):
+                 representation: Representation | None = None, config=None, code_range: dict | None = None):
         self.net, self.pipeline, self.alignment = net.eval(), pipeline, alignment
         self.representation, self.config = representation, dict(config or {})
+        self.code_range = code_range
 
     @property
     def mean(self):

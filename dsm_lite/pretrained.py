@@ -11,9 +11,11 @@ Used in: notebooks/04_vgae_training.ipynb, notebooks/05_multifrequency_editing.i
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-from dsm_lite.checkpoint import load_checkpoint, load_model, model_from_checkpoint, save_shipped, shipped_checkpoint
+from dsm_lite.checkpoint import (load_checkpoint, load_model, model_from_checkpoint, refuse_existing, save_shipped,
+                                 shipped_checkpoint)
 from dsm_lite.config import TrainConfig, config_flags
 from dsm_lite.datasets import synthetic_faces
 from dsm_lite.model import MeshModel
@@ -33,17 +35,27 @@ class FolderRunError(ValueError):
     """A run trained on a folder of meshes given to :func:`ship`, which measures on synthetic people."""
 
 
-def load_pretrained(name: str) -> MeshModel:
+def load_pretrained(name) -> MeshModel:
     """A shipped model by name (see :data:`PRETRAINED`), or any checkpoint by path (a run directory
     means its ``best.pt``).
 
+    Parameters
+    ----------
+    name : str or os.PathLike
+        A shipped model's name, or the path of a run directory or a checkpoint.
+
     Raises
     ------
+    TypeError
+        For a ``name`` that is neither a string nor a path (naming it and listing the shipped models).
     ValueError
         For a name that is neither a shipped model (listing them) nor an existing path or ``.pt`` file.
     FileNotFoundError
         For a shipped model whose file is missing from this installation, or a ``.pt`` path with no file.
     """
+    if not isinstance(name, (str, os.PathLike)):
+        raise TypeError(f"load_pretrained takes a shipped model's name, one of {', '.join(PRETRAINED)}, or the path "
+                        f"of a run directory or a checkpoint (.pt), got {name!r}")
     if name in PRETRAINED:
         path = PRETRAINED_DIR / f"{name}.pt"
         if not path.is_file():
@@ -88,19 +100,23 @@ def shipped_metrics(model: MeshModel, cfg: TrainConfig, splits=None) -> dict:
     return metrics | {"pca_components": reference_size(latent_size(model), None, len(data.meshes["train"]))}
 
 
-def ship(run, dest, *, command: str | None = None, wall_seconds: float | None = None) -> dict:
+def ship(run, dest, *, force: bool = False, command: str | None = None, wall_seconds: float | None = None) -> dict:
     """Export a run's best model to ``dest`` (.pt, with a .json beside it) and record its metrics,
     measured on the exported float16 file itself (:func:`shipped_metrics`). Returns the metrics.
 
-    ``command`` is recorded as how the model was made (default: the ``dsm-lite train`` command of
-    its config and the ``dsm-lite ship`` that wrote it); ``wall_seconds``, the training time (default:
-    the sum of its epochs').
+    ``force`` lets it replace an existing ``dest`` or its .json; ``command`` is recorded as how the
+    model was made (default: the ``dsm-lite train`` command of its config and the ``dsm-lite
+    ship`` that wrote it); ``wall_seconds``, the training time (default: the sum of its epochs').
 
     Raises
     ------
+    FileExistsError
+        For a ``dest`` (or its .json) that exists already, unless ``force``: checked before
+        anything is read or written.
     FolderRunError
         For a run on a folder of meshes: its metrics are measured on unseen synthetic people.
     """
+    refuse_existing(dest, force)
     path = Path(run) / "best.pt" if Path(run).is_dir() else Path(run)
     state = load_checkpoint(path)
     cfg = TrainConfig.from_dict(state["config"])
@@ -110,7 +126,7 @@ def ship(run, dest, *, command: str | None = None, wall_seconds: float | None = 
                          "(load_model, dsm-lite evaluate)")
     if command is None:
         command = (f"dsm-lite train {' '.join(config_flags(cfg))} --out {run} && "
-                   f"dsm-lite ship {run} {Path(dest).stem}")
+                   f"dsm-lite ship {'--force ' if force else ''}{run} {Path(dest).stem}")
     meta = {"command": command, "seed": cfg.seed,
             "dataset": f"synthetic_faces(n_meshes={cfg.n_meshes}, n_vertices={cfg.n_vertices}, "
                        f"seed={cfg.data_seed}, n_expressions={cfg.n_expressions})",
@@ -120,7 +136,8 @@ def ship(run, dest, *, command: str | None = None, wall_seconds: float | None = 
             "wall_seconds": wall_seconds if wall_seconds is not None
             else round(sum(r["seconds"] for r in state["history"]), 1)}
     shipped = shipped_checkpoint(state, model_from_checkpoint(state, path), meta=meta)
-    save_shipped(dest, shipped)
+    # refused above if it existed: from here on the file is this call's own, written and then rewritten
+    save_shipped(dest, shipped, force=True)
     shipped["metrics"] = shipped_metrics(load_model(dest), cfg)
-    save_shipped(dest, shipped)
+    save_shipped(dest, shipped, force=True)
     return shipped["metrics"]

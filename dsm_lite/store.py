@@ -22,18 +22,24 @@ the split, the pipeline's hash), ``pipeline.npz``, ``alignment.npz``, the stagin
 leaves no store that looks complete. :func:`open_store` reuses a complete store and refuses one
 whose files, settings or pipeline differ from what is asked (:class:`StoreMismatch`).
 
+A build is checked before it writes anything (the files, the first mesh, the split), holds a lock
+beside the store (``<store>.lock``, waited for :data:`LOCK_TIMEOUT` at most), and on failure removes
+what it wrote. It removes only files of those names (and their temporaries), never the folder with
+whatever else was put in it: other files in a store's folder are kept, through a rebuild too.
+
 Used in: README.md ("Scaling up"): ``dsm-lite features`` and ``dsm-lite train --data FOLDER``
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import multiprocessing
 import os
-import shutil
+import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -41,25 +47,38 @@ import numpy as np
 
 from dsm_lite._checks import check_int, renamed_keywords
 from dsm_lite._io import atomic_savez, atomic_write
-from dsm_lite.datasets import mesh_files, train_val_test_split
+from dsm_lite.datasets import DEFAULT_PATTERN, check_mesh_sizes, mesh_files, train_val_test_split
 from dsm_lite.dr import DEFAULT_REFINE, N_FEATURES, DeformationRepresentation
 from dsm_lite.features import BandPipeline, make_representation
 from dsm_lite.mesh import (Alignment, check_same_faces, kabsch, load_mesh, mirrored_meshes, procrustes_mean,
                            validate_mesh, warn_mirrored)
 from dsm_lite.spectral import SpectralBasis, default_k
 
-__all__ = ["FeatureSettings", "FeatureStore", "StoreMismatch", "MemmapFeature", "build_store", "open_store",
-           "people_of", "pipeline_hash", "STORE_FORMAT", "STORE_VERSION"]
+__all__ = ["FeatureSettings", "FeatureStore", "StoreMismatch", "WorkerError", "MemmapFeature", "build_store", "open_store",
+           "stored_settings", "people_of", "pipeline_hash", "STORE_FORMAT", "STORE_VERSION", "DEFAULT_STORE_NAME",
+           "LOCK_TIMEOUT"]
 
 STORE_FORMAT = "dsm_lite.features"
-#: Written first into a store being built: only a folder holding it is ever deleted and rebuilt.
+#: Written first into a store being built: only a folder holding it is ever rebuilt (its STORE_FILES removed).
 MARKER = ".dsm_lite_store"
 STORE_VERSION = 1
+#: The store's folder inside the data folder when none is given (``TrainConfig.store_folder``).
+DEFAULT_STORE_NAME = ".dsm_lite_features"
 SPLITS = ("train", "val", "test")
+#: Every file a store writes: a rebuild, or a failed build, removes these (and their temporaries) only.
+STORE_FILES = (MARKER, "manifest.json", "pipeline.npz", "alignment.npz", "basis.npz", "centred.npy",
+               *(f"{split}.{band}.npy" for split in SPLITS for band in ("low", "high")))
+#: Seconds a build or a check waits for the lock another process holds on the same store.
+LOCK_TIMEOUT = 600.0
 
 
 class StoreMismatch(ValueError):
     """A feature store built from other files, other settings or another pipeline than asked."""
+
+
+class WorkerError(RuntimeError):
+    """The store's worker processes stopped before their work was done, or a spawned worker was
+    asked to build a store itself (a script without its ``if __name__ == "__main__":`` guard)."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +99,10 @@ class FeatureSettings:
         Shares of the people in training, validation and test.
     split_seed : int
         Seed of :func:`~dsm_lite.datasets.train_val_test_split`.
+    fix_winding : bool
+        Repair inconsistently wound faces of every file on load
+        (:func:`dsm_lite.mesh.load_mesh`) instead of refusing them. A manifest written before
+        this setting existed reads as False.
 
     Raises
     ------
@@ -87,11 +110,12 @@ class FeatureSettings:
         Naming the setting and its value.
     """
 
-    pattern: str = "**/*"
+    pattern: str = DEFAULT_PATTERN
     k: int | None = None
     refine: int = DEFAULT_REFINE
     split: tuple = (0.85, 0.05, 0.10)
     split_seed: int = 0
+    fix_winding: bool = False
 
     def __post_init__(self):
         if not isinstance(self.pattern, str) or not self.pattern:
@@ -100,6 +124,9 @@ class FeatureSettings:
             object.__setattr__(self, "k", check_int(self.k, "k", 1))
         object.__setattr__(self, "refine", check_int(self.refine, "refine", 0))
         object.__setattr__(self, "split_seed", check_int(self.split_seed, "split_seed", 0))
+        if not isinstance(self.fix_winding, (bool, np.bool_)):
+            raise ValueError(f"fix_winding must be True or False, got {self.fix_winding!r}")
+        object.__setattr__(self, "fix_winding", bool(self.fix_winding))
         try:
             split = tuple(float(f) for f in self.split)
         except (TypeError, ValueError):
@@ -115,6 +142,11 @@ class FeatureSettings:
     def to_dict(self) -> dict:
         """The settings as the manifest records them (JSON: the split as a list)."""
         return {**asdict(self), "split": list(self.split)}
+
+    @classmethod
+    def from_manifest(cls, recorded: dict) -> "FeatureSettings":
+        """The settings a manifest records; one it lacks (an older store's) takes its default."""
+        return cls(**{f.name: recorded[f.name] for f in fields(cls) if f.name in recorded})
 
 
 #: The keywords that :func:`open_store` and :func:`build_store` took before :class:`FeatureSettings`.
@@ -256,66 +288,187 @@ def open_store(store, data, settings: FeatureSettings = FeatureSettings(), *, pi
         The folder of OBJ/PLY/OFF meshes (one connectivity; subfolders are people, see
         :func:`people_of`).
     settings : FeatureSettings
-        The files' pattern, ``k``, the refinement and the split by people.
+        The files' pattern, ``k``, the refinement, the split by people and the winding repair.
     pipeline : BandPipeline, optional
         A fitted pipeline (from a checkpoint being resumed) the store must have been built with,
         or, for a new store, is used instead of fitting one.
     workers : int
-        Worker processes (0: one per CPU core, at most 8).
+        Worker processes (0: one per CPU core, at most 8); see Notes.
     chunk : int
         Meshes per step.
     verify : bool
         Re-hash every file of a store being reused (else only names and sizes are compared).
     progress : bool
         tqdm progress bars.
+    log : callable
+        Called with a line of text when an unfinished store is built again.
+
+    Returns
+    -------
+    FeatureStore
 
     Raises
     ------
     StoreMismatch
         If ``store`` holds a complete store of other files (naming the first added, missing or
         changed one), other settings, or another pipeline than ``pipeline``.
+    ValueError
+        If ``store`` holds other files but no store, and as :func:`build_store`.
+    TimeoutError
+        If another process holds the store's lock (``<store>.lock``) for :data:`LOCK_TIMEOUT`.
+    RuntimeError
+        If worker processes could not run (see Notes).
+
+    Notes
+    -----
+    **The** ``__main__`` **rule.** With more than one worker, the work runs in processes that
+    ``multiprocessing`` spawns, and each of them imports the calling script again. A script that
+    calls this function (or ``dsm_lite.train.train`` or ``prepare_data`` on a folder) at its top
+    level must keep that code under ``if __name__ == "__main__":``. Without the guard the workers
+    refuse to run the script's call, and this call fails with a ``RuntimeError`` that says so
+    rather than waiting for them forever; ``workers=1`` needs no guard. A store of fewer than two
+    chunks of meshes is built and verified in this process alone, and so is every store opened in
+    a process that ``multiprocessing`` started (a worker never starts workers of its own).
+    Notebooks and ``python -c`` need no guard.
+
+    An unfinished store (a folder holding the store's marker but no manifest: an interrupted
+    build) is built again: its files are removed, and anything else in the folder is kept.
     """
+    _refuse_while_starting_a_worker("open_store")
     store, data = Path(store), Path(data)
-    files = mesh_files(data, settings.pattern)
+    chunk = check_int(chunk, "chunk", 1)
+    check_int(workers, "workers", 0)
     with _locked(store):
         manifest_path = store / "manifest.json"
         if manifest_path.is_file():
             manifest = json.loads(manifest_path.read_text())
             fix = f"remove {store} to build it again, or give another store folder (--features)"
+            files = mesh_files(data, settings.pattern)
             _check_settings(manifest, store, settings, fix)
             _check_files(manifest, store, data, files, fix)
             if verify:
-                with _Workers(workers) as pool:
+                with _Workers(workers, len(files), chunk) as pool:
                     _check_digests(manifest, store, data, pool, chunk, progress, fix)
             _check_pipeline(manifest, store, pipeline, fix)
             return _load_store(store, manifest)
-        if store.exists() and any(store.iterdir()):
-            if not (store / MARKER).is_file():
-                raise ValueError(f"{store} is not empty and holds no feature store: give an empty or new folder "
-                                 "for the store (--features)")
-            log(f"{store} holds an unfinished feature store (no manifest): building it again")
-            shutil.rmtree(store)
-        return build_store(store, data, settings, pipeline=pipeline, workers=workers, chunk=chunk, progress=progress)
+        unfinished = store.exists() and any(store.iterdir())
+        if unfinished and not (store / MARKER).is_file():
+            raise ValueError(f"{store} is not empty and holds no feature store: give an empty or new folder "
+                             "for the store (--features)")
+        build = _Build(store, data, settings, chunk)         # checks what it can before removing or writing
+        if unfinished:
+            kept = _remove_store_files(store)
+            log(f"{store} holds an unfinished feature store (no manifest): building it again"
+                + (f", keeping the {len(kept)} other file(s) in it ({', '.join(kept[:3])})" if kept else ""))
+        return build.run(pipeline, workers, progress)
+
+
+def stored_settings(store) -> FeatureSettings | None:
+    """The settings a complete feature store was built with, as its manifest records them.
+
+    Parameters
+    ----------
+    store : str or os.PathLike
+        The store's folder.
+
+    Returns
+    -------
+    FeatureSettings or None
+        The recorded settings (``k`` resolved); None where ``store`` holds no complete store of
+        this version (no folder, no manifest, or a manifest of another format), which
+        :func:`open_store` would build, or refuse, itself.
+
+    Notes
+    -----
+    ``dsm-lite train --data X`` takes the settings that it is not given from X's store this way,
+    so that a store built by ``dsm-lite features --split ...`` is reused without repeating them.
+    """
+    path = Path(store) / "manifest.json"
+    if not path.is_file():
+        return None
+    manifest = json.loads(path.read_text())
+    if manifest.get("format") != STORE_FORMAT or manifest.get("version") != STORE_VERSION:
+        return None
+    return FeatureSettings.from_manifest(manifest["settings"])
+
+
+def _refuse_while_starting_a_worker(where):
+    """Refuse to build or check a store in a spawned process that is still importing its parent's
+    script: its parent waits for it (and may hold the store's lock), so the store would never come."""
+    # The flag multiprocessing's own check reads (spawn._check_not_importing_main) for the same mistake.
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise WorkerError(f"{where}() was called while this process was starting as a worker process: the "
+                           f"script that started it calls {where}() at its top level, and every worker that "
+                           "multiprocessing spawns imports that script again. Put the script's code under "
+                           "`if __name__ == \"__main__\":`, or pass workers=1 (--workers 1)")
 
 
 @contextmanager
-def _locked(store):
+def _locked(store, timeout=None):
     """Hold an exclusive lock on ``<store>.lock`` (beside the store): one build at a time, and no
-    run reads a store another is building."""
+    run reads a store another is building.
+
+    Waits ``timeout`` seconds at most (:data:`LOCK_TIMEOUT` if None), then raises ``TimeoutError``
+    naming the lock. A lock file this call created is removed again, with the folders created for
+    it, when the work under the lock fails (which removes what it wrote); one left by an earlier
+    build stays, as does the lock file of a store that was built or checked.
+    """
     import fcntl
+    timeout = LOCK_TIMEOUT if timeout is None else timeout
     lock = store.parent / f"{store.name}.lock"
-    try:
-        lock.parent.mkdir(parents=True, exist_ok=True)
-        handle = open(lock, "a")
-    except OSError as err:
-        raise ValueError(f"cannot create the feature store at {store} ({err}); give a writable folder "
-                         "(--features)") from None
-    with handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
+    new_folders = [folder for folder in (lock.parent, *lock.parent.parents) if not folder.exists()]
+    deadline = time.monotonic() + timeout
+    while True:
         try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+            lock.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                fd, created = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_EXCL), True
+            except FileExistsError:
+                fd, created = os.open(lock, os.O_RDWR), False
+        except OSError as err:
+            raise ValueError(f"cannot create the feature store at {store} ({err}); give a writable folder "
+                             "(--features)") from None
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    os.close(fd)
+                    raise TimeoutError(f"another process holds the lock {lock} on the feature store {store} (it "
+                                       f"is building or checking the store) and has for {timeout:g} s: wait for "
+                                       "it to finish, then run again") from None
+                time.sleep(0.2)
+        try:                                 # a holder that removed the file left this lock on nothing
+            if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    try:
+        yield
+    except BaseException:
+        if created:                           # a failed build removed what it wrote: nothing is left
+            lock.unlink(missing_ok=True)
+            for folder in new_folders:        # the deepest first; one that holds something stays
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
+        raise
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def _remove_store_files(store) -> list:
+    """Remove the files a store writes (:data:`STORE_FILES` and their atomic-write temporaries) from
+    ``store``; returns the names of everything else there, which stays."""
+    for name in STORE_FILES:
+        (store / name).unlink(missing_ok=True)
+        for temporary in store.glob(f".{name}.*.tmp"):
+            temporary.unlink(missing_ok=True)
+    return sorted(p.name for p in store.iterdir()) if store.is_dir() else []
 
 
 def _load_store(store, manifest):
@@ -329,7 +482,8 @@ def _check_settings(manifest, store, settings, fix):
     if manifest.get("format") != STORE_FORMAT or manifest.get("version") != STORE_VERSION:
         raise StoreMismatch(f"{store} is not a dsm_lite feature store of version {STORE_VERSION} "
                             f"(format {manifest.get('format')!r}, version {manifest.get('version')!r})")
-    stored, asked = manifest["settings"], settings.resolved(manifest["n_vertices"]).to_dict()
+    stored = FeatureSettings.from_manifest(manifest["settings"]).to_dict()
+    asked = settings.resolved(manifest["n_vertices"]).to_dict()
     diff = {key: (stored[key], asked[key]) for key in asked if stored[key] != asked[key]}
     if diff:
         raise StoreMismatch(f"{store} was built with other settings (stored, asked): {diff}; {fix}")
@@ -368,7 +522,10 @@ def _check_pipeline(manifest, store, pipeline, fix):
 
 
 def _pool(workers):
-    return multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker)
+    """Worker processes, spawned (a forked copy of a process running torch's threads may deadlock),
+    one BLAS thread each."""
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_init_worker)
 
 
 def _n_workers(workers):
@@ -377,33 +534,41 @@ def _n_workers(workers):
 
 
 class _Workers:
-    """Worker processes (spawned, one BLAS thread each), or this process alone for ``workers=1``."""
+    """Worker processes for ``n_items`` items in chunks of ``chunk``, or this process alone: for
+    ``workers=1``, for fewer than two chunks (nothing to share out), and in a process that
+    multiprocessing started (so that workers never start workers)."""
 
-    def __init__(self, workers):
-        self.n = _n_workers(workers)
+    def __init__(self, workers, n_items, chunk):
+        alone = n_items < 2 * chunk or multiprocessing.parent_process() is not None
+        self.n = 1 if alone else _n_workers(workers)
         self.pool = _pool(self.n) if self.n > 1 else None
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        if self.pool is None:
-            return
-        if exc[0] is None:
-            self.pool.close()
-        else:
-            self.pool.terminate()             # a failed task: do not wait for the rest
-        self.pool.join()
+        if self.pool is not None:             # after a failed task, the chunks not started are dropped
+            self.pool.shutdown(wait=True, cancel_futures=exc[0] is not None)
 
     def imap(self, fn, items, progress, desc, chunksize=1, unit="chunk"):
         """``fn(item) for item in items``, in order, as they finish, with a progress bar."""
         from tqdm.auto import tqdm
-        values = map(fn, items) if self.pool is None else self.pool.imap(fn, items, chunksize=chunksize)
+        values = map(fn, items) if self.pool is None else self._results(fn, items, chunksize)
         return tqdm(values, total=len(items), desc=desc, disable=not progress, unit=unit)
 
     def map(self, fn, items, progress, desc, chunksize=1, unit="chunk"):
         """``[fn(item) for item in items]``, in order, with a progress bar."""
         return list(self.imap(fn, items, progress, desc, chunksize, unit))
+
+    def _results(self, fn, items, chunksize):
+        try:
+            yield from self.pool.map(fn, items, chunksize=chunksize)
+        except concurrent.futures.process.BrokenProcessPool:
+            raise WorkerError(
+                f"the feature store's {self.n} worker processes stopped before their work was done (their "
+                "messages are above). A script must keep its code under `if __name__ == \"__main__\":` (each "
+                "spawned worker imports the script again); a worker killed for lack of memory needs a smaller "
+                "chunk (--chunk); workers=1 (--workers 1) works in this process alone") from None
 
 
 class LoadTask(NamedTuple):
@@ -414,6 +579,7 @@ class LoadTask(NamedTuple):
     staging: str
     n_vertices: int
     faces: np.ndarray
+    fix_winding: bool
 
 
 class FitTask(NamedTuple):
@@ -439,12 +605,12 @@ class EncodeTask(NamedTuple):
 
 def _load_task(task: LoadTask):
     """Load a chunk of files, check them against the first file's faces, write them centred."""
-    folder, names, start, staging, n, faces = task
+    folder, names, start, staging, n, faces, fix_winding = task
     digests, centroids, sizes, block = [], [], [], []
     for name in names:
         path = Path(folder) / name
         digests.append((_digest(path), path.stat().st_size))
-        V, F = load_mesh(path)
+        V, F = load_mesh(path, fix_winding=fix_winding)
         if V.shape[0] != n:
             raise ValueError(f"{name} has {V.shape[0]} vertices but the first file has {n}; "
                              "all meshes must share one connectivity")
@@ -585,6 +751,10 @@ def build_store(store, data, settings: FeatureSettings = FeatureSettings(), *, p
                 progress=True) -> FeatureStore:
     """Build the feature store of a folder of meshes (see the module's docstring and :func:`open_store`).
 
+    Parameters are :func:`open_store`'s; so is the ``__main__`` rule for scripts (its Notes): with
+    more than one worker, a script that calls this at its top level must keep that code under
+    ``if __name__ == "__main__":``, or it fails with a ``RuntimeError`` saying so.
+
     Returns
     -------
     FeatureStore
@@ -592,37 +762,57 @@ def build_store(store, data, settings: FeatureSettings = FeatureSettings(), *, p
     Raises
     ------
     ValueError
-        For a file whose connectivity differs from the first file's (naming it), bad settings, or
-        ``store`` already holding something.
+        For a file whose connectivity differs from the first file's, or whose size is far from the
+        others' (:func:`~dsm_lite.datasets.check_mesh_sizes`), naming it; bad settings, a split the
+        people cannot fill (:func:`~dsm_lite.datasets.train_val_test_split`), or ``store`` already
+        holding something. The files, the first mesh and the split are checked before anything is
+        written; a build that fails later removes what it wrote.
+    TimeoutError
+        If another process holds the store's lock for :data:`LOCK_TIMEOUT`.
+    RuntimeError
+        If worker processes could not run (:func:`open_store`'s Notes).
     """
+    _refuse_while_starting_a_worker("build_store")
     store, data = Path(store), Path(data)
     chunk = check_int(chunk, "chunk", 1)
-    workers = _n_workers(workers)
-    files = mesh_files(data, settings.pattern)
-    if store.exists() and any(store.iterdir()):
-        raise ValueError(f"{store} is not empty; give an empty or new folder for the feature store")
-    store.mkdir(parents=True, exist_ok=True)
-    (store / MARKER).write_text("a dsm_lite feature store; see manifest.json\n")
-    _WORKER.clear()                  # (when the work runs in this process) nothing of an earlier store
-    with _Workers(workers) as pool:
-        build = _Build(store, data, files, settings, chunk, pool, progress)
-        alignment = build.align(*build.load())
-        pipeline = build.fit(alignment, pipeline)
-        build.encode(alignment)
-        return FeatureStore(store, build.write_manifest(pipeline), pipeline, alignment)
+    check_int(workers, "workers", 0)
+    with _locked(store):
+        if store.exists() and any(store.iterdir()):
+            raise ValueError(f"{store} is not empty; give an empty or new folder for the feature store")
+        return _Build(store, data, settings, chunk).run(pipeline, workers, progress)
 
 
 class _Build:
-    """The four steps of :func:`build_store`, over one store folder, its files and a worker pool."""
+    """The four steps of :func:`build_store` over one store folder and its files; made (the files
+    listed, the first mesh read, the split drawn) before anything is written."""
 
-    def __init__(self, store, data, files, settings, chunk, pool, progress):
-        self.store, self.data, self.files, self.chunk, self.pool, self.progress = store, data, files, chunk, pool, progress
-        self.V0, self.F0 = load_mesh(data / files[0])
+    def __init__(self, store, data, settings, chunk):
+        self.store, self.data, self.chunk = store, data, chunk
+        self.files = mesh_files(data, settings.pattern)
+        self.V0, self.F0 = load_mesh(data / self.files[0], fix_winding=settings.fix_winding)
         self.settings = settings.resolved(self.V0.shape[0])
-        self.people = people_of(files)
+        self.people = people_of(self.files)
         self.parts = dict(zip(SPLITS, train_val_test_split(self.people, settings.split, seed=settings.split_seed)))
         self.staging = store / "centred.npy"
-        self.digests = None
+        self.digests = self.pool = self.progress = None
+
+    def run(self, pipeline: BandPipeline | None, workers, progress) -> FeatureStore:
+        """Write the store; on any failure, remove what was written (and the folder, if made here)."""
+        made = not self.store.exists()
+        self.store.mkdir(parents=True, exist_ok=True)
+        (self.store / MARKER).write_text("a dsm_lite feature store; see manifest.json\n")
+        _WORKER.clear()                  # (when the work runs in this process) nothing of an earlier store
+        try:
+            with _Workers(workers, len(self.files), self.chunk) as self.pool:
+                self.progress = progress
+                alignment = self.align(*self.load())
+                pipeline = self.fit(alignment, pipeline)
+                self.encode(alignment)
+                return FeatureStore(self.store, self.write_manifest(pipeline), pipeline, alignment)
+        except BaseException:
+            if not _remove_store_files(self.store) and made:
+                self.store.rmdir()
+            raise
 
     @property
     def n_vertices(self):
@@ -636,15 +826,13 @@ class _Build:
     def load(self):
         """1. Every file read, checked, hashed and centred into the staging array: (centroids, sizes)."""
         _new_array(self.staging, (len(self.files), self.n_vertices, 3), np.float64)
-        tasks = [LoadTask(str(self.data), self.files[i:i + self.chunk], i, str(self.staging), self.n_vertices, self.F0)
-                 for i in range(0, len(self.files), self.chunk)]
+        tasks = [LoadTask(str(self.data), self.files[i:i + self.chunk], i, str(self.staging), self.n_vertices, self.F0,
+                          self.settings.fix_winding) for i in range(0, len(self.files), self.chunk)]
         loaded = self.pool.map(_load_task, tasks, self.progress, "load meshes")
         self.digests = [d for part in loaded for d in part[0]]
         centroids = np.concatenate([part[1] for part in loaded])
         sizes = np.concatenate([part[2] for part in loaded])
-        if (sizes == 0).any():
-            raise ValueError(f"{self.files[int(np.argmax(sizes == 0))]} has all its vertices at one point; "
-                             "nothing to align")
+        check_mesh_sizes(sizes, self.files)
         return centroids, sizes
 
     def align(self, centroids, sizes) -> Alignment:

@@ -1,20 +1,24 @@
 """Training: one resumable loop, the same on one CPU, one GPU or several processes under torchrun.
 
-:func:`train` reads top to bottom: set up (read the checkpoint being resumed, prepare the data,
-build the network and its optimisers), then per epoch :func:`_train_epoch` (one :func:`_step` per
-batch), :func:`_end_epoch` (losses reduced and checked, validation, the history row, model
-selection) and :func:`_save` (``best.pt``, ``history.csv``, then ``last.pt``). A training step holds
+:func:`train` reads top to bottom: set up (claim the run folder, read the checkpoint being resumed,
+prepare the data, build the network and its optimisers), then per epoch :func:`_train_epoch` (one
+:func:`_step` per batch), :func:`_end_epoch` (losses reduced and checked, validation, the history
+row, model selection) and :func:`_save` (``best.pt``, ``history.csv``, then ``last.pt``), and at the
+end the range of the best network's training codes into ``best.pt``. A training step holds
 no checks and no host synchronisation: its losses add up on the device and are read once per epoch,
 where a non-finite loss stops the run before anything is written, keeping the last good checkpoint.
 The files of a run are :mod:`dsm_lite.checkpoint`'s; the settings :class:`~dsm_lite.config.TrainConfig`'s.
+:func:`run_meshes` gives back any run's aligned meshes, split as it was trained.
 
 Used in: notebooks/04_vgae_training.ipynb
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,10 +32,10 @@ from dsm_lite._io import atomic_write
 from dsm_lite.datasets import synthetic_faces, train_val_test_split
 from dsm_lite.features import BandPipeline
 from dsm_lite.mesh import Alignment, align
-from dsm_lite.model import NETWORKS, build_network
+from dsm_lite.model import NETWORKS, MeshModel, build_network
 
-__all__ = ["train", "prepare_data", "split_datasets", "feature_store", "Data", "validation_loss", "mean_l1",
-           "optimisers", "LearningRate"]
+__all__ = ["train", "prepare_data", "run_meshes", "split_datasets", "feature_store", "Data", "validation_loss",
+           "mean_l1", "optimisers", "LearningRate"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -71,6 +75,11 @@ def prepare_data(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, 
     With ``cfg.data`` (a folder), the features are the feature store's memory-mapped arrays
     (:func:`dsm_lite.store.open_store`, built on first use, with progress bars if ``progress``), and
     ``Data.meshes`` is filled only when ``features=False`` (evaluation loads the aligned meshes).
+
+    Worker processes: with ``cfg.data`` and ``cfg.workers`` other than 1, building or checking the
+    feature store may start workers by ``spawn``, each of which imports the calling script afresh;
+    in a script, keep the call under ``if __name__ == "__main__":`` (notebooks and the
+    ``dsm-lite`` command need nothing) or set ``workers=1``. :func:`run_meshes` starts none.
     """
     if cfg.data is not None:
         return _folder_data(cfg, pipeline, features, progress)
@@ -92,11 +101,70 @@ def prepare_data(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, 
 
 
 def feature_store(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, progress: bool = False):
-    """The :class:`~dsm_lite.store.FeatureStore` of a config's folder data set (built if missing)."""
+    """The :class:`~dsm_lite.store.FeatureStore` of a config's folder data set (built if missing).
+
+    Worker processes: with ``cfg.data`` and ``cfg.workers`` other than 1, building or checking the
+    feature store may start workers by ``spawn``, each of which imports the calling script afresh;
+    in a script, keep the call under ``if __name__ == "__main__":`` (notebooks and the
+    ``dsm-lite`` command need nothing) or set ``workers=1``. :func:`run_meshes` starts none.
+    """
     from dsm_lite.store import open_store
-    store = cfg.features or str(Path(cfg.data) / ".dsm_lite_features")
-    return open_store(store, cfg.data, cfg.feature_settings, pipeline=pipeline, workers=cfg.workers,
+    return open_store(cfg.store_folder, cfg.data_folder(), cfg.feature_settings, pipeline=pipeline, workers=cfg.workers,
                       chunk=cfg.chunk, progress=progress)
+
+
+def run_meshes(source, *, data=None, workers: int = 1, progress: bool = False) -> Data:
+    """A run's aligned training, validation and test meshes, with their faces and people.
+
+    Parameters
+    ----------
+    source : str, os.PathLike or MeshModel
+        A run folder (its ``best.pt``), a checkpoint file (a run's or a shipped one), or a model
+        loaded from one (:func:`dsm_lite.checkpoint.load_model`).
+    data : str or os.PathLike, optional
+        A folder run's data folder where it is now, if it moved since the run (its feature store,
+        unless the run named one elsewhere, is looked for inside it).
+    workers : int
+        Worker processes that check a folder run's feature store (as ``TrainConfig.workers``): 1,
+        the default, starts none, so that a plain script without an ``if __name__ == "__main__":``
+        guard may call it; ``dsm-lite evaluate`` passes the run's own.
+    progress : bool
+        Progress bars while a folder run's feature store is checked (or built again, if it is gone).
+
+    Returns
+    -------
+    Data
+        ``meshes``: {"train", "val", "test"} -> (B, n, 3) float64 aligned meshes, in the model's
+        frame; ``people``: split -> (B,) int64, which person each shows; ``faces`` (m, 3);
+        ``alignment``, ``pipeline`` and ``representation`` the run's; no ``features``.
+
+    Raises
+    ------
+    TypeError
+        For a ``source`` that is neither a path nor a :class:`~dsm_lite.model.MeshModel`.
+    ValueError
+        For ``data`` given for a run on the synthetic faces.
+    FileNotFoundError, dsm_lite.checkpoint.CheckpointError
+        For a path with no readable checkpoint.
+
+    Notes
+    -----
+    A run on the synthetic faces generates its data set again from its config
+    (:func:`prepare_data` with ``features=False``); a run on a folder (``cfg.data``) reads the
+    meshes from its feature store, checked with ``workers`` whatever the run used.
+    """
+    if isinstance(source, MeshModel):
+        model = source
+    elif isinstance(source, (str, os.PathLike)):
+        path = Path(source)
+        model = checkpoint.load_model(path / "best.pt" if path.is_dir() else path)
+    else:
+        raise TypeError(f"source must be a run folder, a checkpoint file or a MeshModel, got {source!r}")
+    if data is not None and model.config.get("data") is None:
+        raise ValueError(f"data={str(data)!r} is for a run on a folder of meshes; this one trained on the synthetic faces")
+    cfg = config.TrainConfig.from_dict({**model.config, "workers": workers,
+                                        **({} if data is None else {"data": str(data)})})
+    return prepare_data(cfg, model.pipeline, model.representation, features=False, progress=progress)
 
 
 def _folder_data(cfg, pipeline, features, progress):
@@ -128,14 +196,16 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
     ----------
     cfg : TrainConfig
     out : str or os.PathLike
-        Run directory. It must not hold a run unless ``resume`` is set.
+        Run directory. It must not hold a run unless ``resume`` is set, nor files of the names a
+        run writes (:data:`~dsm_lite.checkpoint.RUN_FILES`) that no run wrote there.
     resume : bool
         Continue the run in ``out`` from its ``last.pt``: same parameters, optimiser states,
         learning-rate schedule and random stream, so the result equals an uninterrupted run. Only
         the settings in :data:`~dsm_lite.config.RESUME_MAY_CHANGE` may differ from the stored
         config: ``epochs`` (to train longer), ``threads`` and ``device``, which change how the same
         run is computed (and so its rounding: bit-for-bit equality holds only if they stay the
-        same), and the feature store's ``features``, ``workers`` and ``chunk``.
+        same), and the feature store's ``features``, ``workers`` and ``chunk``; a folder run's
+        ``data`` too, for its folder's new place (the store checks the files and the pipeline).
         With no ``last.pt`` in ``out`` a new run starts. A run with ``noise="stream"`` resumes on
         as many processes as it was started on; one with ``noise="per_mesh"`` on any number.
     progress : bool
@@ -152,6 +222,16 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
     stops once the score has not improved for that many epochs (``epochs`` is then a cap); under
     the one-cycle schedule the count starts at the end of the warm-up at the earliest.
 
+    While it runs, the training holds ``out`` (:func:`dsm_lite.checkpoint.claim_run`, rank 0): a
+    second training into the same folder is refused at once, and the lock goes when this one
+    ends, fails or is killed. At the end, ``best.pt`` is written once more with the range of the
+    training set's codes under its parameters (``code_range``, :attr:`MeshModel.code_range`).
+
+    Worker processes: with ``cfg.data`` and ``cfg.workers`` other than 1, building or checking the
+    feature store may start workers by ``spawn``, each of which imports the calling script afresh;
+    in a script, keep the call under ``if __name__ == "__main__":`` (notebooks and the
+    ``dsm-lite`` command need nothing) or set ``workers=1``.
+
     Returns
     -------
     MeshModel or None
@@ -162,42 +242,49 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
     FloatingPointError
         If a loss becomes NaN or infinite (on any rank); the last good checkpoint is kept.
     ValueError
-        For an existing run without ``resume``, or a config that differs from the run's.
+        For an existing run without ``resume``, a config that differs from the run's, a run folder
+        that another training holds (naming its process and start time), or one holding files
+        that no run wrote (naming them).
     """
     context, device = distributed.start(cfg.device)
     try:
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
-        out = Path(out)
-        state, data, static = _shared_setup(cfg, out, resume, context, progress and context.main)
-        run = _start(cfg, out, data, state, static, context, device, log)
-        bar = None
-        if progress and context.main:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=cfg.epochs, initial=run.start, desc=out.name, unit="epoch")
-        # patience counts from the later of the best epoch and the end of a one-cycle warm-up: the
-        # rate must have begun to fall before a plateau can end the run
-        rising = math.ceil(cfg.warmup * cfg.epochs) - 1 if cfg.schedule == "onecycle" else -1
-        for epoch in range(run.start, cfg.epochs):
-            if cfg.patience and epoch - 1 - max(run.best["epoch"], rising) >= cfg.patience:
-                if context.main:
-                    log(f"{out}: stopped at epoch {epoch}: no better validation score for {cfg.patience} epochs "
-                        f"since epoch {run.best['epoch']}")
-                break
-            started = time.perf_counter()
-            sums, count = _train_epoch(run, epoch)
-            row = _end_epoch(run, epoch, sums, count, started)
-            _save(run, epoch)
+        with contextlib.ExitStack() as held:          # the run folder's lock (rank 0), however the run ends
+            if cfg.threads:
+                torch.set_num_threads(cfg.threads)
+            out = Path(out)
+            state, data, static = _shared_setup(cfg, out, resume, context, held, progress and context.main)
+            run = _start(cfg, out, data, state, static, context, device, log)
+            bar = None
+            if progress and context.main:
+                from tqdm.auto import tqdm
+                bar = tqdm(total=cfg.epochs, initial=run.start, desc=out.name, unit="epoch")
+            # patience counts from the later of the best epoch and the end of a one-cycle warm-up: the
+            # rate must have begun to fall before a plateau can end the run
+            rising = math.ceil(cfg.warmup * cfg.epochs) - 1 if cfg.schedule == "onecycle" else -1
+            for epoch in range(run.start, cfg.epochs):
+                if cfg.patience and epoch - 1 - max(run.best["epoch"], rising) >= cfg.patience:
+                    if context.main:
+                        log(f"{out}: stopped at epoch {epoch}: no better validation score for {cfg.patience} "
+                            f"epochs since epoch {run.best['epoch']}")
+                    break
+                started = time.perf_counter()
+                sums, count = _train_epoch(run, epoch)
+                row = _end_epoch(run, epoch, sums, count, started)
+                _save(run, epoch)
+                if bar is not None:
+                    bar.update()
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.startswith(("train_l1", "val_l1"))})
             if bar is not None:
-                bar.update()
-                bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.startswith(("train_l1", "val_l1"))})
-        if bar is not None:
-            bar.close()
-        distributed.barrier(context)           # the last checkpoint is written before any rank returns
-        if not context.main:
-            return None
-        checkpoint.plot_history(out)
-        return checkpoint.load_model(out / "best.pt")
+                bar.close()
+            if context.main:
+                _write_best(run, code_range=_code_range(run))
+            # every file is written before any rank returns: a rank that left early would take down
+            # the process group while rank 0 still works
+            distributed.barrier(context)
+            if not context.main:
+                return None
+            checkpoint.plot_history(out)
+            return checkpoint.load_model(out / "best.pt")
     finally:
         distributed.stop(context)
 
@@ -341,14 +428,35 @@ def _save(run: _Run, epoch: int):
         rng=rngs[0]["cpu"], cuda_rng=rngs[0]["cuda"], rank_rngs=rngs))
 
 
-def _write_best(run: _Run):
-    checkpoint.save_checkpoint(run.out / "best.pt", dict(run.static, epoch=run.best["epoch"], history=run.history,
-                                                         best=run.best, net=run.best["net"]))
+def _write_best(run: _Run, code_range=None):
+    state = dict(run.static, epoch=run.best["epoch"], history=run.history, best=run.best, net=run.best["net"])
+    if code_range is not None:
+        state["code_range"] = code_range
+    checkpoint.save_checkpoint(run.out / "best.pt", state)
     checkpoint.save_history(run.out, run.history)
 
 
-def _setup(cfg, out, resume, progress=False):
-    """The stored state (when resuming) and the prepared data: rank 0's part of the set-up."""
+@torch.no_grad()
+def _code_range(run: _Run, batch_size=64) -> dict:
+    """The element-wise range of the codes' means over the training set, under the best epoch's
+    parameters: ``{"low" | "high": {"min", "max"}}``, float32 tensors shaped like one code
+    (n_latent, c), read in batches (the features may be memory-mapped)."""
+    run.net.load_state_dict(run.best["net"])         # training is over: the network may take the kept parameters
+    run.net.eval()
+    features = run.data.features["train"]
+    low = high = None
+    for chunk in _chunks(len(features[0]), batch_size):
+        codes = run.net.codes(*(f[chunk].to(run.device) for f in features))
+        lows, highs = [z.amin(0) for z in codes], [z.amax(0) for z in codes]
+        low = lows if low is None else [torch.minimum(a, b) for a, b in zip(low, lows)]
+        high = highs if high is None else [torch.maximum(a, b) for a, b in zip(high, highs)]
+    return {band: {"min": a.cpu(), "max": b.cpu()} for band, a, b in zip(("low", "high"), low, high)}
+
+
+def _setup(cfg, out, resume, held, progress=False):
+    """The stored state (when resuming) and the prepared data: rank 0's part of the set-up, which
+    first claims ``out`` for the run (:func:`dsm_lite.checkpoint.claim_run`, held by ``held``)."""
+    held.enter_context(checkpoint.claim_run(out))
     last = out / "last.pt"
     if not last.is_file():
         return None, prepare_data(cfg, progress=progress)
@@ -356,7 +464,10 @@ def _setup(cfg, out, resume, progress=False):
         raise ValueError(f"{out} already holds a run; pass resume=True (--resume) to continue it")
     state = checkpoint.load_checkpoint(last)
     mine, theirs = cfg.to_dict(), config.TrainConfig.from_dict(state["config"]).to_dict()
-    diff = {k: (theirs[k], mine[k]) for k in mine if k not in config.RESUME_MAY_CHANGE and mine[k] != theirs[k]}
+    # a folder run may resume from its folder's new place: the store checks the files and the pipeline
+    movable = ("data",) if mine["data"] is not None and theirs["data"] is not None else ()
+    diff = {k: (theirs.get(k), mine[k]) for k in mine
+            if k not in config.RESUME_MAY_CHANGE + movable and mine.get(k) != theirs.get(k)}
     if diff:
         raise ValueError(f"cannot resume {out}: settings differ from the run's (stored, given): {diff}")
     if theirs["schedule"] == "onecycle" and theirs["epochs"] != mine["epochs"]:
@@ -365,17 +476,18 @@ def _setup(cfg, out, resume, progress=False):
     return state, prepare_data(cfg, *checkpoint.fitted_parts(state, cfg.refine), progress=progress)
 
 
-def _shared_setup(cfg, out, resume, context, progress=False):
+def _shared_setup(cfg, out, resume, context, held, progress=False):
     """(state, data, static) on every rank: rank 0 prepares them and sends the others the pipeline,
     the representation and the training and validation features (no meshes); ``static``, what
-    every checkpoint holds (:func:`dsm_lite.checkpoint.run_state`), is rank 0's alone."""
+    every checkpoint holds (:func:`dsm_lite.checkpoint.run_state`), is rank 0's alone. ``held``, an
+    ExitStack, keeps rank 0's claim on ``out`` until the run ends."""
     if not context.active:
-        state, data = _setup(cfg, out, resume, progress)
+        state, data = _setup(cfg, out, resume, held, progress)
         return state, data, checkpoint.run_state(cfg, data.pipeline, data.representation, data.alignment)
     payload, failure = None, None
     if context.main:
         try:
-            state, data = _setup(cfg, out, resume, progress)
+            state, data = _setup(cfg, out, resume, held, progress)
             static = checkpoint.run_state(cfg, data.pipeline, data.representation, data.alignment)
             payload = {"state": state, "pipeline": static["pipeline"], "representation": static["representation"],
                        "features": {name: data.features[name] for name in ("train", "val")}}

@@ -36,8 +36,8 @@ from dsm_lite._checks import check_int
 from dsm_lite.mesh import as_real_array, validate_faces, validate_vertices, vertex_normals
 from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, render_grid, render_mesh, view_rotation
 
-__all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh", "CHANGE_CLIM",
-           "BandEditor", "band_editor", "MeshGrid", "mesh_grid"]
+__all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh", "CHANGE_SHARE",
+           "CHANGE_CLIM", "CHANGE_LABEL", "change_clim", "BandEditor", "band_editor", "MeshGrid", "mesh_grid"]
 
 #: Vertical field of view of the camera, in degrees.  A narrow angle keeps perspective distortion
 #: small, so the live view looks like the orthographic static picture.
@@ -594,11 +594,57 @@ def interactive_mesh(compute, faces, sliders, continuous_update=True, **viewer_k
     return InteractiveMesh(compute, faces, sliders, continuous_update=continuous_update, **viewer_kwargs)
 
 
-#: Default colour limits of :func:`band_editor`'s change map, in the raw meshes' units (mm for the
-#: synthetic faces).  Three standard deviations along a shipped DSM model's first low-band
-#: directions move a face by up to about 7-13 mm, along its high-band ones by 1-1.5 mm: 5 mm
-#: shows both, a large shape edit saturating first.
+#: The upper colour limit of :func:`band_editor`'s change map, as a share of the model's mean face's
+#: bounding-box diagonal in the raw meshes' units, before :func:`change_clim` rounds it.  On the
+#: synthetic faces (a diagonal of about 240 mm) it gives 5 mm: three standard deviations along a
+#: shipped DSM model's first low-band directions move a face by up to about 7-13 mm, along its
+#: high-band ones by 1-1.5 mm, and 5 mm shows both, a large shape edit saturating first.
+CHANGE_SHARE = 0.02
+
+#: :func:`change_clim` of the synthetic faces, in mm.
 CHANGE_CLIM = (0.0, 5.0)
+
+
+def change_clim(model) -> tuple:
+    """Colour limits of a change map for meshes of ``model``'s size: (0, a round share of their size).
+
+    Parameters
+    ----------
+    model : dsm_lite.model.MeshModel
+        Its training mean face (``model.mean``, aligned frame) and alignment scale give the size
+        of its raw meshes.
+
+    Returns
+    -------
+    clim : (float, float)
+        ``(0, x)`` in the raw meshes' units, ``x`` the :data:`CHANGE_SHARE` of the raw mean face's
+        bounding-box diagonal rounded to 1, 2 or 5 times a power of ten: :data:`CHANGE_CLIM`
+        (5 mm) on the synthetic faces, 0.005 on the same faces in metres.
+
+    Notes
+    -----
+    With :math:`d = \\lVert \\max_i \\bar p_i - \\min_i \\bar p_i \\rVert / s` the diagonal of the
+    mean face :math:`\\bar p` in raw units (:math:`s` the alignment's scale) and
+    :math:`t = \\text{CHANGE\\_SHARE}\\, d = m\\, 10^e` with :math:`1 \\le m < 10`, the limit is
+    :math:`10^e` times the one of 1, 2, 5, 10 nearest to :math:`m` on a log scale.
+    """
+    mean = np.asarray(model.mean, dtype=np.float64)
+    target = CHANGE_SHARE * float(np.linalg.norm(mean.max(axis=0) - mean.min(axis=0))) / model.alignment.scale
+    power = 10.0 ** np.floor(np.log10(target))
+    steps = np.array([1.0, 2.0, 5.0, 10.0])
+    return 0.0, float(steps[np.argmin(np.abs(np.log(target / power) - np.log(steps)))] * power)
+
+
+def _colour_bar(cmap, clim, label) -> str:
+    """HTML of a horizontal colour bar: ``clim[0]``, the map's colours, ``clim[1]``, then ``label``."""
+    stops = ", ".join(matplotlib.colors.to_hex(cmap(t)) for t in np.linspace(0.0, 1.0, 11))
+    return (f'<div style="display:flex; align-items:center; gap:0.5em">{clim[0]:g}'
+            f'<div style="width:10em; height:0.9em; background:linear-gradient(to right, {stops})"></div>'
+            f'{clim[1]:g} {html.escape(label)}</div>')
+
+
+#: The label of :func:`band_editor`'s colour bar.
+CHANGE_LABEL = "how far each vertex moved from the reconstruction, in the raw meshes' units (mm for the synthetic faces)"
 
 
 class BandEditor:
@@ -613,6 +659,9 @@ class BandEditor:
     viewer : MeshViewer
         Two meshes: the edited face, coloured by its change from the reconstruction (raw units,
         ``editor.change(raw=True)``), and the reconstruction (all amounts zero), in clay.
+    colour_bar : ipywidgets.HTML
+        Under the meshes: the change map's colours from ``viewer.clim[0]`` to ``viewer.clim[1]``,
+        labelled :data:`CHANGE_LABEL`.
     sliders : dict of str -> ipywidgets.FloatSlider
         ``"low 1"`` ... ``"low k"`` then ``"high 1"`` ... ``"high k"``: the amount of each band
         along its principal direction of that rank (1 the largest variance), in standard deviations.
@@ -625,7 +674,8 @@ class BandEditor:
     log : ipywidgets.Output
         Where an error raised while updating is shown (as in :class:`InteractiveMesh`).
     widget : ipywidgets.VBox
-        Viewer, model and face choice with the reset button, the two bands' sliders, and the log.
+        Viewer and its colour bar, model and face choice with the reset button, the two bands'
+        sliders, and the log.
 
     Notes
     -----
@@ -659,17 +709,19 @@ class BandEditor:
         self.model_buttons = widgets.ToggleButtons(options=editor.model_names, value=editor.model_name)
         self.model_buttons.observe(lambda change: self._choose(model=change["new"]), names="value")
 
-        viewer_kwargs.setdefault("clim", CHANGE_CLIM)
+        viewer_kwargs.setdefault("clim", change_clim(editor.model))
         viewer_kwargs.setdefault("titles", ["edited", "reconstruction"])
         self.viewer = MeshViewer(np.stack([editor.positions(), editor.reconstruction()]), editor.model.faces,
                                  **viewer_kwargs)
         self.viewer.update(scalars=editor.change(raw=True), index=0)
+        self.colour_bar = widgets.HTML(_colour_bar(self.viewer.cmap, self.viewer.clim, CHANGE_LABEL))
         self.log = widgets.Output()
         heading = "<b>{} band</b> ({}): standard deviations along principal directions 1-{}"
         columns = [widgets.VBox([widgets.HTML(heading.format(band, meaning, k)), panels[band]])
                    for band, meaning in (("low", "shape"), ("high", "detail"))]
         self.widget = widgets.VBox([
             self.viewer.widget,
+            self.colour_bar,
             widgets.HBox([self.model_buttons, self.face_menu, self.reset_button]),
             widgets.HBox(columns),
             self.log,
@@ -707,6 +759,8 @@ class BandEditor:
             if both:
                 self.viewer.update(vertices=self.editor.reconstruction(), index=1)
             self.viewer.update(vertices=P, scalars=scalars, index=0)
+            # viewer.clim may have been set since: the bar shows the limits the colours now follow
+            self.colour_bar.value = _colour_bar(self.viewer.cmap, self.viewer.clim, CHANGE_LABEL)
 
     def _sync(self):
         """Set every widget to the editor's state, with the callbacks held off."""
@@ -743,9 +797,10 @@ def band_editor(editor, amount_range=3.0, step=0.1, continuous_update=True, **vi
     continuous_update : bool
         Decode while a slider is dragged; False waits for the release (for a slow model).
     **viewer_kwargs
-        Passed on to :class:`MeshViewer`; ``clim`` defaults to :data:`CHANGE_CLIM` (raw units, mm
-        for the synthetic faces), fixed so that a colour means one distance while sliding, and
-        ``titles`` to ``["edited", "reconstruction"]``.
+        Passed on to :class:`MeshViewer`; ``clim`` defaults to :func:`change_clim` of the first
+        model (raw units: :data:`CHANGE_CLIM`, 0-5 mm, on the synthetic faces; a round share of the
+        mean face's size on any other data), fixed so that a colour means one distance while
+        sliding, and ``titles`` to ``["edited", "reconstruction"]``.
 
     Returns
     -------

@@ -91,3 +91,44 @@ def write_folder(folder, n_meshes=24, n_vertices=600, seed=3, n_expressions=3):
     for i, V in enumerate(ds.vertices):
         save_mesh(folder / f"person_{ds.identity[i]:03d}" / f"face_{i:04d}.ply", V, ds.faces)
     return ds
+
+
+def write_spheres(folder, n_people=4, n_variants=3, seed=0, subdivisions=2, suffix=".obj"):
+    """Meshes the package's generator did not make: icospheres (162 vertices at ``subdivisions=2``,
+    642 at 3), one random stretch per person, small random displacements per variant, each in a
+    random rigid pose, written with trimesh as ``folder/person_i/variant_j<suffix>``.
+
+    Returns
+    -------
+    written : dict of str -> (n, 3) float64 array
+        Each file's name relative to ``folder`` and the vertices written, in the order written.
+    faces : (m, 3) int array
+    """
+    import trimesh
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    V0, F = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    written = {}
+    for i in range(n_people):
+        person = V0 * rng.uniform(0.8, 1.2, 3)
+        for j in range(n_variants):
+            V = (person + 0.02 * rng.standard_normal(V0.shape)) @ Rotation.random(random_state=rng).as_matrix().T
+            name = f"person_{i}/variant_{j}{suffix}"
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            written[name] = V + rng.uniform(-5, 5, 3)
+            trimesh.Trimesh(written[name], F, process=False).export(folder / name)
+    return written, F
+
+
+#: ``dsm-lite train`` flags of a tiny network trained for one epoch on one thread, no store workers.
+TINY_NET = ["--n-levels", "3", "--channels", "8", "8", "8", "4", "--n-basis", "4", "--batch-size", "4",
+            "--epochs", "1", "--threads", "1", "--workers", "1", "--quiet"]
+
+
+def cli_failure(args, capsys):
+    """(exit status, stderr) of a ``dsm-lite`` command (``dsm_lite.cli.main(args)``) that must fail."""
+    from dsm_lite.cli import main
+    with pytest.raises(SystemExit) as exited:
+        main(args)
+    return exited.value.code, capsys.readouterr().err

@@ -6,11 +6,14 @@ import scipy.linalg
 import scipy.sparse.linalg
 
 from dsm_lite.datasets import (
+    DEFAULT_PATTERN,
     EXCLUSIVE_EXPRESSIONS,
     EXPRESSION_RANGE,
     FaceDataset,
+    check_mesh_sizes,
     graded_rectangle,
     load_mesh_folder,
+    mesh_files,
     sample_expressions,
     sample_factors,
     sample_identities,
@@ -701,6 +704,55 @@ def test_folder_with_flipped_faces_is_refused_or_repaired_alike(tmp_path):
     np.testing.assert_array_equal(loaded.vertices, ds.vertices)
 
 
+def _spheres(folder, n_people=3):
+    """(P (B, 162, 3), faces) of :func:`conftest.write_spheres`'s folder of two variants per person."""
+    from conftest import write_spheres
+    written, F = write_spheres(folder, n_people=n_people, n_variants=2)
+    return np.stack(list(written.values())), F
+
+
+def test_a_folder_of_person_subfolders_loads_by_default_as_the_cli_reads_it(tmp_path):
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.store import FeatureSettings
+    P, F = _spheres(tmp_path)
+    loaded = load_mesh_folder(tmp_path)
+    assert loaded.names == [f"person_{i}/variant_{j}" for i in range(3) for j in range(2)]
+    np.testing.assert_allclose(loaded.vertices, P, rtol=0, atol=1e-7)        # OBJ: 8 decimals
+    assert mesh_files(tmp_path) == [f"{name}.obj" for name in loaded.names]
+    assert TrainConfig().pattern == FeatureSettings().pattern == DEFAULT_PATTERN
+
+
+def test_mesh_files_refuses_the_same_mesh_in_two_formats(tmp_path):
+    P, F = _spheres(tmp_path, n_people=1)
+    save_mesh(tmp_path / "person_0" / "variant_1.ply", P[1], F)
+    with pytest.raises(ValueError, match=r"person_0/variant_1.obj and person_0/variant_1.ply would both be named "
+                                         r"'person_0/variant_1' \(the same mesh in two formats\?\)"):
+        mesh_files(tmp_path)
+    assert mesh_files(tmp_path, "**/*.obj") == ["person_0/variant_0.obj", "person_0/variant_1.obj"]
+
+
+@pytest.mark.parametrize("scale, factor", [(1e6, r"[\d.]+e\+0[56] times"), (1e-6, r"1/[\d.]+e\+0[56] of")])
+def test_a_mesh_far_from_the_others_size_is_refused_naming_it(tmp_path, scale, factor):
+    P, F = _spheres(tmp_path)
+    save_mesh(tmp_path / "person_1" / "variant_0.obj", P[2] * scale, F)
+    with pytest.raises(ValueError, match=rf"person_1/variant_0.obj is {factor} the median mesh's size .* 1 of 6 "
+                                         r"meshes are more than 10 times larger or smaller .* other units"):
+        load_mesh_folder(tmp_path)
+
+
+def test_check_mesh_sizes_by_hand():
+    check_mesh_sizes([1.0, 1.1, 0.9, 9.9], ["a", "b", "c", "d"])          # 9.9 / 1.05: within 10
+    with pytest.raises(ValueError, match=r"^d is 11 times the median .* 1 of 4 meshes"):
+        check_mesh_sizes([1.0, 1.0, 1.0, 11.0], ["a", "b", "c", "d"])
+    with pytest.raises(ValueError, match=r"^b is 1/20 of the median .* 2 of 5 meshes"):
+        check_mesh_sizes([1.0, 0.05, 1.0, 1.0, 12.0], list("abcde"))      # the furthest is named
+    with pytest.raises(ValueError, match="^c has all its vertices at one point"):
+        check_mesh_sizes([1.0, 1.0, 0.0], ["a", "b", "c"])
+    check_mesh_sizes([1.0, 2.5], ["a", "b"], max_factor=3)
+    with pytest.raises(ValueError, match="more than 2 times"):
+        check_mesh_sizes([1.0, 2.5, 1.0], ["a", "b", "c"], max_factor=2)
+
+
 def test_folder_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no folder"):
         load_mesh_folder(tmp_path / "missing")
@@ -767,6 +819,40 @@ def test_split_is_deterministic_per_seed():
 def test_split_rejects_bad_arguments(args, match):
     with pytest.raises(ValueError, match=match):
         train_val_test_split(*args)
+
+
+def test_the_split_error_says_how_many_people_the_shares_need_and_suggests_a_split():
+    with pytest.raises(ValueError) as error:
+        train_val_test_split(8)
+    assert str(error.value) == (
+        "a validation share of 0.05 of 8 people rounds to none; at these shares the split needs 10 people at least "
+        "(validation 0.05: 10, test 0.1: 5); for 8 people try --split 0.75 0.125 0.125 "
+        "(split=(0.75, 0.125, 0.125) from Python)")
+    assert [len(p) for p in train_val_test_split(10)] == [8, 1, 1]         # 10 is enough, 9 is not
+    with pytest.raises(ValueError, match="rounds to none"):
+        train_val_test_split(9)
+    with pytest.raises(ValueError, match="2 people are too few to leave one for training"):
+        train_val_test_split(2)
+    with pytest.raises(ValueError, match=r"leave no training people out of 4; a training share of 0 leaves no one to "
+                                         r"train on at any size .* try --split 0.5 0.25 0.25"):
+        train_val_test_split(4, (0.0, 0.5, 0.5))
+
+
+@pytest.mark.parametrize("shares", [(0.85, 0.05, 0.10), (0.9, 0.0, 0.1), (0.98, 0.01, 0.01), (0.5, 0.49, 0.01)])
+def test_the_suggested_split_gives_every_part_a_person(shares):
+    import re
+    for n in range(3, 120):
+        try:
+            train_val_test_split(n, shares)
+        except ValueError as error:
+            found = re.search(r"try --split (\S+) (\S+) (\S+) \(split=\((.*)\) from Python\)", str(error))
+            assert found, str(error)
+            suggested = [float(f) for f in found.groups()[:3]]
+            assert [float(f) for f in found.group(4).split(", ")] == suggested
+            parts = train_val_test_split(n, suggested)
+            assert all(len(part) > 0 for part, share in zip(parts, shares) if share > 0), (n, suggested)
+            # as much training as the asked shares leave, less one person for each part they round to none
+            assert len(parts[0]) == n - sum(max(1, int(np.floor(f * n + 0.5))) for f in shares[1:] if f > 0)
 
 
 # --------------------------------------------------------------------------------------------

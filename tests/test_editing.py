@@ -150,6 +150,7 @@ def test_editing_refuses_bad_input_by_name(model, test_meshes):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("gamma", [0.0, 1.0])
+@pytest.mark.filterwarnings("ignore::dsm_lite.editing.CodeRangeWarning")     # a one-epoch model's codes vary little
 def test_band_leakage_is_zero_without_conditioning_and_not_with_it(tmp_path, gamma):
     from dsm_lite.editing import band_leakage, latent_unit
     m, cfg = train_tiny(tmp_path / "run", gamma=gamma)
@@ -362,3 +363,80 @@ def test_anderson_mixing_reaches_the_dr_inverse(model):
     np.testing.assert_array_equal(decode(m, *z), decode(m, *z, anderson=0))
     with pytest.raises(ValueError, match="anderson must be an integer >= 0, got -1"):
         decode(m, *z, refine=3, anderson=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# one code or a batch, refused input, codes outside the training codes' range
+
+
+@pytest.mark.slow
+def test_encode_refuses_an_empty_stack_and_complex_input(model, test_meshes):
+    m, _ = model
+    _, test = test_meshes
+    with pytest.raises(ValueError, match=r"no meshes to encode: P has shape \(0, 600, 3\)"):
+        encode(m, test[:0])
+    with pytest.raises(ValueError, match=r"P must be real, got a complex128 array of shape \(4, 600, 3\)"):
+        encode(m, test + 1e-3j)
+    with pytest.raises(ValueError, match=r"P must be real, got a complex64 array of shape \(600, 3\)"):
+        encode(m, test[0].astype(np.complex64))
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::dsm_lite.editing.CodeRangeWarning")     # the edits are large on purpose
+def test_every_function_that_takes_codes_takes_one_code_as_encode_returns_it(model, test_meshes):
+    from dsm_lite.editing import band_leakage, edit_band, interpolate_codes, latent_unit
+    m, _ = model
+    _, test = test_meshes
+    z_low, z_high = encode(m, test[:2])
+    one = encode(m, test[0])
+    unit = latent_unit(one[0], 1, 2)
+    # band_leakage once concatenated single codes into one code of twice the latent vertices
+    ratio = band_leakage(m, *one, "high", 2.0 * unit)
+    assert ratio.shape == ()
+    np.testing.assert_allclose(ratio, band_leakage(m, z_low, z_high, "high", 2.0 * unit)[0], rtol=1e-6)
+    assert band_leakage(m, *one, "low", np.stack([unit, -unit])).shape == (2,)
+    edited = edit_band(*one, "low", unit)
+    assert edited[0].shape == edited[1].shape == one[0].shape
+    np.testing.assert_allclose(edited[0], edit_band(z_low, z_high, "low", unit)[0][0], atol=1e-6)
+    mid = interpolate_codes(one, encode(m, test[1]), 0.5, 0.5)
+    assert mid[0].shape == one[0].shape
+    batch = interpolate_codes(one, (z_low, z_high), 0.5, 0.5)           # one code against a batch
+    np.testing.assert_allclose(batch[1], 0.5 * (one[1] + z_high))
+    for call in (lambda: decode(m, one[0], z_high), lambda: edit_band(z_low, one[1], "low", unit),
+                 lambda: band_leakage(m, one[0], z_high, "low", unit)):
+        with pytest.raises(ValueError, match=r"z_low and z_high must both be one code \(n_latent, c\) or both a "
+                                             r"batch \(B, n_latent, c\), got shapes"):
+            call()
+    with pytest.raises(ValueError, match=r"z_high must be real, got a complex array"):
+        decode(m, one[0], one[1] + 1j)
+
+
+@pytest.mark.slow
+def test_decode_warns_for_codes_far_outside_the_training_codes_range(model, test_meshes, monkeypatch):
+    import warnings
+
+    from dsm_lite.editing import CodeRangeWarning, edit_band, latent_unit
+    m, _ = model
+    train_meshes, test = test_meshes
+    z_low, z_high = encode(m, train_meshes)
+    low, high = z_high.min(axis=0), z_high.max(axis=0)
+    monkeypatch.setattr(m, "code_range", {"low": (z_low.min(axis=0), z_low.max(axis=0)), "high": (low, high)},
+                        raising=False)
+    one = encode(m, test[0])
+    width = (high - low)[1, 2]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        decode(m, z_low, z_high)                                         # the training codes themselves
+        decode(m, *edit_band(*one, "high", (high[1, 2] + 0.5 * width - one[1][1, 2]) * latent_unit(one[1], 1, 2)))
+    far = edit_band(*one, "high", (high[1, 2] + 2.5 * width - one[1][1, 2]) * latent_unit(one[1], 1, 2))
+    with pytest.warns(CodeRangeWarning, match=r"the high band's by up to 2.5 widths of its range \(code 0, "
+                                              r"latent vertex 1, channel 2\)") as caught:
+        decode(m, *far)
+    assert len(caught) == 1 and "low band" not in str(caught[0].message)
+    below = edit_band(*one, "low", -100.0 * latent_unit(one[0], 3, 0))
+    with pytest.warns(CodeRangeWarning, match=r"the low band's by up to [\d.e+]+ widths"):
+        decode(m, *below)
+    monkeypatch.setattr(m, "code_range", None)                           # a model that does not know its range
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        decode(m, *far)

@@ -201,8 +201,13 @@ def test_evaluate_model_scores_recomputed_by_hand(tmp_path):
     assert (f"| model | 64 | 1 | – | {L1_SCALE * s.mean('l1'):.3f} ± {L1_SCALE * s.sem('l1'):.3f} | "
             f"{DAME_SCALE * s.mean('dame'):.3f} ± {DAME_SCALE * s.sem('dame'):.3f} | {len(s)} ({s.n_groups}) |") in text
     assert "| mean | 0 | 1 | – |" in text and "| pca | 15 | 1 | – |" in text and text.index("**train split**") < text.index("**test split**")
+    assert results["train"]["pca"].mean("l1") < 1e-12            # 15 components span the 16 training meshes
+    assert text.endswith("PCA has 15 components, capped from the model's latent size 64: with 16 training meshes "
+                         "that is all they span, so PCA reproduces every training mesh and its training row is "
+                         "zero by construction.\n")
     five = evaluate_model(model, {"train": train, "test": data.meshes["test"]}, data.faces, n_components=5)
     assert five["test"]["pca"].groups is None and "| pca | 5 | 1 | – |" in evaluation_markdown(five, 64, 5)
+    assert "by construction" not in evaluation_markdown(five, 64, 5)
     with pytest.raises(ValueError, match=r"n_components must be an integer in \[1, 15\], got 16"):
         evaluate_model(model, data.meshes, data.faces, n_components=16)
     with pytest.raises(ValueError, match=r"meshes must hold a 'train' split of at least 2 meshes .* \['test'\]"):

@@ -268,6 +268,66 @@ def test_loading_quads_is_refused_rather_than_silently_triangulated(tmp_path, su
         load_mesh(path)
 
 
+def _sphere_file(tmp_path, suffix):
+    """An icosphere of 162 vertices saved by save_mesh (binary PLY, text OBJ and OFF); its bytes."""
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    return save_mesh(tmp_path / f"sphere{suffix}", sphere.vertices, sphere.faces).read_bytes()
+
+
+def _cut_at_line(data: bytes, kind: bytes, keep: int) -> bytes:
+    """``data`` up to its last line starting with ``kind``, keeping ``keep`` bytes of that line."""
+    start = data.rindex(b"\n" + kind) + 1
+    return data[:start + keep]
+
+
+TRUNCATED = {
+    # an OBJ that ends in a bare "f" (read before as 320 faces of 321: "polygons with more than 3 vertices")
+    "obj ends in a bare f": (".obj", lambda b: b + b"f\n",
+                             r"truncated: it ends in the incomplete line 485 'f' \(a face needs 3 vertex indices\)"),
+    "obj cut in a face": (".obj", lambda b: _cut_at_line(b, b"f ", 5), r"truncated: it ends in the incomplete line "
+                                                                       r"\d+ 'f \d+'"),
+    "obj cut in a vertex": (".obj", lambda b: b[:b.index(b"\nv ", 600) + 8], r"truncated: .* \(a vertex needs 3 "
+                                                                             r"coordinates\)"),
+    "binary ply cut": (".ply", lambda b: b[:-100], r"truncated: its header declares 162 vertices and 320 faces, at "
+                                                  r"least 8048 bytes, but only 7948 bytes follow it"),
+    "ply cut in its header": (".ply", lambda b: b[:60], "truncated: its header ends before end_header"),
+    "off with fewer lines": (".off", lambda b: b[:len(b) // 2], r"truncated: its header declares 162 vertices and "
+                                                                r"320 faces, but only \d+ of their lines follow it"),
+    "off cut in its last face": (".off", lambda b: b.rstrip()[:-4], r"truncated: it ends in the incomplete line 484"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TRUNCATED))
+def test_a_truncated_file_is_called_truncated(tmp_path, case):
+    suffix, cut, match = TRUNCATED[case]
+    path = tmp_path / f"cut{suffix}"
+    path.write_bytes(cut(_sphere_file(tmp_path, suffix)))
+    with pytest.raises(ValueError, match=r"cut\.\w+ is " + match):
+        load_mesh(path)
+
+
+def test_an_ascii_ply_with_fewer_lines_than_its_header_or_an_obj_damaged_inside(tmp_path):
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    text = sphere.export(file_type="ply", encoding="ascii")
+    (tmp_path / "short.ply").write_bytes(text[:text.rindex(b"\n3 ")])            # the last face gone
+    with pytest.raises(ValueError, match=r"short\.ply is truncated: its header declares 42 vertices and 80 faces, 122 "
+                                         r"lines, but only 121 lines follow it"):
+        load_mesh(tmp_path / "short.ply")
+    data = _sphere_file(tmp_path, ".obj")
+    at = data.index(b"\nf ") + 1
+    (tmp_path / "hole.obj").write_bytes(data[:at] + b"f 1 2\n" + data[at:])
+    with pytest.raises(ValueError, match=r"hole\.obj is damaged: line \d+ 'f 1 2' is incomplete"):
+        load_mesh(tmp_path / "hole.obj")
+
+
+def test_the_winding_error_names_the_python_and_the_command_line_ways(tmp_path, face_mesh):
+    V, F = face_mesh
+    path = save_mesh(tmp_path / "flipped.obj", V, flip_some(F, 0.05, seed=2)[0])
+    with pytest.raises(ValueError, match=r"load_mesh\(path, fix_winding=True\) from Python, or pass --fix-winding "
+                                         r"to dsm-lite train/features"):
+        load_mesh(path)
+
+
 def test_io_errors(tmp_path, patch):
     V, F = patch
     with pytest.raises(FileNotFoundError, match="no mesh file at"):

@@ -130,6 +130,10 @@ def test_killed_and_resumed_equals_uninterrupted(tmp_path, monkeypatch):
             np.testing.assert_array_equal(ha[key], hb[key], err_msg=key)
     best = torch.load(tmp_path / "killed" / "best.pt", weights_only=True)
     assert len(best["history"]) == 4 and best["epoch"] == sa["best"]["epoch"]
+    straight = torch.load(tmp_path / "straight" / "best.pt", weights_only=True)
+    for band in ("low", "high"):
+        for end in ("min", "max"):
+            assert torch.equal(best["code_range"][band][end], straight["code_range"][band][end]), (band, end)
 
 
 @pytest.mark.slow
@@ -380,3 +384,154 @@ def test_a_run_of_the_older_trainer_is_refused_for_resuming_but_its_best_model_l
     with pytest.raises(ValueError, match="trained by an older dsm_lite"):
         train(tiny(epochs=8), tmp_path / "old", resume=True, progress=False)
     assert load_model(tmp_path / "old" / "best.pt").info["epoch"] == load_model(out / "best.pt").info["epoch"]
+
+
+# --------------------------------------------------------------------------------------------
+# run folders: one training at a time, never another's files
+
+
+def test_a_second_training_into_a_held_folder_is_refused_and_one_after_it_trains(tmp_path):
+    import os
+    from dsm_lite.checkpoint import claim_run
+    out = tmp_path / "run"
+    with claim_run(out):                               # the first training, holding the folder
+        for resume in (False, True):
+            with pytest.raises(ValueError, match=rf"in use by another training \(pid {os.getpid()} .*started "):
+                train(tiny(epochs=1), out, resume=resume, progress=False)
+    assert not (out / "config.json").exists()
+    train(tiny(epochs=1), out, progress=False)
+    assert (out / "last.pt").is_file()
+    with pytest.raises(ValueError, match="settings differ"):           # a failed start lets the folder go too
+        train(tiny(epochs=1, lr=1e-3), out, resume=True, progress=False)
+    with claim_run(out):
+        pass
+
+
+def test_a_training_never_overwrites_files_no_run_wrote(tmp_path):
+    (tmp_path / "config.json").write_text("my settings")
+    (tmp_path / "losses.png").write_bytes(b"my picture")
+    with pytest.raises(ValueError, match=r"holds config.json, losses.png, which no dsm_lite run wrote.*--out"):
+        train(tiny(epochs=1), tmp_path, progress=False)
+    assert (tmp_path / "config.json").read_text() == "my settings"
+
+
+@pytest.mark.slow
+def test_a_run_killed_in_its_first_epoch_starts_again_in_its_own_folder(tmp_path, monkeypatch):
+    def dying(n, batch_size, seed, epoch):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train_mod, "_batches", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(epochs=1), tmp_path, progress=False)
+    monkeypatch.undo()
+    assert (tmp_path / "config.json").is_file() and not (tmp_path / "last.pt").exists()
+    train(tiny(epochs=1), tmp_path, progress=False)
+    assert (tmp_path / "last.pt").is_file()
+
+
+@pytest.mark.slow
+def test_a_run_folder_from_before_the_marker_still_resumes(run, tmp_path):
+    import shutil
+    from dsm_lite.checkpoint import RUN_LOCK, RUN_MARKER
+    out, _ = run
+    shutil.copytree(out, tmp_path / "old")
+    for name in (RUN_MARKER, RUN_LOCK):
+        (tmp_path / "old" / name).unlink()
+    model = train(tiny(epochs=8), tmp_path / "old", resume=True, progress=False, log=lambda *a: None)
+    assert model.info["epoch"] == load_model(out / "best.pt").info["epoch"]
+    assert (tmp_path / "old" / RUN_MARKER).is_file()
+
+
+# --------------------------------------------------------------------------------------------
+# a run's meshes and the range of its codes
+
+
+def similarity_residual(A, B):
+    """How far B (n, 3) is from A after the best rotation, scale and translation of A, relative to B's size."""
+    A, B = A - A.mean(0), B - B.mean(0)
+    U, S, Vt = np.linalg.svd(A.T @ B)
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    scale = np.trace(np.diag(S) @ D) / (A ** 2).sum()
+    return np.linalg.norm(scale * A @ R - B) / np.linalg.norm(B)
+
+
+@pytest.mark.slow
+def test_run_meshes_of_a_folder_run_are_its_files_aligned_and_start_no_worker(tmp_path, monkeypatch):
+    import dsm_lite.store
+    from dsm_lite.train import run_meshes
+    from conftest import write_spheres
+    written, _ = write_spheres(tmp_path / "data")
+    cfg = TrainConfig(data=str(tmp_path / "data"), split=(0.5, 0.25, 0.25), n_levels=3, channels=(8, 8, 8, 4),
+                      n_basis=4, batch_size=4, epochs=1, refine=0, threads=1, workers=1)
+    model = train(cfg, tmp_path / "run", progress=False)
+    # as a run that built its store with a worker per core, in chunks small enough for workers to start
+    model.config.update(workers=0, chunk=2)
+    asked, real = [], dsm_lite.store.open_store
+    monkeypatch.setattr(dsm_lite.store, "open_store", lambda *a, **k: asked.append(k["workers"]) or real(*a, **k))
+    monkeypatch.setattr(dsm_lite.store, "_pool", lambda workers: pytest.fail("run_meshes started worker processes"))
+    data = run_meshes(model)
+    assert asked == [1]
+    names = list(written)
+    found = {}
+    for split, P in data.meshes.items():
+        assert P.shape == (len(data.people[split]), 162, 3)
+        for mesh, person in zip(P, data.people[split]):
+            residuals = [similarity_residual(written[name], mesh) for name in names]
+            best = int(np.argmin(residuals))
+            assert residuals[best] < 1e-6, split                 # a file, moved and scaled (OBJ keeps 8 digits)
+            found[names[best]] = (split, person)
+    assert sorted(found) == names                                # every file once, in one split
+    for folder in {name.split("/")[0] for name in names}:        # a person's variants: one split, one id
+        assert len({found[n] for n in names if n.startswith(folder + "/")}) == 1, folder
+    assert len({person for _, person in found.values()}) == 4    # and each person an id of its own
+    assert [len(data.people[s]) for s in ("train", "val", "test")] == [6, 3, 3]
+    np.testing.assert_allclose(data.meshes["train"].mean(axis=0), model.mean, atol=1e-9)   # the model's frame
+    for source in (tmp_path / "run", str(tmp_path / "run" / "best.pt")):
+        np.testing.assert_array_equal(run_meshes(source).meshes["test"], data.meshes["test"])
+
+
+@pytest.mark.slow
+def test_run_meshes_of_a_synthetic_run_are_its_split_aligned(run):
+    from dsm_lite.datasets import train_val_test_split
+    from dsm_lite.mesh import align
+    from dsm_lite.train import run_meshes
+    out, model = run
+    cfg = tiny(epochs=8)
+    ds = synthetic_faces(n_meshes=cfg.n_meshes, n_vertices=cfg.n_vertices, seed=cfg.data_seed,
+                         n_expressions=cfg.n_expressions)
+    index = dict(zip(("train", "val", "test"), train_val_test_split(ds, cfg.split, seed=cfg.split_seed)))
+    P_train, alignment = align(ds.vertices[index["train"]])
+    expected = {"train": P_train, **{s: alignment.align_new(ds.vertices[index[s]])[0] for s in ("val", "test")}}
+    for source in (out, out / "best.pt", model):
+        data = run_meshes(source)
+        for split in expected:
+            np.testing.assert_allclose(data.meshes[split], expected[split], atol=1e-12)
+            np.testing.assert_array_equal(data.people[split], ds.identity[index[split]])
+        np.testing.assert_array_equal(data.faces, ds.faces)
+    with pytest.raises(TypeError, match="source must be a run folder, a checkpoint file or a MeshModel, got 3"):
+        run_meshes(3)
+
+
+@pytest.mark.slow
+def test_best_pt_records_the_range_of_the_training_codes_and_a_shipped_file_carries_it(run, tmp_path):
+    from dsm_lite.checkpoint import export_model, load_checkpoint, save_checkpoint
+    from dsm_lite.train import run_meshes
+    out, model = run
+    data = run_meshes(out)
+    codes = model.encode(data.meshes["train"])
+    assert set(model.code_range) == {"low", "high"}
+    for band, z in zip(("low", "high"), codes):
+        lo, hi = model.code_range[band]
+        assert lo.shape == hi.shape == z.shape[1:]
+        np.testing.assert_allclose(lo, z.min(axis=0), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(hi, z.max(axis=0), rtol=1e-5, atol=1e-6)
+    assert any((z < model.code_range[b][0] - 1e-6).any() or (z > model.code_range[b][1] + 1e-6).any()
+               for b, z in zip(("low", "high"), model.encode(data.meshes["test"])))   # others' codes leave it
+    shipped = load_model(export_model(out, tmp_path / "m.pt"))
+    for band in ("low", "high"):
+        for a, b in zip(shipped.code_range[band], model.code_range[band]):
+            np.testing.assert_array_equal(a, b)
+    state = load_checkpoint(out / "best.pt")
+    del state["code_range"]                                   # a checkpoint from before it was recorded
+    assert load_model(save_checkpoint(tmp_path / "old.pt", state)).code_range is None
+    assert load_model(out / "last.pt", which="last").code_range is None

@@ -647,3 +647,32 @@ def test_band_editor_refuses_bad_arguments(demo):
         band_editor(demo.editor, amount_range=0)
     with pytest.raises(ValueError, match=r"step must be a positive number"):
         band_editor(demo.editor, step=-0.1)
+
+
+@pytest.mark.slow
+def test_the_change_scale_follows_the_meshes_size_and_its_bar_says_so(editing_models):
+    import copy
+    import dataclasses
+    import html
+
+    from dsm_lite.editing import FaceEditor
+    from dsm_lite.viewer import CHANGE_CLIM, CHANGE_LABEL, band_editor, change_clim
+    models, train_meshes, test = editing_models
+    mm = models["one"]
+    # the same model for meshes a thousandth the size (mm read as metres): raw = aligned / scale
+    metres = copy.copy(mm)
+    metres.alignment = dataclasses.replace(mm.alignment, scale=mm.alignment.scale * 1e3)
+    assert change_clim(mm) == CHANGE_CLIM                              # the synthetic faces' look, unchanged
+    assert change_clim(metres) == pytest.approx((0.0, 5e-3))
+    big, small = (band_editor(FaceEditor({"m": m}, test, train_meshes, n_directions=2)) for m in (mm, metres))
+    for demo in (big, small):
+        demo.sliders["low 1"].value = 1.5
+    np.testing.assert_allclose(small.editor.change(raw=True), 1e-3 * big.editor.change(raw=True), rtol=1e-9)
+    assert small.viewer.clim == pytest.approx((0.0, 5e-3))
+    np.testing.assert_allclose(small.viewer.colors[0], big.viewer.colors[0], atol=1e-6)
+    assert len(np.unique(small.viewer.colors[0].round(2), axis=0)) > 5, "the changes take several colours"
+    assert ">0.005 " in small.colour_bar.value and ">5 " in big.colour_bar.value
+    assert html.escape(CHANGE_LABEL) in small.colour_bar.value and small.colour_bar in small.widget.children
+    big.viewer.clim = (0.0, 8.0)                                       # a scale set later: the bar follows
+    big.sliders["low 1"].value = 1.0
+    assert ">8 " in big.colour_bar.value
