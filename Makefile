@@ -54,19 +54,23 @@ FIT_A := vgae-constant vgae-onecycle-3e-3 vgae-onecycle-identity vgae-onecycle-s
          vgae-onecycle-1e-2 vgae-onecycle-batch8 vgae-onecycle-latent16 vgae-onecycle-kl0
 FIT_B := vgae-onecycle dsm-onecycle dsm-constant vgae-onecycle-sigma vgae-onecycle-float64
 PROBES := results/comparison/expressions/probes.json
+PROBE := $(BIN)/dsm-lite evaluate --probe --protocol expressions --threads 1
 SWEEP := $(BIN)/dsm-lite evaluate --all --threads 1 --rates-from $(PROBES)
-.PHONY: results fit-a fit-b probes sweep-a sweep-b people ship
+.PHONY: results fit-a fit-b probes probes-a probes-b sweep-a sweep-b people ship
 results: install
 	$(MAKE) -j2 fit-a fit-b
-	$(MAKE) probes
+	$(MAKE) -j2 probes-a probes-b
 	$(MAKE) -j2 sweep-a sweep-b
 	$(MAKE) people ship
 fit-a: install
 	$(BIN)/python benchmarks/bench_fit.py --rows $(FIT_A) --threads 1
 fit-b: install
 	$(BIN)/python benchmarks/bench_fit.py --rows $(FIT_B) --threads 1
-probes: install
-	$(BIN)/dsm-lite evaluate --probe --protocol expressions --threads 2
+probes: probes-a probes-b
+probes-a: install
+	$(PROBE) --models dsm
+probes-b: install
+	$(PROBE) --models vgae-euclidean vgae-standardised vgae-dr vgae-normalised-dr
 # Two lanes over both protocols (five expressions per person; the paper's neutral faces, Tables 3
 # and 4 only), each family at the rate probed on the five-expression data: every network's seed 0,
 # then seeds 1 and 2 of DSM and its closest rival. No run is

@@ -4,6 +4,7 @@ pipelines)."""
 import os
 import tempfile
 import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,23 @@ def atomic_write(path, write) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+@contextmanager
+def locked(path):
+    """Hold an exclusive lock on ``<path>.lock`` (beside ``path``) while the ``with`` block runs.
+
+    For a read-modify-write of a file that several processes share (the results files of two
+    sweep lanes): each reads the file again inside the block, changes its own part and writes it
+    with :func:`atomic_write`, so that no process writes over another's new entries. The lock
+    (``fcntl.flock``) goes with the process, however it ends.
+    """
+    import fcntl
+    lock = Path(path).with_name(Path(path).name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
 
 
 def atomic_savez(path, **arrays) -> Path:

@@ -227,7 +227,8 @@ def main(argv=None):
     p_eval.add_argument("--threads", type=int, default=2, help="with --all, --probe or --people: torch threads")
     p_eval.add_argument("--epochs", type=int, default=None, help="with --all or --people: epochs of every network (the cap)")
     p_eval.add_argument("--lr", type=float, default=None, help="with --people: DSM's learning rate (default: TrainConfig's)")
-    p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks")
+    p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks; with --probe: of the "
+                        "network families (DSM's variants share DSM's probe)")
     p_ship = sub.add_parser("ship", parents=[debug],
                             help="export a run's best model as a shipped float16 file with its metrics",
                             description="Write the best model of a run on the synthetic faces to "
@@ -289,7 +290,11 @@ def _run(args, argv, parser):
     if args.probe:
         from dsm_lite.evaluation import EVALUATION_MODELS, PROBE_RATES, RESULTS_FOLDERS, probe_learning_rates
         out = args.out or RESULTS_FOLDERS[args.protocol]
-        for family in dict.fromkeys(settings.get("family", name) for name, settings in EVALUATION_MODELS.items()):
+        families = dict.fromkeys(settings.get("family", name) for name, settings in EVALUATION_MODELS.items())
+        unknown = sorted(set(args.models or ()) - set(families))
+        if unknown:
+            raise ValueError(f"--models with --probe names network families, one of {list(families)}; got {unknown}")
+        for family in [f for f in families if not args.models or f in args.models]:
             lr = probe_learning_rates(out, family, args.lrs or PROBE_RATES, protocol=args.protocol, threads=args.threads)
             print(f"{family}: lr {lr:g}")
         return 0

@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dsm_lite._checks import check_int, renamed
-from dsm_lite._io import atomic_write
+from dsm_lite._io import atomic_write, locked
 from dsm_lite.linear import PCA
 from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 
@@ -739,9 +739,9 @@ EVALUATION_MODELS = {
 }
 #: Every network's epoch cap in :func:`run_evaluation` and :func:`people_curve`, and the epochs
 #: without a better validation score after which a run stops.
-EVALUATION_EPOCHS, EVALUATION_PATIENCE = 50, 10
+EVALUATION_EPOCHS, EVALUATION_PATIENCE = 30, 10
 #: The learning rates each family probes (``dsm-lite evaluate --probe``), and the probes' epochs.
-PROBE_RATES, PROBE_EPOCHS = (5e-4, 1e-3, 2e-3), 10
+PROBE_RATES, PROBE_EPOCHS = (5e-4, 1e-3, 2e-3), 6
 
 #: The data sets of a comparison: the bundled one, five expressions of each of 200 people, and the
 #: paper's protocol ("only the shapes with a neutral expression are used"), one neutral face of each
@@ -837,8 +837,11 @@ def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PRO
         except FloatingPointError:
             mine["scores"][key] = math.inf                 # diverged: the rate is too high
         mine["seconds"][key] = round(time.perf_counter() - start, 1)
-        text = json.dumps(probes, indent=1) + "\n"
-        atomic_write(path, lambda f: f.write(text.encode()))
+        with locked(path):                      # another lane may probe another family into the same file
+            probes = json.loads(path.read_text()) if path.is_file() else {}
+            probes[family] = mine
+            text = json.dumps(probes, indent=1) + "\n"
+            atomic_write(path, lambda f: f.write(text.encode()))
         log(f"probe {family} lr {key}: best validation score {mine['scores'][key]:.4f}")
     return probed_rates(path)[family]
 
@@ -958,10 +961,10 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
             parameters = sum(p.numel() for p in model.net.parameters())
             provenance = _provenance(cfg, command, wall, steps, parameters) | {
                 "epochs": len(history["epoch"]), "lr": cfg.lr, "schedule": cfg.schedule, "patience": cfg.patience}
-            # read again just before writing: another lane may have added its seeds meanwhile
-            done = [r for r in (load_results(path) if path.is_file() else []) if r.seed != seed]
-            done += [result_row(name, split, s, latent_size(model), **provenance) for split, s in scores.items()]
-            save_results(path, sorted(done, key=lambda r: r.seed))
+            with locked(path):                  # read again: another lane may have added its seeds meanwhile
+                done = [r for r in (load_results(path) if path.is_file() else []) if r.seed != seed]
+                done += [result_row(name, split, s, latent_size(model), **provenance) for split, s in scores.items()]
+                save_results(path, sorted(done, key=lambda r: r.seed))
             log(f"{name} seed {seed}: scored -> {path}")
         rows += load_results(path)
     save_results(out / "results", load_sweep(out)[0])          # every network's rows so far, this call's or not

@@ -138,3 +138,8 @@ def test_the_flags_of_a_config_with_a_bool_setting_read_back_as_it(tmp_path):
     parser = argparse.ArgumentParser()
     _add_config_options(parser)
     assert _config_from(parser.parse_args(" ".join(flags).split())) == cfg
+
+
+def test_probe_takes_families_and_names_a_wrong_one(capsys):
+    status, err = cli_failure(["evaluate", "--probe", "--models", "dsm-gamma0.4"], capsys)
+    assert status == 2 and "--models with --probe names network families" in err and "['dsm-gamma0.4']" in err

@@ -25,3 +25,20 @@ def test_atomic_savez_round_trips_and_creates_folders(tmp_path):
     with np.load(path) as data:
         np.testing.assert_array_equal(data["x"], np.arange(5))
         np.testing.assert_array_equal(data["y"], np.eye(2))
+
+
+def test_locked_keeps_a_second_process_out_until_released(tmp_path):
+    import subprocess
+    import sys
+
+    from dsm_lite._io import locked
+    probe = ("import fcntl, sys; f = open(sys.argv[1], 'a')\n"
+             "try:\n    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)\nexcept BlockingIOError:\n    sys.exit(3)\n")
+    lock = tmp_path / "results.json.lock"                 # beside the file it guards
+
+    def other():
+        return subprocess.run([sys.executable, "-c", probe, str(lock)]).returncode
+
+    with locked(tmp_path / "results.json"):
+        assert lock.is_file() and other() == 3
+    assert other() == 0
