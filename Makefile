@@ -51,8 +51,8 @@ bench: install
 # resumes where it stopped and writes each result file as soon as its run is scored, so the target
 # can be started again after an interruption. Two lanes of one thread each where the work allows.
 FIT_A := vgae-constant vgae-onecycle-3e-3 vgae-onecycle-identity vgae-onecycle-seed1 vgae-onecycle-mix \
-         vgae-onecycle-1e-2 vgae-onecycle-batch8 vgae-onecycle-latent16 vgae-onecycle-kl0
-FIT_B := vgae-onecycle dsm-onecycle dsm-constant vgae-onecycle-sigma vgae-onecycle-float64
+         vgae-onecycle-1e-2 vgae-onecycle-batch8 vgae-onecycle-latent16 vgae-onecycle-kl0 vgae-onecycle-float64
+FIT_B := vgae-onecycle dsm-onecycle dsm-constant vgae-onecycle-sigma dsm-onecycle-identity
 PROBES := results/comparison/expressions/probes.json
 PROBE := $(BIN)/dsm-lite evaluate --probe --protocol expressions --threads 1
 SWEEP := $(BIN)/dsm-lite evaluate --all --threads 1 --rates-from $(PROBES)

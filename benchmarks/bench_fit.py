@@ -81,6 +81,8 @@ ROWS = {
     "vgae-onecycle-float64": Row("baseline", ONECYCLE, dtype="float64", against="vgae-onecycle", change="float64"),
     "dsm-constant": Row("dsm", CONSTANT, change="constant lr 1e-3"),
     "dsm-onecycle": Row("dsm", ONECYCLE, against="dsm-constant", change="one-cycle, peak 1e-3"),
+    "dsm-onecycle-identity": Row("dsm", dict(ONECYCLE, residual="identity"), against="dsm-onecycle",
+                                 change="identity residuals at the latent level (FCMA's)"),
 }
 
 
