@@ -64,9 +64,6 @@ def encode(model: MeshModel, P, aligned: bool = True):
     One code or a batch: every function of this module that takes codes takes either, as
     :func:`encode` returns them for one mesh or a stack, and answers in kind.
     """
-    if np.iscomplexobj(P):
-        # validate_vertices refuses it too, but without naming the dtype
-        raise ValueError(f"P must be real, got a {np.asarray(P).dtype} array of shape {np.shape(P)}")
     P = validate_vertices(P, "P")
     single = P.ndim == 2
     P = P[None] if single else P

@@ -75,7 +75,7 @@ def check_finite(X: np.ndarray, name: str) -> np.ndarray:
 def as_real_array(X, name: str) -> np.ndarray:
     """``X`` as a float64 array, or a ValueError naming ``name`` if it is complex or not numeric."""
     if np.iscomplexobj(X):
-        raise ValueError(f"{name} must be real, got a complex array of shape {np.shape(X)}")
+        raise ValueError(f"{name} must be real, got a complex array ({np.asarray(X).dtype}) of shape {np.shape(X)}")
     try:
         return np.asarray(X, dtype=np.float64)
     except (TypeError, ValueError) as err:

@@ -86,6 +86,7 @@ def test_band_directions_are_orthonormal_and_ordered_by_variance(model, test_mes
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::dsm_lite.editing.CodeRangeWarning")   # unit edits of a tiny model's codes
 def test_a_band_edit_moves_only_that_band_s_code(model, test_meshes):
     from dsm_lite.editing import edit_band, latent_unit
     m, _ = model
@@ -375,9 +376,9 @@ def test_encode_refuses_an_empty_stack_and_complex_input(model, test_meshes):
     _, test = test_meshes
     with pytest.raises(ValueError, match=r"no meshes to encode: P has shape \(0, 600, 3\)"):
         encode(m, test[:0])
-    with pytest.raises(ValueError, match=r"P must be real, got a complex128 array of shape \(4, 600, 3\)"):
+    with pytest.raises(ValueError, match=r"P must be real, got a complex array \(complex128\) of shape \(4, 600, 3\)"):
         encode(m, test + 1e-3j)
-    with pytest.raises(ValueError, match=r"P must be real, got a complex64 array of shape \(600, 3\)"):
+    with pytest.raises(ValueError, match=r"P must be real, got a complex array \(complex64\) of shape \(600, 3\)"):
         encode(m, test[0].astype(np.complex64))
 
 

@@ -419,7 +419,7 @@ def test_wrong_signal_shape_is_named(shape, patch_basis):
 
 
 def test_complex_and_non_finite_signals_are_refused(patch_basis):
-    with pytest.raises(ValueError, match=r"P must be real, got a complex array of shape \(784, 3\)"):
+    with pytest.raises(ValueError, match=r"P must be real, got a complex array \(complex128\) of shape \(784, 3\)"):
         patch_basis.split(np.zeros((784, 3)) + 1j)
     P = np.zeros((2, 784, 3))
     P[1, 9, 2] = np.nan
