@@ -74,7 +74,7 @@ def part_training(root, sizes, device, nproc):
         if not (store / "manifest.json").is_file():
             shutil.rmtree(store, ignore_errors=True)
             rc, seconds, peak, out = measured(dsm_lite("features", "--data", folder, "--features", store,
-                                                       "--split", 1, 0, 0, "--workers", 2, "--quiet"))
+                                                       "--split", 1, 0, 0, "--workers", 2, "--chunk", 8, "--quiet"))
             assert rc == 0, out
             print(f"{n} vertices: feature store of 32 meshes in {seconds:.0f} s, peak {peak:.0f} MB", flush=True)
         result = {"n": n}
