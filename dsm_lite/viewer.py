@@ -714,7 +714,8 @@ class BandEditor:
         self.viewer = MeshViewer(np.stack([editor.positions(), editor.reconstruction()]), editor.model.faces,
                                  **viewer_kwargs)
         self.viewer.update(scalars=editor.change(raw=True), index=0)
-        self.colour_bar = widgets.HTML(_colour_bar(self.viewer.cmap, self.viewer.clim, CHANGE_LABEL))
+        self._bar_clim = self.viewer.clim
+        self.colour_bar = widgets.HTML(_colour_bar(self.viewer.cmap, self._bar_clim, CHANGE_LABEL))
         self.log = widgets.Output()
         heading = "<b>{} band</b> ({}): standard deviations along principal directions 1-{}"
         columns = [widgets.VBox([widgets.HTML(heading.format(band, meaning, k)), panels[band]])
@@ -759,8 +760,9 @@ class BandEditor:
             if both:
                 self.viewer.update(vertices=self.editor.reconstruction(), index=1)
             self.viewer.update(vertices=P, scalars=scalars, index=0)
-            # viewer.clim may have been set since: the bar shows the limits the colours now follow
-            self.colour_bar.value = _colour_bar(self.viewer.cmap, self.viewer.clim, CHANGE_LABEL)
+            if self.viewer.clim != self._bar_clim:      # viewer.clim set since: the bar follows the colours
+                self._bar_clim = self.viewer.clim
+                self.colour_bar.value = _colour_bar(self.viewer.cmap, self.viewer.clim, CHANGE_LABEL)
 
     def _sync(self):
         """Set every widget to the editor's state, with the callbacks held off."""
