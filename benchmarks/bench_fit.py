@@ -58,8 +58,9 @@ class Row:
     change: str = ""
 
 
-CONSTANT = dict(schedule="exponential", lr_decay=0.0, lr=1e-3)
-ONECYCLE = dict(schedule="onecycle", lr=1e-3)
+#: The rows were measured with summed residuals, TrainConfig's default until identity residuals won here.
+CONSTANT = dict(schedule="exponential", lr_decay=0.0, lr=1e-3, residual="sum")
+ONECYCLE = dict(schedule="onecycle", lr=1e-3, residual="sum")
 ROWS = {
     "vgae-constant": Row("baseline", CONSTANT, change="constant lr 1e-3 (the shipped models' recipe, without decay)"),
     "vgae-onecycle": Row("baseline", ONECYCLE, against="vgae-constant", change="one-cycle, peak 1e-3"),

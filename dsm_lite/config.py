@@ -105,7 +105,7 @@ class TrainConfig:
     betas: tuple = _setting((0.9, 0.999), "Adam's betas")
     channels: tuple = _setting(PAPER_CHANNELS, "encoder output channels, the last the latent channels per band")
     n_basis: int = _setting(PAPER_BASIS, "matrices in each layer's weight basis")
-    residual: str = _setting("sum", f"each block's residual branch, one of {RESIDUALS}: 'sum', the activation's "
+    residual: str = _setting("identity", f"each block's residual branch, one of {RESIDUALS}: 'sum', the activation's "
                                     "output plus a learnt pooling of the input (the paper's words); 'mix', the two "
                                     "mixed as sqrt(1/2) each (the reference code's form, r = 1/2); 'identity', "
                                     "'sum' with the input itself as the branch of the latent-level blocks (FCMA's)")
