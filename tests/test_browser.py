@@ -281,9 +281,9 @@ def move_slider(page, label, view, fraction=None, key=None):
 def test_notebook_00_factor_sliders_reshape_the_face_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
     page = lab_page
     with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
-        mean_view, demo = run_project_notebook(page, jupyter_lab, "00_synthetic_faces.ipynb", 2, timeout=180)
-        mean_view.scroll_into_view_if_needed()
-        mean_before = element_pixels(mean_view)
+        template_view, demo = run_project_notebook(page, jupyter_lab, "00_synthetic_faces.ipynb", 2, timeout=180)
+        template_view.scroll_into_view_if_needed()
+        template_before = element_pixels(template_view)
         demo.scroll_into_view_if_needed()
         demo_before = element_pixels(demo)
 
@@ -296,11 +296,11 @@ def test_notebook_00_factor_sliders_reshape_the_face_in_jupyterlab(jupyter_lab, 
             "the face to be drawn wider after raising face_width",
         )
         # Scrolled back into view, the canvas may need a frame to redraw; then it must be as before.
-        mean_view.scroll_into_view_if_needed()
+        template_view.scroll_into_view_if_needed()
         poll(
-            lambda: changed_fraction(mean_before, element_pixels(mean_view)) < 0.005,
+            lambda: changed_fraction(template_before, element_pixels(template_view)) < 0.005,
             20,
-            "the mean-face view to show the unchanged mean face",
+            "the template view to show the unchanged template face",
         )
 
 
