@@ -316,35 +316,60 @@ def load_history(source) -> dict:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-def plot_history(source, ax=None, title=None):
-    """Plot training and validation L1 per epoch (log scale); ``source`` as in :func:`load_history`.
+def plot_history(source, fig=None, title=None):
+    """Training and validation L1 per epoch, one panel per band, on log scales.
 
-    Without ``ax``, a run directory's plot is saved as its ``losses.png``.
+    The bands' L1s are in different units (the low band's in aligned coordinates, the high band's
+    in raw DR, say), so each has its own axis. A dotted line marks the epoch of the lowest
+    validation score, the one ``best.pt`` keeps (:func:`dsm_lite.train.train`).
+
+    Parameters
+    ----------
+    source : run folder, checkpoint or MeshModel
+        As in :func:`load_history`.
+    fig : matplotlib Figure or SubFigure, optional
+        Where to draw. Without it a new figure is made, and a run folder's is saved as its
+        ``losses.png``.
+    title : str, optional
+        The figure's title (default: a run's folder name).
+
+    Returns
+    -------
+    axes : list of matplotlib Axes
+        One per band (one for a whole-mesh network).
+
+    Used in: ``04_vgae_training.ipynb``.
     """
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
     h = load_history(source)
-    own = ax is None
+    bands = [key[len("train_l1"):] for key in h if key.startswith("train_l1")]   # "_low", "_high" or ""
+    own = fig is None
     if own:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-    bands = []                                      # one colour per band, solid training, dashed validation
-    for key in h:
-        if "_l1" in key:
-            band = key.split("_l1", 1)[1]
-            bands += [band] if band not in bands else []
-            style = "-" if key.startswith("train") else "--"
-            ax.plot(h["epoch"], h[key], style, color=f"C{bands.index(band)}", label=key.replace("_", " "))
-    ax.set_yscale("log")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("L1 (de-normalised units)")
-    ax.legend(fontsize=8)
+        fig = plt.figure(figsize=(3.6 * len(bands) + 0.6, 3.3), layout="constrained")
+    axes = list(fig.subplots(1, len(bands), squeeze=False, gridspec_kw=dict(wspace=0.3))[0])
+    if isinstance(source, MeshModel) and "epoch" in (getattr(source, "info", None) or {}):
+        best = int(source.info["epoch"])            # runs older than the score recorded only this
+    else:
+        best = int(h["epoch"][np.argmin(h["score"])]) if "score" in h else None
+    for ax, band in zip(axes, bands):
+        ax.plot(h["epoch"], h[f"train_l1{band}"], "-", color="C0", label="training")
+        ax.plot(h["epoch"], h[f"val_l1{band}"], "--", color="C1", label="validation")
+        if best is not None:
+            ax.axvline(best, color="0.5", lw=0.8, ls=":", label=f"kept (epoch {best})")
+        ax.set_yscale("log")
+        ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("epoch")
+        ax.set_title(f"{band[1:]} band" if band else "whole mesh", fontsize=9)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("L1 of the de-normalised features")
     if title is None:
         title = "" if isinstance(source, MeshModel) else Path(source).stem
-    ax.set_title(title)
+    fig.suptitle(title, fontsize=10)
     if own and not isinstance(source, MeshModel) and Path(source).is_dir():
-        fig.tight_layout()
         fig.savefig(Path(source) / "losses.png", dpi=110)
         plt.close(fig)
-    return ax
+    return axes
 
 
 # --------------------------------------------------------------------------------------------

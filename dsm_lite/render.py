@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from dsm_lite._checks import check_int
 from dsm_lite.mesh import face_normals, validate_faces, validate_vertices, vertex_normals
 
-__all__ = ["VIEWS", "view_rotation", "shade", "render_mesh", "render_grid", "snapshot"]
+__all__ = ["VIEWS", "view_rotation", "shade", "render_mesh", "render_grid", "render_pipeline", "snapshot"]
 
 #: Named views as (elevation, azimuth) in degrees.  The camera sits on the unit vector
 #: (sin az cos el, sin el, cos az cos el) and looks at the origin with +y up, so "front" looks
@@ -398,6 +398,117 @@ def render_grid(
     if colorbar and scalars is not None:
         mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
         fig.colorbar(mappable, ax=axes.ravel().tolist(), shrink=0.6)
+    return fig
+
+
+
+def _arrow(fig, start, end, label=None, offset=(0.0, 0.012), **kwargs):
+    """A labelled arrow between two points in figure coordinates."""
+    from matplotlib.patches import FancyArrowPatch
+
+    style = dict(arrowstyle="-|>", mutation_scale=12, color="0.35", lw=1.2, transform=fig.transFigure)
+    fig.add_artist(FancyArrowPatch(start, end, **{**style, **kwargs}))
+    if label:
+        x, y = 0.5 * (start[0] + end[0]) + offset[0], 0.5 * (start[1] + end[1]) + offset[1]
+        fig.text(x, y, label, ha="center", va="bottom", fontsize=8, color="0.25")
+
+
+def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_size=2.1) -> Figure:
+    """Deep Spectral Meshes in one picture, drawn from real data.
+
+    A face, its two band meshes, their features (one channel each), the two codes, the two
+    decoded bands and the face they are assembled into, joined by labelled arrows. The bands
+    of ``rebuilt`` are drawn as the decoded bands: since :math:`X^2 = X`, the low band of
+    :math:`P' = X P'_\\text{low} + (I - X) P'_\\text{high}` is the decoded low band's projection,
+    and its high band the decoded high band's.
+
+    Parameters
+    ----------
+    pipeline : BandPipeline
+        The fitted pipeline (mean, basis, representations): ``split`` and ``encode`` are used.
+    face : (n, 3) float array
+        An aligned face.
+    rebuilt : (n, 3) float array
+        Its reconstruction (for instance ``MeshModel.reconstruct``).
+    codes : (z_low, z_high), each (n_latent, c) float array
+        Its two codes (``MeshModel.encode``), drawn as images, each on its own symmetric colour scale.
+    exaggerate : float
+        The high bands are drawn as the mean plus this multiple of their deviation from it.
+    panel_size : float
+        Width of one mesh panel in inches.
+
+    Returns
+    -------
+    fig : matplotlib Figure
+
+    Used in: ``04_vgae_training.ipynb``, ``08_what_we_learned.ipynb``.
+    """
+    n = pipeline.n_vertices
+    face, rebuilt = (validate_vertices(M) for M in (face, rebuilt))
+    for name, M in (("face", face), ("rebuilt", rebuilt)):
+        if M.shape != (n, 3):
+            raise ValueError(f"{name} must be one mesh of shape ({n}, 3), got {M.shape}")
+    if len(codes) != 2:
+        raise ValueError(f"codes must be a pair (z_low, z_high), got {len(codes)} arrays")
+    codes = [np.asarray(z, dtype=np.float64) for z in codes]
+    if codes[0].ndim != 2 or codes[0].shape != codes[1].shape or not all(np.isfinite(z).all() for z in codes):
+        raise ValueError(f"codes must be two finite (n_latent, c) arrays of one shape, got shapes "
+                         f"{[z.shape for z in codes]}")
+    if not (np.isscalar(exaggerate) and exaggerate > 0):
+        raise ValueError(f"exaggerate must be a positive number, got {exaggerate!r}")
+
+    F, mean = pipeline.faces, pipeline.mean
+    bands, decoded = pipeline.split(face), pipeline.split(rebuilt)
+    F_low, F_high = pipeline.encode(face)
+    lift = lambda band, i: band if i == 0 else mean + exaggerate * (band - mean)
+    C = face @ view_rotation("front").T
+    span = 0.5 * (C[:, :2].max(axis=0) - C[:, :2].min(axis=0)).max() * 1.06
+
+    widths = [1.25, 1.0, 1.0, 0.75, 1.0, 1.25]
+    fig = plt.figure(figsize=(panel_size * sum(widths) * 1.25, panel_size * 2.35))
+    grid = fig.add_gridspec(2, 6, width_ratios=widths, left=0.01, right=0.99, bottom=0.02, top=0.86,
+                            wspace=0.35, hspace=0.3)
+    face_ax = render_mesh(face, F, ax=fig.add_subplot(grid[:, 0]), span=span, title="a face $P$")
+    rebuilt_ax = render_mesh(rebuilt, F, ax=fig.add_subplot(grid[:, 5]), span=span, title="rebuilt $P'$")
+    features = [(F_low[:, 2], "$F_\\mathrm{low}$: standardised $z$"),
+                (F_high[:, 0], "$F_\\mathrm{high}$: DR, $\\log R$ x")]
+    names = ["low", "high"]
+    rows = []
+    for i in range(2):
+        deviation = "" if i == 0 else f", deviation ×{exaggerate:g}"
+        band_ax = render_mesh(lift(bands[i], i), F, ax=fig.add_subplot(grid[i, 1]), span=span,
+                              title=f"{names[i]} band{deviation}")
+        values, title = features[i]
+        top = float(np.percentile(np.abs(values), 99)) or 1.0
+        feature_ax = render_mesh(mean, F, ax=fig.add_subplot(grid[i, 2]), span=span, scalars=values,
+                                 cmap="RdBu_r", clim=(-top, top), title=title)
+        code_ax = fig.add_subplot(grid[i, 3])
+        limit = float(np.abs(codes[i]).max()) or 1.0
+        code_ax.imshow(codes[i], cmap="PuOr_r", vmin=-limit, vmax=limit)
+        code_ax.set_title(f"$z_\\mathrm{{{names[i]}}}$: {codes[i].shape[0]} × {codes[i].shape[1]}", fontsize=9)
+        code_ax.set_xticks([]); code_ax.set_yticks([])
+        out_ax = render_mesh(lift(decoded[i], i), F, ax=fig.add_subplot(grid[i, 4]), span=span,
+                             title=f"decoded {names[i]} band")
+        rows.append([ax.get_position() for ax in (band_ax, feature_ax, code_ax, out_ax)])
+
+    left_col, right_col = face_ax.get_position(), rebuilt_ax.get_position()
+    for i, (b, f_ax, c, o) in enumerate(rows):
+        y = 0.5 * (b.y0 + b.y1)
+        _arrow(fig, (left_col.x1, 0.5 * (left_col.y0 + left_col.y1)), (b.x0, y),
+               "$X\\hat P$" if i == 0 else "$(I - X)\\hat P$", offset=(0.0, 0.02 if i == 0 else -0.05))
+        _arrow(fig, (b.x1, y), (f_ax.x0, y), "standardise" if i == 0 else "DR, normalise")
+        _arrow(fig, (f_ax.x1, y), (c.x0, y), f"$E_\\mathrm{{{names[i]}}}$")
+        _arrow(fig, (c.x1, y), (o.x0, y), f"$D_\\mathrm{{{names[i]}}}$")
+        _arrow(fig, (o.x1, y), (right_col.x0, 0.5 * (right_col.y0 + right_col.y1)),
+               "$X P'_\\mathrm{low}$" if i == 0 else "$(I - X) P'_\\mathrm{high}$",
+               offset=(0.0, 0.02 if i == 0 else -0.05))
+    top_code, bottom_code = rows[0][2], rows[1][2]
+    x = top_code.x1 + 0.012
+    _arrow(fig, (x, top_code.y0), (x, bottom_code.y1), arrowstyle="<|-|>")
+    fig.text(x + 0.006, 0.5 * (top_code.y0 + bottom_code.y1), "each decoder\nreads both\ncodes (γ)",
+             ha="left", va="center", fontsize=7.5, color="0.25")
+    fig.suptitle("Deep Spectral Meshes: split a face into two bands, learn each band's features with its "
+                 "own VGAE, assemble the decoded bands", fontsize=10)
     return fig
 
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from dsm_lite.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, RUN_LOCK, RUN_MARKER, CheckpointError,
-                                 claim_run, load_checkpoint, save_checkpoint)
+                                 claim_run, load_checkpoint, plot_history, save_checkpoint)
 
 
 def small_state():
@@ -188,3 +188,15 @@ def test_a_failed_start_in_a_new_folder_leaves_no_folder(tmp_path):
             (tmp_path / "written" / "history.csv").write_text("epoch\n")
             1 / 0
     assert (tmp_path / "written" / "history.csv").is_file()
+
+
+def test_a_whole_mesh_history_plots_in_one_panel_saved_beside_the_run(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    val = [3, 2, 1.5, 1.8]                                      # the lowest at epoch 2
+    rows = "epoch,lr,train_whole,train_l1,train_kl,val_l1,seconds,score\n" + "".join(
+        f"{e},0.001,{1 / (e + 1)},{1 / (e + 1)},0.1,{v},1.0,{v / 4}\n" for e, v in enumerate(val))
+    (tmp_path / "history.csv").write_text(rows)
+    (axes,) = plot_history(tmp_path)
+    assert axes.get_title() == "whole mesh" and axes.lines[2].get_xdata()[0] == 2   # the kept epoch
+    assert (tmp_path / "losses.png").stat().st_size > 1000

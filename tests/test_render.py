@@ -14,7 +14,10 @@ from matplotlib.collections import PolyCollection
 from scipy.spatial import Delaunay
 from scipy.spatial.transform import Rotation
 
-from dsm_lite.render import BACKSIDE, VIEWS, render_grid, render_mesh, snapshot, view_rotation
+from dsm_lite.datasets import synthetic_faces
+from dsm_lite.features import BandPipeline
+from dsm_lite.mesh import align
+from dsm_lite.render import BACKSIDE, VIEWS, render_grid, render_mesh, render_pipeline, snapshot, view_rotation
 from dsm_lite.synthetic import SyntheticFaceModel
 
 
@@ -223,3 +226,55 @@ def test_zoomed_render_stays_inside_its_axes(face):
     assert inside.all()  # the close-up is covered by the face ...
     image[50:150, 50:150] = 1.0
     assert not foreground(image).any()  # ... and nothing spills over the axes' edges
+
+
+@pytest.fixture(scope="module")
+def pipeline_case():
+    """A pipeline fitted on 12 small faces, a held-out face, a stand-in reconstruction, two codes."""
+    ds = synthetic_faces(n_meshes=15, n_expressions=1, n_vertices=600, seed=0)
+    P, _ = align(ds.vertices)
+    pipe = BandPipeline.fit(P[:12], ds.faces, k=20, refine=0)
+    rng = np.random.default_rng(0)
+    rebuilt = P[12] + 1e-3 * rng.standard_normal(P[12].shape)
+    codes = rng.standard_normal((8, 4)), 0.01 * rng.standard_normal((8, 4))
+    return pipe, P[12], rebuilt, codes
+
+
+def test_render_pipeline_draws_the_bands_features_and_codes_it_is_given(pipeline_case):
+    pipe, face, rebuilt, codes = pipeline_case
+    fig = render_pipeline(pipe, face, rebuilt, codes, exaggerate=5)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert len(fig.axes) == 10 and titles[0] == "a face $P$" and titles[1] == "rebuilt $P'$"
+    assert "high band, deviation ×5" in titles and "decoded low band" in titles
+    images = [ax.images[0] for ax in fig.axes if ax.images]
+    assert len(images) == 2
+    for image, z in zip(images, codes):                     # each code as drawn, on its own symmetric scale
+        assert np.array_equal(image.get_array(), z) and np.isclose(image.norm.vmax, np.abs(z).max())
+        assert image.norm.vmin == -image.norm.vmax
+    # every mesh panel draws the mesh it names: the high bands exaggerated about the mean
+    (low, high), (low_out, high_out) = pipe.split(face), pipe.split(rebuilt)
+    lift = lambda band: pipe.mean + 5 * (band - pipe.mean)
+    expected = {"a face $P$": face, "rebuilt $P'$": rebuilt, "low band": low, "high band, deviation ×5": lift(high),
+                "decoded low band": low_out, "decoded high band": lift(high_out),
+                "$F_\\mathrm{low}$: standardised $z$": pipe.mean}
+    for title, V in expected.items():
+        drawn = fig.axes[titles.index(title)].collections[-1]._triangles.reshape(-1, 2)
+        np.testing.assert_allclose([drawn.min(axis=0), drawn.max(axis=0)],
+                                   [V[:, :2].min(axis=0), V[:, :2].max(axis=0)], atol=1e-12)
+    assert sum(isinstance(a, matplotlib.patches.FancyArrowPatch) for a in fig.artists) == 11
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(face=np.zeros((10, 3))), "face must be one mesh of shape"),
+    (dict(rebuilt=np.zeros((2, 600, 3))), "rebuilt must be one mesh of shape"),
+    (dict(codes=(np.zeros((8, 4)),)), "codes must be a pair"),
+    (dict(codes=(np.zeros((8, 4)), np.zeros((8, 3)))), "codes must be two finite"),
+    (dict(codes=(np.zeros((8, 4)), np.full((8, 4), np.nan))), "codes must be two finite"),
+    (dict(exaggerate=0), "exaggerate must be a positive number"),
+])
+def test_render_pipeline_rejects_bad_input(pipeline_case, change, match):
+    pipe, face, rebuilt, codes = pipeline_case
+    kwargs = dict(face=face, rebuilt=rebuilt, codes=codes) | change
+    exaggerate = kwargs.pop("exaggerate", 10.0)
+    with pytest.raises(ValueError, match=match):
+        render_pipeline(pipe, kwargs["face"], kwargs["rebuilt"], kwargs["codes"], exaggerate=exaggerate)

@@ -290,8 +290,16 @@ def test_a_loaded_model_carries_its_history_and_plots_it(run):
         assert other.keys() == from_csv.keys()
         for key in from_csv:
             np.testing.assert_allclose(other[key], from_csv[key], rtol=1e-12)
-    ax = plot_history(loaded, title="shipped")
-    assert ax.get_title() == "shipped" and len(ax.lines) == 4     # train and val L1 of both bands
+    history = load_history(loaded)
+    axes = plot_history(loaded, title="shipped")
+    assert axes[0].figure._suptitle.get_text() == "shipped"
+    assert [ax.get_title() for ax in axes] == ["low band", "high band"]
+    kept = int(history["epoch"][np.argmin(history["score"])])
+    for ax, band in zip(axes, ("low", "high")):                  # each band on its own axis, in its own units
+        train_line, val_line, kept_line = ax.lines
+        np.testing.assert_array_equal(train_line.get_ydata(), history[f"train_l1_{band}"])
+        np.testing.assert_array_equal(val_line.get_ydata(), history[f"val_l1_{band}"])
+        assert list(kept_line.get_xdata()) == [kept, kept] and kept == loaded.info["epoch"]
     with pytest.raises(ValueError, match="no training history"):
         load_history(MeshModel(loaded.net, loaded.pipeline, loaded.alignment, loaded.representation, loaded.config))
 
