@@ -50,7 +50,7 @@ __all__ = ["Score", "score", "within_noise", "linear_references",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
-           "probed_rates", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS",
+           "probed_rates", "next_probe_rate", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS", "PROBE_BRACKET",
            "PEOPLE_SIZES", "people_curve", "plot_people_curve", "protocols_markdown"]
 
 __getattr__ = renamed(__name__, {
@@ -742,6 +742,8 @@ EVALUATION_MODELS = {
 EVALUATION_EPOCHS, EVALUATION_PATIENCE = 30, 10
 #: The learning rates each family probes (``dsm-lite evaluate --probe``), and the probes' epochs.
 PROBE_RATES, PROBE_EPOCHS = (5e-4, 1e-3, 2e-3), 6
+#: The most rates a probe adds beyond either end of its grid to bracket the best one.
+PROBE_BRACKET = 2
 
 #: The data sets of a comparison: the bundled one, five expressions of each of 200 people, and the
 #: paper's protocol ("only the shapes with a neutral expression are used"), one neutral face of each
@@ -795,18 +797,41 @@ def _provenance(cfg, command, wall, steps=0, parameters=0):
             "parameters": int(parameters)}
 
 
-def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PROBE_EPOCHS,
-                         protocol: str = "expressions", threads: int = 2, config=None, progress: bool = False,
-                         log=print) -> float:
-    """A network family's learning rate: the one of ``lrs`` whose short run scores best on validation.
+def next_probe_rate(scores: dict, grid, bracket: int = PROBE_BRACKET):
+    """The rate to probe next so that the best one is bracketed, or None.
 
-    Each rate trains the family's network (:data:`EVALUATION_MODELS`) for ``epochs`` epochs on the
-    ``protocol``'s data set in ``out/probes/FAMILY-lrRATE`` (resumed if there), with the shared
-    settings ``config`` (the default schedule, over the probe's epochs, and no patience); the
-    score is the run's best validation score (:func:`dsm_lite.train.train`'s model selection). The
-    scores go to ``out/probes.json`` as each run finishes (a rate scored there is not run again),
-    and the best rate is returned. A short probe favours fast rates over ones that would win in a
-    long run, which the long run's schedule (a one-cycle warm-up and fall) tempers.
+    ``scores`` maps each probed rate to its score (``inf`` where it diverged), ``grid`` is the
+    rates asked for. Where the best rate (the lower one on a tie) is the highest probed, the next
+    is twice it; where it is the lowest, half it; at most ``bracket`` rates outside the grid's
+    range are probed in all. With fewer than two rates there is no edge to move past.
+    """
+    lo, hi = min(grid), max(grid)
+    outside = sum(1 for lr in scores if not lo * (1 - 1e-9) <= lr <= hi * (1 + 1e-9))
+    if len(scores) < 2 or outside >= bracket:
+        return None
+    rates = sorted(scores)
+    best = min(rates, key=lambda lr: (scores[lr], lr))
+    if best == rates[-1]:
+        return 2 * best
+    if best == rates[0]:
+        return best / 2
+    return None
+
+
+def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PROBE_EPOCHS,
+                         protocol: str = "expressions", threads: int = 2, config=None, bracket: int = PROBE_BRACKET,
+                         progress: bool = False, log=print) -> float:
+    """A network family's learning rate: the one whose short run scores best on validation.
+
+    Each rate of ``lrs`` trains the family's network (:data:`EVALUATION_MODELS`) for ``epochs``
+    epochs on the ``protocol``'s data set in ``out/probes/FAMILY-lrRATE`` (resumed if there), with
+    the shared settings ``config`` (the default schedule, over the probe's epochs, and no
+    patience); the score is the run's best validation score (:func:`dsm_lite.train.train`'s model
+    selection). Where the best rate lies at an end of the rates probed, the grid is extended past
+    it (:func:`next_probe_rate`, at most ``bracket`` rates), so that the rate chosen is a minimum,
+    not an edge. The scores go to ``out/probes.json`` as each run finishes (a rate scored there is
+    not run again), and the best rate is returned. A short probe favours fast rates over ones that
+    would win in a long run, which the long run's schedule (a one-cycle warm-up and fall) tempers.
     """
     import time
 
@@ -824,25 +849,32 @@ def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PRO
     mine = probes.setdefault(family, {"epochs": int(epochs), "scores": {}, "seconds": {}})
     if mine["epochs"] != int(epochs):
         raise ValueError(f"{path} probed {family} over {mine['epochs']} epochs, not {epochs}; remove its entry to probe again")
-    for lr in lrs:
-        key = f"{lr:g}"
-        if key in mine["scores"]:
-            continue
-        cfg = _config(family, epochs, n_meshes, threads, {**shared, "lr": lr})
-        run = out / "probes" / f"{family}-lr{key}"
-        start = time.perf_counter()
-        try:
-            train(cfg, run, resume=True, progress=progress, log=log)
-            mine["scores"][key] = float(np.min(load_history(run)["score"]))
-        except FloatingPointError:
-            mine["scores"][key] = math.inf                 # diverged: the rate is too high
-        mine["seconds"][key] = round(time.perf_counter() - start, 1)
-        with locked(path):                      # another lane may probe another family into the same file
-            probes = json.loads(path.read_text()) if path.is_file() else {}
-            probes[family] = mine
-            text = json.dumps(probes, indent=1) + "\n"
-            atomic_write(path, lambda f: f.write(text.encode()))
-        log(f"probe {family} lr {key}: best validation score {mine['scores'][key]:.4f}")
+    rates = list(lrs)
+    while True:
+        for lr in rates:
+            key = f"{lr:g}"
+            if key in mine["scores"]:
+                continue
+            cfg = _config(family, epochs, n_meshes, threads, {**shared, "lr": lr})
+            run = out / "probes" / f"{family}-lr{key}"
+            start = time.perf_counter()
+            try:
+                train(cfg, run, resume=True, progress=progress, log=log)
+                mine["scores"][key] = float(np.min(load_history(run)["score"]))
+            except FloatingPointError:
+                mine["scores"][key] = math.inf                 # diverged: the rate is too high
+            mine["seconds"][key] = round(time.perf_counter() - start, 1)
+            with locked(path):                      # another lane may probe another family into the same file
+                probes = json.loads(path.read_text()) if path.is_file() else {}
+                probes[family] = mine
+                text = json.dumps(probes, indent=1) + "\n"
+                atomic_write(path, lambda f: f.write(text.encode()))
+            log(f"probe {family} lr {key}: best validation score {mine['scores'][key]:.4f}")
+        extra = next_probe_rate({float(k): v for k, v in mine["scores"].items()}, lrs, bracket)
+        if extra is None:
+            break
+        log(f"probe {family}: the best rate so far is an end of the rates probed; probing lr {extra:g}")
+        rates = [extra]
     return probed_rates(path)[family]
 
 

@@ -271,12 +271,37 @@ def load_model_net(run):
     return load_model(run / "best.pt").net.parameters()
 
 
+def test_the_next_probe_rate_moves_past_an_end_of_the_grid_until_the_best_is_inside():
+    from dsm_lite.evaluation import next_probe_rate
+    grid, inf = (5e-4, 1e-3, 2e-3), float("inf")
+    assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6}, grid) == 4e-3          # still falling: go up
+    assert next_probe_rate({5e-4: 0.4, 1e-3: 0.5, 2e-3: 0.6}, grid) == 2.5e-4        # still rising: go down
+    assert next_probe_rate({5e-4: 0.8, 1e-3: 0.5, 2e-3: 0.6}, grid) is None          # a minimum inside
+    assert next_probe_rate({5e-4: inf, 1e-3: inf, 2e-3: inf}, grid) == 2.5e-4        # all diverged: go down
+    assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6, 4e-3: inf}, grid) is None   # 4e-3 diverged: 2e-3 it is
+    assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6, 4e-3: 0.5}, grid) == 8e-3
+    assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6, 4e-3: 0.5, 8e-3: 0.4}, grid) is None  # two added: enough
+    assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6}, grid, bracket=0) is None
+    assert next_probe_rate({1e-3: 0.5}, (1e-3,)) is None                             # one rate has no ends
+
+
+@pytest.mark.slow
+def test_a_probe_extends_its_grid_past_a_best_end_once_per_bracket_and_no_further(tmp_path):
+    from dsm_lite.evaluation import probe_learning_rates
+    kw = dict(epochs=2, threads=1, config=TINY | {"n_meshes": 20}, bracket=1, log=lambda *a: None)
+    best = probe_learning_rates(tmp_path, "vgae-dr", [1e-3, 1e4], **kw)      # 1e4 diverges: 1e-3 is the low end
+    scores = json.loads((tmp_path / "probes.json").read_text())["vgae-dr"]["scores"]
+    assert set(scores) == {"0.001", "10000", "0.0005"} and best in (1e-3, 5e-4)
+    assert probe_learning_rates(tmp_path, "vgae-dr", [1e-3, 1e4], **kw) == best   # nothing more to run
+    assert set(json.loads((tmp_path / "probes.json").read_text())["vgae-dr"]["scores"]) == set(scores)
+
+
 @pytest.mark.slow
 def test_a_probe_picks_the_rate_with_the_best_validation_score_and_records_each(tmp_path):
     from dsm_lite.checkpoint import load_history
     from dsm_lite.evaluation import probe_learning_rates
     from dsm_lite.evaluation import probed_rates, run_evaluation
-    kw = dict(epochs=2, threads=1, config=TINY | {"n_meshes": 20}, log=lambda *a: None)
+    kw = dict(epochs=2, threads=1, config=TINY | {"n_meshes": 20}, bracket=0, log=lambda *a: None)
     best = probe_learning_rates(tmp_path, "vgae-dr", [1e-3, 1e4], **kw)      # 1e4 diverges at once
     probes = json.loads((tmp_path / "probes.json").read_text())["vgae-dr"]
     assert probes["scores"]["10000"] == float("inf") and best == 1e-3
