@@ -51,6 +51,7 @@ __all__ = ["Score", "score", "within_noise", "linear_references",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
            "probed_rates", "next_probe_rate", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS", "PROBE_BRACKET",
+           "MAX_HALVINGS",
            "PEOPLE_SIZES", "people_curve", "plot_people_curve", "protocols_markdown"]
 
 __getattr__ = renamed(__name__, {
@@ -426,7 +427,8 @@ class ResultRow:
     before they were; those errors are over the meshes). ``seed`` is the training seed: a network
     trained with several has one row per seed and split. ``epochs`` and ``steps`` are what it
     trained, ``parameters`` its size, ``lr``, ``schedule`` and ``patience`` its recipe (0 and "" for
-    the linear references and rows written before). ``units`` is ``"raw"``: rows written before
+    the linear references and rows written before); ``diverged`` the rates at which its training
+    diverged before it trained at ``lr`` (comma-separated, "" where none). ``units`` is ``"raw"``: rows written before
     the package kept raw values held the paper's units and no ``units`` field, and
     :func:`load_results` refuses them.
     """
@@ -451,6 +453,7 @@ class ResultRow:
     lr: float = 0.0
     schedule: str = ""
     patience: int = 0
+    diverged: str = ""
 
 
 def result_row(model: str, split: str, s: Score, latent_size: int, **provenance) -> ResultRow:
@@ -889,6 +892,35 @@ def probed_rates(path) -> dict:
             for family, p in probes.items()}
 
 
+#: How many times :func:`run_evaluation` halves a network's learning rate after its training diverged.
+MAX_HALVINGS = 2
+#: The file a diverged run leaves in its folder (its error message), so that a resumed sweep goes
+#: straight to the halved rate.
+DIVERGED_FILE = "diverged.txt"
+
+
+def _train_finite(cfg, run, *, progress, log):
+    """Train ``cfg`` in ``run``; where the training diverges (a non-finite loss), train again from
+    the start at half the rate in ``run``'s sibling ``NAME-lrRATE``, at most :data:`MAX_HALVINGS`
+    times. Returns the config that trained, its folder and the rates that diverged."""
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.train import train
+    diverged, base = [], run
+    for _ in range(MAX_HALVINGS + 1):
+        marker = run / DIVERGED_FILE
+        if not marker.is_file():
+            try:
+                train(cfg, run, resume=True, progress=progress, log=log)
+                return cfg, run, diverged
+            except FloatingPointError as error:
+                atomic_write(marker, lambda f: f.write(f"{error}\n".encode()))
+        log(f"{run}: diverged at lr {cfg.lr:g} ({marker.read_text().strip()}); training again at {cfg.lr / 2:g}")
+        diverged.append(cfg.lr)
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "lr": cfg.lr / 2})
+        run = base.with_name(f"{base.name}-lr{cfg.lr:g}")
+    raise FloatingPointError(f"{base}: training diverged at every rate tried ({', '.join(f'{lr:g}' for lr in diverged)})")
+
+
 def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: int = EVALUATION_EPOCHS,
                    threads: int = 2, models=None, splits=("train", "test"), config=None, rates=None,
                    progress: bool = True, log=print) -> list:
@@ -898,6 +930,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
     and, once trained, is scored on ``splits``; its rows go to ``out/NAME.json`` and ``.csv`` and
     its per-mesh scores to ``out/NAME.seedS.scores.npz`` (:func:`load_scores`) at once, and a
     network whose files are there is skipped, so an interrupted sweep continues where it stopped.
+    A network whose training diverges trains again from the start at half the rate (at most
+    :data:`MAX_HALVINGS` times; its rows record the rates that diverged).
     The linear references (:func:`linear_references`) go to ``out/linear.json`` and
     ``out/REFERENCE.scores.npz``. All rows together are written to ``out/results.json`` and ``.csv``.
 
@@ -933,7 +967,7 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
     import time
 
     from dsm_lite.checkpoint import load_history, load_model
-    from dsm_lite.train import prepare_data, train
+    from dsm_lite.train import prepare_data
     out = Path(out)
     shared = {**_protocol_settings(protocol), "patience": EVALUATION_PATIENCE, **dict(config or {})}
     n_meshes = shared.pop("n_meshes")
@@ -976,8 +1010,7 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
         for seed in [s for s in seeds if s not in have or not _scores_path(out, name, s).is_file()]:
             settings = {**shared, "seed": seed} | ({"lr": rates[_family(name)]} if rates else {})
             cfg = _config(name, epochs, n_meshes, threads, settings)
-            run = out / name / f"seed{seed}"
-            train(cfg, run, resume=True, progress=progress, log=log)
+            cfg, run, diverged = _train_finite(cfg, out / name / f"seed{seed}", progress=progress, log=log)
             start = time.perf_counter()
             model = load_model(run / "best.pt")
             data = prepare_data(cfg, model.pipeline, model.representation, features=False)
@@ -992,7 +1025,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
             steps = len(history["epoch"]) * math.ceil(len(data.meshes["train"]) / cfg.batch_size)
             parameters = sum(p.numel() for p in model.net.parameters())
             provenance = _provenance(cfg, command, wall, steps, parameters) | {
-                "epochs": len(history["epoch"]), "lr": cfg.lr, "schedule": cfg.schedule, "patience": cfg.patience}
+                "epochs": len(history["epoch"]), "lr": cfg.lr, "schedule": cfg.schedule, "patience": cfg.patience,
+                "diverged": ",".join(f"{lr:g}" for lr in diverged)}
             with locked(path):                  # read again: another lane may have added its seeds meanwhile
                 done = [r for r in (load_results(path) if path.is_file() else []) if r.seed != seed]
                 done += [result_row(name, split, s, latent_size(model), **provenance) for split, s in scores.items()]
@@ -1031,14 +1065,15 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
     Returns
     -------
     points : list of dict
-        One per size, in order: ``n_meshes``, ``train_people``, ``epochs``, ``best_epoch``,
+        One per size, in order: ``n_meshes``, ``train_people``, ``epochs``, ``best_epoch``, ``lr``
+        and ``diverged`` (the rates it trained at and diverged at first, :func:`run_evaluation`'s rule),
         ``high_l1`` and ``pca_high_l1`` (each ``{"train": ..., "test": ...}``), ``test`` (the
         model's, the mean face's and PCA's mesh L1 and DAME, raw).
     """
     import torch
 
     from dsm_lite.checkpoint import load_history, load_model
-    from dsm_lite.train import prepare_data, train
+    from dsm_lite.train import prepare_data
     out, path = Path(out), Path(out) / "people.json"
     points = {p["n_meshes"]: p for p in (json.loads(path.read_text()) if path.is_file() else [])}
     shared = {**_protocol_settings("neutral"), "patience": EVALUATION_PATIENCE, **dict(config or {})}
@@ -1047,8 +1082,7 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
         if n in points:
             continue
         cfg = _config("dsm", epochs, n, threads, shared)
-        run = out / f"dsm-{n}"
-        train(cfg, run, resume=True, progress=progress, log=log)
+        cfg, run, diverged = _train_finite(cfg, out / f"dsm-{n}", progress=progress, log=log)
         model = load_model(run / "best.pt")
         data = prepare_data(cfg, model.pipeline, model.representation)
         net = model.net
@@ -1068,7 +1102,8 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
                               data.people, splits=["test"])["test"]
         history = load_history(run)
         points[n] = {"n_meshes": n, "train_people": len(data.meshes["train"]), "epochs": len(history["epoch"]),
-                     "best_epoch": int(model.info["epoch"]), "high_l1": high, "pca_high_l1": linear,
+                     "best_epoch": int(model.info["epoch"]), "lr": cfg.lr, "diverged": [float(lr) for lr in diverged],
+                     "high_l1": high, "pca_high_l1": linear,
                      "pca_components": int(pca.n_components),
                      "test": {name: s.summary() for name, s in mesh.items()}}
         text = json.dumps([points[k] for k in sorted(points)], indent=1) + "\n"

@@ -536,3 +536,33 @@ def test_the_cli_prints_every_protocol_s_tables(tmp_path, capsys, monkeypatch):
     assert text == first + "\n" + second
     shutil.rmtree(tmp_path / RESULTS_FOLDERS["neutral"])                  # only the protocols that have results
     assert main(["evaluate", "--tables"]) == 0 and capsys.readouterr().out == first
+
+
+@pytest.mark.slow
+def test_a_sweep_run_that_diverges_trains_again_at_half_the_rate_and_says_so(tmp_path, monkeypatch):
+    import dsm_lite.train as train_module
+    real, tried = train_module.train, []
+
+    def train(cfg, run, **kw):                  # a network that diverges above 1e-2
+        tried.append(cfg.lr)
+        if cfg.lr > 1e-2:
+            raise FloatingPointError(f"the epoch's mean loss became nan at epoch 0 (lr {cfg.lr:g})")
+        return real(cfg, run, **kw)
+
+    monkeypatch.setattr(train_module, "train", train)
+    kw = dict(epochs=1, threads=1, models=["vgae-dr"], config=TINY | {"n_meshes": 20}, progress=False,
+              log=lambda *a: None)
+    rows = evaluation.run_evaluation(tmp_path, rates={"vgae-dr": 4e-2}, **kw)
+    mine = [r for r in rows if r.model == "vgae-dr"]
+    assert tried == [4e-2, 2e-2, 1e-2] and {(r.lr, r.diverged) for r in mine} == {(1e-2, "0.04,0.02")}
+    assert (tmp_path / "vgae-dr" / "seed0" / "diverged.txt").read_text().startswith("the epoch's mean loss became nan")
+    assert (tmp_path / "vgae-dr" / "seed0-lr0.01" / "best.pt").is_file()
+    # resumed after losing its results, the sweep goes straight to the rate that trained
+    for stale in tmp_path.glob("vgae-dr.*"):
+        stale.unlink()
+    tried.clear()
+    again = evaluation.run_evaluation(tmp_path, rates={"vgae-dr": 4e-2}, **kw)
+    assert tried == [1e-2] and {r.diverged for r in again if r.model == "vgae-dr"} == {"0.04,0.02"}
+    # a network that diverges at every rate it may try stops the sweep, naming them
+    with pytest.raises(FloatingPointError, match=r"diverged at every rate tried \(0.32, 0.16, 0.08\)"):
+        evaluation.run_evaluation(tmp_path / "worse", rates={"vgae-dr": 0.32}, **kw)
