@@ -461,3 +461,49 @@ def check_pareto_front(fn, seed: int = 0) -> bool:
             hint = ""
         errors.append(f"case {case} ({len(P)} points): wrong front{hint}")
     return _report("check_pareto_front", errors)
+
+
+def check_holm(fn, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(p_values, alpha) -> (m,) bool``: Holm's step-down correction.
+
+    Compares with :func:`dsm_lite.evaluation.holm` on hand-made families (one where Holm rejects
+    more than Bonferroni, one where it must stop at the first failure, ties) and random ones.
+    Hints for the uncorrected test (``p <= alpha``), for Bonferroni (``p <= alpha / m``) and for a
+    step-down that does not stop at the first failure.
+
+    Used in: ``08_what_we_learned.ipynb``.
+    """
+    from dsm_lite.evaluation import holm
+    rng = np.random.default_rng(seed)
+    cases = [(np.array([0.01, 0.02, 0.03, 0.5]), 0.05), (np.array([0.04, 0.001, 0.03]), 0.05),
+             (np.array([0.001, 0.2, 0.012, 0.013]), 0.05), (np.array([0.01, 0.01, 0.01]), 0.05),
+             (np.array([0.6]), 0.05)]
+    cases += [(rng.uniform(0, 0.06, size=m), alpha) for m, alpha in ((6, 0.05), (10, 0.1), (4, 0.01))]
+
+    def no_stop(p, alpha):                     # every p against its own threshold, without stopping
+        order = np.argsort(p, kind="stable")
+        reject = np.zeros(len(p), bool)
+        reject[order] = p[order] <= alpha / (len(p) - np.arange(len(p)))
+        return reject
+
+    wrong = {"that is the uncorrected test, p <= alpha: several comparisons need a correction":
+             lambda p, alpha: p <= alpha,
+             "that is Bonferroni's p <= alpha / m: Holm's thresholds grow, alpha / m, alpha / (m - 1), ...":
+             lambda p, alpha: p <= alpha / len(p),
+             "the step-down stops at the first p-value above its threshold; none after it is rejected":
+             no_stop}
+    errors = []
+    for case, (p, alpha) in enumerate(cases):
+        ref = holm(p, alpha)
+        try:
+            got = np.asarray(fn(p.copy(), alpha))
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if got.shape == ref.shape and np.array_equal(got.astype(bool), ref):
+            continue
+        hints = [text for text, rule in wrong.items()
+                 if got.shape == ref.shape and np.array_equal(got.astype(bool), rule(p, alpha))]
+        errors.append(f"case {case} (p = {np.round(p, 4).tolist()}, alpha = {alpha}): expected "
+                      f"{ref.tolist()}, got {got.tolist()}" + (f" ({hints[0]})" if hints else ""))
+    return _report("check_holm", errors)

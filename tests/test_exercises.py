@@ -228,3 +228,34 @@ def test_check_pareto_front_grades_right_and_wrong_answers(capsys):
     assert not check_pareto_front(lambda P: np.ones(len(P), bool))
     assert not check_pareto_front(lambda P: 1 / 0)
     assert "raised ZeroDivisionError" in capsys.readouterr().out
+
+
+def test_check_holm_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.evaluation import holm
+    from dsm_lite.exercises import check_holm
+
+    def by_hand(p, alpha):                      # Holm written out: thresholds alpha / m, alpha / (m - 1), ...
+        reject = np.zeros(len(p), bool)
+        for rank, i in enumerate(sorted(range(len(p)), key=lambda i: p[i])):
+            if p[i] > alpha / (len(p) - rank):
+                break
+            reject[i] = True
+        return reject
+
+    assert check_holm(by_hand) and check_holm(holm)
+    assert "correct" in capsys.readouterr().out
+    assert not check_holm(lambda p, alpha: p <= alpha)
+    assert "uncorrected" in capsys.readouterr().out
+    assert not check_holm(lambda p, alpha: p <= alpha / len(p))
+    assert "Bonferroni" in capsys.readouterr().out
+
+    def no_stop(p, alpha):
+        order = np.argsort(p)
+        reject = np.zeros(len(p), bool)
+        reject[order] = p[order] <= alpha / (len(p) - np.arange(len(p)))
+        return reject
+
+    assert not check_holm(no_stop)
+    assert "stops at the first" in capsys.readouterr().out
+    assert not check_holm(lambda p, alpha: 1 / 0)
+    assert "ZeroDivisionError" in capsys.readouterr().out
