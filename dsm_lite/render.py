@@ -217,8 +217,8 @@ def render_mesh(
     cmap : str or Colormap
     clim : (float, float), optional
         Colour limits; default: the scalars' range.
-    colorbar : bool
-        Add a colour bar (only with scalars).
+    colorbar : bool or str
+        Add a colour bar (only with scalars); a string is its label (the values' name and unit).
     view : str or (float, float)
         A name from ``VIEWS`` or (elevation, azimuth) in degrees.
     title : str, optional
@@ -309,7 +309,9 @@ def render_mesh(
         ax.set_title(title, fontsize=9)
     if colorbar and scalars is not None:
         mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
-        ax.figure.colorbar(mappable, ax=ax, shrink=0.8)
+        bar = ax.figure.colorbar(mappable, ax=ax, shrink=0.8)
+        if isinstance(colorbar, str):
+            bar.set_label(colorbar)
     return ax
 
 
@@ -343,8 +345,8 @@ def render_grid(
     cmap : str or Colormap
     clim : (float, float), optional
         Shared colour limits; default: the range over all meshes.
-    colorbar : bool
-        One colour bar for the whole grid (only with scalars).
+    colorbar : bool or str
+        One colour bar for the whole grid (only with scalars); a string is its label.
     panel_size : float
         Width of one panel in inches.
     **kwargs
@@ -397,7 +399,9 @@ def render_grid(
                         wspace=0.02, hspace=0.08)
     if colorbar and scalars is not None:
         mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
-        fig.colorbar(mappable, ax=axes.ravel().tolist(), shrink=0.6)
+        bar = fig.colorbar(mappable, ax=axes.ravel().tolist(), shrink=0.6)
+        if isinstance(colorbar, str):
+            bar.set_label(colorbar)
     return fig
 
 

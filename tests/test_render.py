@@ -96,7 +96,11 @@ def test_scalars_colour_the_mesh(face):
 def test_clim_and_colorbar(face):
     V, F = face
     ax = render_mesh(V, F, scalars=V[:, 1], clim=(-10, 10), colorbar=True)
-    assert len(ax.figure.axes) == 2
+    assert len(ax.figure.axes) == 2 and ax.figure.axes[1].get_ylabel() == ""
+    labelled = render_mesh(V, F, scalars=V[:, 1], colorbar="height (mm)")
+    assert labelled.figure.axes[1].get_ylabel() == "height (mm)"
+    grid = render_grid(np.stack([V, V]), F, scalars=np.stack([V[:, 1]] * 2), colorbar="height (mm)")
+    assert [a.get_ylabel() for a in grid.axes if a.get_ylabel()] == ["height (mm)"]
     # with every value far above clim the whole face takes the colour map's top colour
     top = pixels(snapshot(V, F, scalars=np.full(len(V), 50.0), clim=(-10, 10), cmap="Reds"))
     assert top[foreground(top)][:, 0].mean() > 2 * top[foreground(top)][:, 2].mean()
