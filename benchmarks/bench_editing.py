@@ -12,8 +12,9 @@ steps, through ``editing.decode(..., anderson=ANDERSON)``; the editor's setting
 (``EDITOR_REFINE`` steps with ``EDITOR_ANDERSON``) is marked. The network's share is timed beside them; within every move the settings run in turn, so that a change
 in the machine's load reaches them all alike. Beside each row, the DR round trip's error on the high
 band of held-out faces (10 test faces at 3,500, 5 at 11,500), relative to the band's deviation from
-the mean: what refinement buys. Targets: 30 ms at 3,500 and 100 ms at 11,500 vertices per move; the
-last lines name, per size, the row with the lowest error among those that meet the target.
+the mean: what refinement buys. Frame budgets: a move within 30 ms keeps a slider drag at about 30
+frames a second at 3,500 vertices, and 100 ms, about the limit of a response that feels immediate,
+is the budget at 11,500; the last lines name, per size, the row with the lowest error within it.
 
 Usage: ``python benchmarks/bench_editing.py [--sizes 3500 11500] [--moves 15] [--threads 1]``
 """
@@ -38,6 +39,12 @@ from dsm_lite.train import prepare_data
 #: Anderson memory of the accelerated rows: on the 3,500-vertex faces' high band memory 3 and 2
 #: give the same error up to 3 steps, and memory 3 about a tenth less at 4 steps.
 ANDERSON = 3
+
+
+def budget_ms(n):
+    """A move's frame budget (ms) at ``n`` vertices: 30 ms up to 3,500 vertices, 100 ms above."""
+    return 30 if n <= 3500 else 100
+
 
 def model_at(n_vertices):
     if n_vertices == 3500:
@@ -114,27 +121,27 @@ def main():
     print(f"# bench_editing: slider move -> vertex positions (edit_band + decode), {args.threads} thread(s)\n")
     print(f"machine: {os.cpu_count()} CPUs, load average {load_start[0]:.1f} at start and {load_end[0]:.1f} at "
           f"end; Python {platform.python_version()}, torch {torch.__version__}\n")
-    print("| vertices | model | refine | form | per move (ms) | of which the network (ms) | high-band DR error | target |")
+    print("| vertices | model | refine | form | per move (ms) | of which the network (ms) | high-band DR error | frame budget |")
     print("|---:|---|---:|---|---:|---:|---:|---|")
     for n, what, refine, form, ms, net_ms, err in rows:
-        target = 30 if n <= 3500 else 100
-        verdict = "met" if ms <= target else "missed"
+        budget = budget_ms(n)
+        verdict = "within" if ms <= budget else "over"
         print(f"| {n:,} | {what} | {refine} | {form} | {ms:.1f} | {net_ms:.1f} | {100 * err:.1f} % | "
-              f"{target} ms: {verdict} |")
+              f"{budget} ms: {verdict} |")
     for n in args.sizes:
         fast_ms = [r[4] for r in rows if r[0] == n and r[2] == DEFAULT_REFINE and r[3] == "dsm_lite"][0]
         literal_ms = [r[4] for r in rows if r[0] == n and r[3].startswith("literal")][0]
         print(f"\n{n:,} vertices: the refined move is {literal_ms / fast_ms:.1f}x faster than with literal steps.", end="")
     print()
     for n in args.sizes:
-        target = 30 if n <= 3500 else 100
-        met = [r for r in rows if r[0] == n and r[4] <= target and not r[3].startswith("literal")]
-        if met:
-            best = min(met, key=lambda r: r[-1])
-            print(f"\n{n:,} vertices: lowest high-band error within {target} ms: refine {best[2]}, {best[3]} "
+        budget = budget_ms(n)
+        within = [r for r in rows if r[0] == n and r[4] <= budget and not r[3].startswith("literal")]
+        if within:
+            best = min(within, key=lambda r: r[-1])
+            print(f"\n{n:,} vertices: lowest high-band error within {budget} ms: refine {best[2]}, {best[3]} "
                   f"({best[4]:.1f} ms, {100 * best[-1]:.1f} %).", end="")
         else:
-            print(f"\n{n:,} vertices: no setting met {target} ms.", end="")
+            print(f"\n{n:,} vertices: no setting within {budget} ms.", end="")
     print()
 
 

@@ -348,10 +348,10 @@ def plot_history(source, fig=None, title=None):
     if own:
         fig = plt.figure(figsize=(3.6 * len(bands) + 0.6, 3.3), layout="constrained")
     axes = list(fig.subplots(1, len(bands), squeeze=False, gridspec_kw=dict(wspace=0.3))[0])
-    if isinstance(source, MeshModel) and "epoch" in (getattr(source, "info", None) or {}):
-        best = int(source.info["epoch"])            # runs older than the score recorded only this
-    else:
-        best = int(h["epoch"][np.argmin(h["score"])]) if "score" in h else None
+    if "score" in h:
+        best = int(h["epoch"][np.argmin(h["score"])])
+    else:                                           # runs older than the score: a model knows its epoch
+        best = (getattr(source, "info", None) or {}).get("epoch") if isinstance(source, MeshModel) else None
     for ax, band in zip(axes, bands):
         ax.plot(h["epoch"], h[f"train_l1{band}"], "-", color="C0", label="training")
         ax.plot(h["epoch"], h[f"val_l1{band}"], "--", color="C1", label="validation")

@@ -106,9 +106,10 @@ class TrainConfig:
     channels: tuple = _setting(PAPER_CHANNELS, "encoder output channels, the last the latent channels per band")
     n_basis: int = _setting(PAPER_BASIS, "matrices in each layer's weight basis")
     residual: str = _setting("identity", f"each block's residual branch, one of {RESIDUALS}: 'sum', the activation's "
-                                    "output plus a learnt pooling of the input (the paper's words); 'mix', the two "
-                                    "mixed as sqrt(1/2) each (the reference code's form, r = 1/2); 'identity', "
-                                    "'sum' with the input itself as the branch of the latent-level blocks (FCMA's)")
+                                         "output plus a learnt pooling of the input (the paper's words); 'mix', the "
+                                         "two mixed as sqrt(1/2) each (the reference code's form, r = 1/2); "
+                                         "'identity', 'sum' with the input itself as the branch of the latent-level "
+                                         "blocks (FCMA's)")
     stride: int = _setting(2, "hierarchy stride (hops between centres)")
     radius: int = _setting(2, "pool neighbourhood radius (hops)")
     n_levels: int = _setting(4, "pooling levels")

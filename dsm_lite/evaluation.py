@@ -33,6 +33,7 @@ import csv
 import io
 import json
 import math
+import dataclasses
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import NamedTuple
@@ -51,7 +52,7 @@ __all__ = ["Score", "score", "within_noise", "linear_references",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
            "probed_rates", "next_probe_rate", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS", "PROBE_BRACKET",
-           "MAX_HALVINGS",
+           "MAX_HALVINGS", "DIVERGED_FILE", "diverged_folder",
            "PEOPLE_SIZES", "people_curve", "plot_people_curve", "protocols_markdown"]
 
 __getattr__ = renamed(__name__, {
@@ -809,7 +810,8 @@ def next_probe_rate(scores: dict, grid, bracket: int = PROBE_BRACKET):
     range are probed in all. With fewer than two rates there is no edge to move past.
     """
     lo, hi = min(grid), max(grid)
-    outside = sum(1 for lr in scores if not lo * (1 - 1e-9) <= lr <= hi * (1 + 1e-9))
+    # the probes file keys each rate by f"{lr:g}", six digits: a grid rate read back may differ by 1e-6
+    outside = sum(1 for lr in scores if not lo * (1 - 1e-5) <= lr <= hi * (1 + 1e-5))
     if len(scores) < 2 or outside >= bracket:
         return None
     rates = sorted(scores)
@@ -848,6 +850,7 @@ def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PRO
     lrs = [float(lr) for lr in lrs]
     if not lrs or min(lrs) <= 0:
         raise ValueError(f"lrs must be positive learning rates, got {lrs!r}")
+    bracket = check_int(bracket, "bracket", 0)
     probes = json.loads(path.read_text()) if path.is_file() else {}
     mine = probes.setdefault(family, {"epochs": int(epochs), "scores": {}, "seconds": {}})
     if mine["epochs"] != int(epochs):
@@ -863,7 +866,8 @@ def probe_learning_rates(out, family: str, lrs=PROBE_RATES, *, epochs: int = PRO
             start = time.perf_counter()
             try:
                 train(cfg, run, resume=True, progress=progress, log=log)
-                mine["scores"][key] = float(np.min(load_history(run)["score"]))
+                best = float(np.min(load_history(run)["score"]))
+                mine["scores"][key] = best if math.isfinite(best) else math.inf
             except FloatingPointError:
                 mine["scores"][key] = math.inf                 # diverged: the rate is too high
             mine["seconds"][key] = round(time.perf_counter() - start, 1)
@@ -888,37 +892,51 @@ def probed_rates(path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no probes file {path} (dsm-lite evaluate --probe writes it)")
     probes = json.loads(path.read_text())
+    diverged = [family for family, p in probes.items() if not any(math.isfinite(v) for v in p["scores"].values())]
+    if diverged:
+        raise FloatingPointError(f"{path}: every rate probed for {diverged[0]} diverged "
+                                 f"({', '.join(sorted(probes[diverged[0]]['scores'], key=float))}); probe lower rates")
     return {family: min((float(lr) for lr in p["scores"]), key=lambda lr: (p["scores"][f"{lr:g}"], lr))
             for family, p in probes.items()}
 
 
 #: How many times :func:`run_evaluation` halves a network's learning rate after its training diverged.
 MAX_HALVINGS = 2
-#: The file a diverged run leaves in its folder (its error message), so that a resumed sweep goes
-#: straight to the halved rate.
+#: The file a diverged attempt keeps beside its checkpoints: the error that stopped it.
 DIVERGED_FILE = "diverged.txt"
 
 
+def diverged_folder(run, lr) -> Path:
+    """Where :func:`run_evaluation` moves a run folder whose training diverged at rate ``lr``:
+    its sibling ``NAME.diverged-lrRATE`` (``seed0`` -> ``seed0.diverged-lr0.004``)."""
+    run = Path(run)
+    return run.with_name(f"{run.name}.diverged-lr{lr:g}")
+
+
 def _train_finite(cfg, run, *, progress, log):
-    """Train ``cfg`` in ``run``; where the training diverges (a non-finite loss), train again from
-    the start at half the rate in ``run``'s sibling ``NAME-lrRATE``, at most :data:`MAX_HALVINGS`
-    times. Returns the config that trained, its folder and the rates that diverged."""
-    from dsm_lite.config import TrainConfig
+    """Train ``cfg`` in ``run``; where the training diverges (a non-finite loss), move the attempt
+    aside (:func:`diverged_folder`) and train again from the start in ``run`` at half the rate, at
+    most :data:`MAX_HALVINGS` times, so that ``run`` always holds the run that trained. A rate
+    whose attempt is already aside is not tried again. Returns the config that trained and the
+    rates that diverged."""
     from dsm_lite.train import train
-    diverged, base = [], run
+    diverged = []
     for _ in range(MAX_HALVINGS + 1):
-        marker = run / DIVERGED_FILE
-        if not marker.is_file():
+        aside = diverged_folder(run, cfg.lr)
+        if not aside.is_dir():
             try:
                 train(cfg, run, resume=True, progress=progress, log=log)
-                return cfg, run, diverged
+                return cfg, diverged
             except FloatingPointError as error:
-                atomic_write(marker, lambda f: f.write(f"{error}\n".encode()))
-        log(f"{run}: diverged at lr {cfg.lr:g} ({marker.read_text().strip()}); training again at {cfg.lr / 2:g}")
+                if run.is_dir():                        # a failed first epoch leaves no folder
+                    run.rename(aside)
+                atomic_write(aside / DIVERGED_FILE, lambda f: f.write(f"lr {cfg.lr:g}: {error}\n".encode()))
         diverged.append(cfg.lr)
-        cfg = TrainConfig.from_dict({**cfg.to_dict(), "lr": cfg.lr / 2})
-        run = base.with_name(f"{base.name}-lr{cfg.lr:g}")
-    raise FloatingPointError(f"{base}: training diverged at every rate tried ({', '.join(f'{lr:g}' for lr in diverged)})")
+        if len(diverged) <= MAX_HALVINGS:
+            log(f"{run}: diverged at lr {cfg.lr:g} (kept in {aside}); training again at {cfg.lr / 2:g}")
+        cfg = dataclasses.replace(cfg, lr=cfg.lr / 2)
+    raise FloatingPointError(f"{run}: training diverged at every rate tried ({', '.join(f'{lr:g}' for lr in diverged)}; "
+                             f"each attempt is kept in {run.name}.diverged-lr*)")
 
 
 def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: int = EVALUATION_EPOCHS,
@@ -931,7 +949,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
     its per-mesh scores to ``out/NAME.seedS.scores.npz`` (:func:`load_scores`) at once, and a
     network whose files are there is skipped, so an interrupted sweep continues where it stopped.
     A network whose training diverges trains again from the start at half the rate (at most
-    :data:`MAX_HALVINGS` times; its rows record the rates that diverged).
+    :data:`MAX_HALVINGS` times), its diverged attempt moved aside (:func:`diverged_folder`), so
+    ``out/NAME/seedS`` always holds the run that trained; its rows record the rates that diverged.
     The linear references (:func:`linear_references`) go to ``out/linear.json`` and
     ``out/REFERENCE.scores.npz``. All rows together are written to ``out/results.json`` and ``.csv``.
 
@@ -1009,8 +1028,8 @@ def run_evaluation(out, *, protocol: str = "expressions", seeds=(0,), epochs: in
         have = {r.seed for r in done}
         for seed in [s for s in seeds if s not in have or not _scores_path(out, name, s).is_file()]:
             settings = {**shared, "seed": seed} | ({"lr": rates[_family(name)]} if rates else {})
-            cfg = _config(name, epochs, n_meshes, threads, settings)
-            cfg, run, diverged = _train_finite(cfg, out / name / f"seed{seed}", progress=progress, log=log)
+            cfg, run = _config(name, epochs, n_meshes, threads, settings), out / name / f"seed{seed}"
+            cfg, diverged = _train_finite(cfg, run, progress=progress, log=log)
             start = time.perf_counter()
             model = load_model(run / "best.pt")
             data = prepare_data(cfg, model.pipeline, model.representation, features=False)
@@ -1066,7 +1085,8 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
     -------
     points : list of dict
         One per size, in order: ``n_meshes``, ``train_people``, ``epochs``, ``best_epoch``, ``lr``
-        and ``diverged`` (the rates it trained at and diverged at first, :func:`run_evaluation`'s rule),
+        and ``diverged`` (the rate it trained at, and the comma-separated rates that diverged
+        first: :func:`run_evaluation`'s rule),
         ``high_l1`` and ``pca_high_l1`` (each ``{"train": ..., "test": ...}``), ``test`` (the
         model's, the mean face's and PCA's mesh L1 and DAME, raw).
     """
@@ -1081,8 +1101,8 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
     for n in [check_int(n, "sizes", 10) for n in sizes]:
         if n in points:
             continue
-        cfg = _config("dsm", epochs, n, threads, shared)
-        cfg, run, diverged = _train_finite(cfg, out / f"dsm-{n}", progress=progress, log=log)
+        cfg, run = _config("dsm", epochs, n, threads, shared), out / f"dsm-{n}"
+        cfg, diverged = _train_finite(cfg, run, progress=progress, log=log)
         model = load_model(run / "best.pt")
         data = prepare_data(cfg, model.pipeline, model.representation)
         net = model.net
@@ -1102,7 +1122,8 @@ def people_curve(out, sizes=PEOPLE_SIZES, *, epochs: int = EVALUATION_EPOCHS, th
                               data.people, splits=["test"])["test"]
         history = load_history(run)
         points[n] = {"n_meshes": n, "train_people": len(data.meshes["train"]), "epochs": len(history["epoch"]),
-                     "best_epoch": int(model.info["epoch"]), "lr": cfg.lr, "diverged": [float(lr) for lr in diverged],
+                     "best_epoch": int(model.info["epoch"]), "lr": cfg.lr,
+                     "diverged": ",".join(f"{lr:g}" for lr in diverged),
                      "high_l1": high, "pca_high_l1": linear,
                      "pca_components": int(pca.n_components),
                      "test": {name: s.summary() for name, s in mesh.items()}}

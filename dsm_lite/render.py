@@ -13,12 +13,15 @@ Used in: every notebook (static figures) and ``docs/``.
 from __future__ import annotations
 
 import io
+import math
+import numbers
 
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import Collection, PolyCollection
 from matplotlib.figure import Figure
+from matplotlib.patches import FancyArrowPatch
 
 from dsm_lite._checks import check_int
 from dsm_lite.mesh import face_normals, validate_faces, validate_vertices, vertex_normals
@@ -405,11 +408,8 @@ def render_grid(
     return fig
 
 
-
 def _arrow(fig, start, end, label=None, offset=(0.0, 0.012), **kwargs):
     """A labelled arrow between two points in figure coordinates."""
-    from matplotlib.patches import FancyArrowPatch
-
     style = dict(arrowstyle="-|>", mutation_scale=12, color="0.35", lw=1.2, transform=fig.transFigure)
     fig.add_artist(FancyArrowPatch(start, end, **{**style, **kwargs}))
     if label:
@@ -417,14 +417,21 @@ def _arrow(fig, start, end, label=None, offset=(0.0, 0.012), **kwargs):
         fig.text(x, y, label, ha="center", va="bottom", fontsize=8, color="0.25")
 
 
+def _positive(value, name):
+    """A finite positive number (not a bool), or ValueError naming ``value``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    return float(value)
+
+
 def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_size=2.1) -> Figure:
     """Deep Spectral Meshes in one picture, drawn from real data.
 
-    A face, its two band meshes, their features (one channel each), the two codes, the two
-    decoded bands and the face they are assembled into, joined by labelled arrows. The bands
-    of ``rebuilt`` are drawn as the decoded bands: since :math:`X^2 = X`, the low band of
-    :math:`P' = X P'_\\text{low} + (I - X) P'_\\text{high}` is the decoded low band's projection,
-    and its high band the decoded high band's.
+    A face, its two band meshes, their features (one channel each), the two codes, the two bands
+    of the reconstruction and the reconstruction itself, joined by labelled arrows. The bands of
+    ``rebuilt`` stand for the decoders' outputs: since :math:`X^2 = X`, the low band of
+    :math:`P' = X P'_\text{low} + (I - X) P'_\text{high}` is the low band of the decoded
+    :math:`P'_\text{low}`, and its high band that of the decoded :math:`P'_\text{high}`.
 
     Parameters
     ----------
@@ -437,7 +444,7 @@ def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_si
     codes : (z_low, z_high), each (n_latent, c) float array
         Its two codes (``MeshModel.encode``), drawn as images, each on its own symmetric colour scale.
     exaggerate : float
-        The high bands are drawn as the mean plus this multiple of their deviation from it.
+        Both high bands are drawn as the mean plus this multiple of their deviation from it.
     panel_size : float
         Width of one mesh panel in inches.
 
@@ -448,23 +455,27 @@ def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_si
     Used in: ``04_vgae_training.ipynb``, ``08_what_we_learned.ipynb``.
     """
     n = pipeline.n_vertices
-    face, rebuilt = (validate_vertices(M) for M in (face, rebuilt))
+    face, rebuilt = validate_vertices(face, "face"), validate_vertices(rebuilt, "rebuilt")
     for name, M in (("face", face), ("rebuilt", rebuilt)):
         if M.shape != (n, 3):
             raise ValueError(f"{name} must be one mesh of shape ({n}, 3), got {M.shape}")
     if len(codes) != 2:
         raise ValueError(f"codes must be a pair (z_low, z_high), got {len(codes)} arrays")
     codes = [np.asarray(z, dtype=np.float64) for z in codes]
-    if codes[0].ndim != 2 or codes[0].shape != codes[1].shape or not all(np.isfinite(z).all() for z in codes):
-        raise ValueError(f"codes must be two finite (n_latent, c) arrays of one shape, got shapes "
-                         f"{[z.shape for z in codes]}")
-    if not (np.isscalar(exaggerate) and exaggerate > 0):
-        raise ValueError(f"exaggerate must be a positive number, got {exaggerate!r}")
+    if codes[0].ndim != 2 or codes[0].shape != codes[1].shape:
+        raise ValueError(f"codes must be two (n_latent, c) arrays of one shape, got shapes {[z.shape for z in codes]}")
+    for name, z in zip(("z_low", "z_high"), codes):
+        if not np.isfinite(z).all():
+            raise ValueError(f"{name} must be finite, got {z[~np.isfinite(z)][0]} at {np.argwhere(~np.isfinite(z))[0].tolist()}")
+    exaggerate, panel_size = _positive(exaggerate, "exaggerate"), _positive(panel_size, "panel_size")
 
     F, mean = pipeline.faces, pipeline.mean
-    bands, decoded = pipeline.split(face), pipeline.split(rebuilt)
+    names = ("low", "high")
+    lifted = [mean + scale * (band - mean) for band, scale in zip(pipeline.split(face), (1.0, exaggerate))]
+    lifted_out = [mean + scale * (band - mean) for band, scale in zip(pipeline.split(rebuilt), (1.0, exaggerate))]
     F_low, F_high = pipeline.encode(face)
-    lift = lambda band, i: band if i == 0 else mean + exaggerate * (band - mean)
+    features = [(F_low[:, 2], "$F_\\mathrm{low}$: standardised $z$"),
+                (F_high[:, 0], "$F_\\mathrm{high}$: DR, $\\log R$ x")]
     C = face @ view_rotation("front").T
     span = 0.5 * (C[:, :2].max(axis=0) - C[:, :2].min(axis=0)).max() * 1.06
 
@@ -474,14 +485,10 @@ def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_si
                             wspace=0.35, hspace=0.3)
     face_ax = render_mesh(face, F, ax=fig.add_subplot(grid[:, 0]), span=span, title="a face $P$")
     rebuilt_ax = render_mesh(rebuilt, F, ax=fig.add_subplot(grid[:, 5]), span=span, title="rebuilt $P'$")
-    features = [(F_low[:, 2], "$F_\\mathrm{low}$: standardised $z$"),
-                (F_high[:, 0], "$F_\\mathrm{high}$: DR, $\\log R$ x")]
-    names = ["low", "high"]
     rows = []
-    for i in range(2):
+    for i, band in enumerate(names):
         deviation = "" if i == 0 else f", deviation ×{exaggerate:g}"
-        band_ax = render_mesh(lift(bands[i], i), F, ax=fig.add_subplot(grid[i, 1]), span=span,
-                              title=f"{names[i]} band{deviation}")
+        band_ax = render_mesh(lifted[i], F, ax=fig.add_subplot(grid[i, 1]), span=span, title=f"{band} band{deviation}")
         values, title = features[i]
         top = float(np.percentile(np.abs(values), 99)) or 1.0
         feature_ax = render_mesh(mean, F, ax=fig.add_subplot(grid[i, 2]), span=span, scalars=values,
@@ -489,10 +496,11 @@ def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_si
         code_ax = fig.add_subplot(grid[i, 3])
         limit = float(np.abs(codes[i]).max()) or 1.0
         code_ax.imshow(codes[i], cmap="PuOr_r", vmin=-limit, vmax=limit)
-        code_ax.set_title(f"$z_\\mathrm{{{names[i]}}}$: {codes[i].shape[0]} × {codes[i].shape[1]}", fontsize=9)
-        code_ax.set_xticks([]); code_ax.set_yticks([])
-        out_ax = render_mesh(lift(decoded[i], i), F, ax=fig.add_subplot(grid[i, 4]), span=span,
-                             title=f"decoded {names[i]} band")
+        code_ax.set_title(f"$z_\\mathrm{{{band}}}$: {codes[i].shape[0]} × {codes[i].shape[1]}", fontsize=9)
+        code_ax.set_xticks([])
+        code_ax.set_yticks([])
+        out_ax = render_mesh(lifted_out[i], F, ax=fig.add_subplot(grid[i, 4]), span=span,
+                             title=f"{band} band of $P'${deviation}")
         rows.append([ax.get_position() for ax in (band_ax, feature_ax, code_ax, out_ax)])
 
     left_col, right_col = face_ax.get_position(), rebuilt_ax.get_position()

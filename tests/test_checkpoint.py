@@ -193,10 +193,10 @@ def test_a_failed_start_in_a_new_folder_leaves_no_folder(tmp_path):
 def test_a_whole_mesh_history_plots_in_one_panel_saved_beside_the_run(tmp_path):
     import matplotlib
     matplotlib.use("Agg")
-    val = [3, 2, 1.5, 1.8]                                      # the lowest at epoch 2
+    val, score = [3, 2, 1.5, 1.8], [3, 2, 1.9, 1.7]            # the score, not the L1, picks the kept epoch: 3
     rows = "epoch,lr,train_whole,train_l1,train_kl,val_l1,seconds,score\n" + "".join(
-        f"{e},0.001,{1 / (e + 1)},{1 / (e + 1)},0.1,{v},1.0,{v / 4}\n" for e, v in enumerate(val))
+        f"{e},0.001,{1 / (e + 1)},{1 / (e + 1)},0.1,{v},1.0,{c}\n" for e, (v, c) in enumerate(zip(val, score)))
     (tmp_path / "history.csv").write_text(rows)
     (axes,) = plot_history(tmp_path)
-    assert axes.get_title() == "whole mesh" and axes.lines[2].get_xdata()[0] == 2   # the kept epoch
+    assert axes.get_title() == "whole mesh" and axes.lines[2].get_xdata()[0] == 3   # the kept epoch
     assert (tmp_path / "losses.png").stat().st_size > 1000

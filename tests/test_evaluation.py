@@ -283,6 +283,9 @@ def test_the_next_probe_rate_moves_past_an_end_of_the_grid_until_the_best_is_ins
     assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6, 4e-3: 0.5, 8e-3: 0.4}, grid) is None  # two added: enough
     assert next_probe_rate({5e-4: 0.8, 1e-3: 0.7, 2e-3: 0.6}, grid, bracket=0) is None
     assert next_probe_rate({1e-3: 0.5}, (1e-3,)) is None                             # one rate has no ends
+    assert next_probe_rate({5e-4: 0.6, 1e-3: 0.6, 2e-3: 0.7}, grid) == 2.5e-4        # a tie: the lower rate is best
+    thirds = (1 / 3 * 1e-3, 1e-3, 3e-3)                  # keys as the probes file writes them, six digits
+    assert next_probe_rate({float(f"{lr:g}"): v for lr, v in zip(thirds, (0.8, 0.7, 0.6))}, thirds, bracket=1) == 6e-3
 
 
 @pytest.mark.slow
@@ -540,23 +543,31 @@ def test_the_cli_prints_every_protocol_s_tables(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_a_sweep_run_that_diverges_trains_again_at_half_the_rate_and_says_so(tmp_path, monkeypatch):
+    import dataclasses
+
     import dsm_lite.train as train_module
     real, tried = train_module.train, []
 
-    def train(cfg, run, **kw):                  # a network that diverges above 1e-2
+    def train(cfg, run, **kw):                  # above 1e-2 the network trains an epoch, then diverges
         tried.append(cfg.lr)
         if cfg.lr > 1e-2:
-            raise FloatingPointError(f"the epoch's mean loss became nan at epoch 0 (lr {cfg.lr:g})")
+            real(dataclasses.replace(cfg, epochs=1), run, **kw)
+            raise FloatingPointError(f"the epoch's mean loss became nan at epoch 1 (lr {cfg.lr:g})")
         return real(cfg, run, **kw)
 
     monkeypatch.setattr(train_module, "train", train)
-    kw = dict(epochs=1, threads=1, models=["vgae-dr"], config=TINY | {"n_meshes": 20}, progress=False,
+    kw = dict(epochs=2, threads=1, models=["vgae-dr"], config=TINY | {"n_meshes": 20}, progress=False,
               log=lambda *a: None)
     rows = evaluation.run_evaluation(tmp_path, rates={"vgae-dr": 4e-2}, **kw)
     mine = [r for r in rows if r.model == "vgae-dr"]
     assert tried == [4e-2, 2e-2, 1e-2] and {(r.lr, r.diverged) for r in mine} == {(1e-2, "0.04,0.02")}
-    assert (tmp_path / "vgae-dr" / "seed0" / "diverged.txt").read_text().startswith("the epoch's mean loss became nan")
-    assert (tmp_path / "vgae-dr" / "seed0-lr0.01" / "best.pt").is_file()
+    # the folder everything else reads holds the run that trained; each diverged attempt is kept aside
+    from dsm_lite.checkpoint import load_model
+    assert load_model(tmp_path / "vgae-dr" / "seed0" / "best.pt").config["lr"] == 1e-2
+    for lr in ("0.04", "0.02"):
+        aside = tmp_path / "vgae-dr" / f"seed0.diverged-lr{lr}"
+        assert (aside / "diverged.txt").read_text().startswith(f"lr {lr}: the epoch's mean loss became nan")
+        assert load_model(aside / "best.pt").config["lr"] == float(lr)         # its epoch before diverging
     # resumed after losing its results, the sweep goes straight to the rate that trained
     for stale in tmp_path.glob("vgae-dr.*"):
         stale.unlink()
@@ -564,5 +575,15 @@ def test_a_sweep_run_that_diverges_trains_again_at_half_the_rate_and_says_so(tmp
     again = evaluation.run_evaluation(tmp_path, rates={"vgae-dr": 4e-2}, **kw)
     assert tried == [1e-2] and {r.diverged for r in again if r.model == "vgae-dr"} == {"0.04,0.02"}
     # a network that diverges at every rate it may try stops the sweep, naming them
-    with pytest.raises(FloatingPointError, match=r"diverged at every rate tried \(0.32, 0.16, 0.08\)"):
+    with pytest.raises(FloatingPointError, match=r"diverged at every rate tried \(0.32, 0.16, 0.08;"):
         evaluation.run_evaluation(tmp_path / "worse", rates={"vgae-dr": 0.32}, **kw)
+
+
+def test_probed_rates_refuse_a_family_whose_every_rate_diverged(tmp_path):
+    from dsm_lite.evaluation import probed_rates
+    path = tmp_path / "probes.json"
+    path.write_text(json.dumps({"dsm": {"epochs": 6, "scores": {"0.001": 0.5, "0.002": float("inf")}, "seconds": {}},
+                                "vgae-dr": {"epochs": 6, "scores": {"0.001": float("inf"), "0.0005": float("inf")},
+                                            "seconds": {}}}))
+    with pytest.raises(FloatingPointError, match=r"every rate probed for vgae-dr diverged \(0.0005, 0.001\)"):
+        probed_rates(path)

@@ -249,7 +249,6 @@ def test_render_pipeline_draws_the_bands_features_and_codes_it_is_given(pipeline
     fig = render_pipeline(pipe, face, rebuilt, codes, exaggerate=5)
     titles = [ax.get_title() for ax in fig.axes]
     assert len(fig.axes) == 10 and titles[0] == "a face $P$" and titles[1] == "rebuilt $P'$"
-    assert "high band, deviation ×5" in titles and "decoded low band" in titles
     images = [ax.images[0] for ax in fig.axes if ax.images]
     assert len(images) == 2
     for image, z in zip(images, codes):                     # each code as drawn, on its own symmetric scale
@@ -259,7 +258,7 @@ def test_render_pipeline_draws_the_bands_features_and_codes_it_is_given(pipeline
     (low, high), (low_out, high_out) = pipe.split(face), pipe.split(rebuilt)
     lift = lambda band: pipe.mean + 5 * (band - pipe.mean)
     expected = {"a face $P$": face, "rebuilt $P'$": rebuilt, "low band": low, "high band, deviation ×5": lift(high),
-                "decoded low band": low_out, "decoded high band": lift(high_out),
+                "low band of $P'$": low_out, "high band of $P'$, deviation ×5": lift(high_out),
                 "$F_\\mathrm{low}$: standardised $z$": pipe.mean}
     for title, V in expected.items():
         drawn = fig.axes[titles.index(title)].collections[-1]._triangles.reshape(-1, 2)
@@ -268,17 +267,35 @@ def test_render_pipeline_draws_the_bands_features_and_codes_it_is_given(pipeline
     assert sum(isinstance(a, matplotlib.patches.FancyArrowPatch) for a in fig.artists) == 11
 
 
+def test_the_bands_of_a_reconstruction_are_its_decoded_bands(pipeline_case):
+    # render_pipeline draws the bands of P' as the decoders' bands: with X^2 = X, the low band of
+    # P' = X P'_low + (I - X) P'_high is the low band of P'_low, its high band that of P'_high
+    pipe, face, _, _ = pipeline_case
+    rng = np.random.default_rng(1)
+    F_low, F_high = (F + 0.05 * rng.standard_normal(F.shape) for F in pipe.encode(face))
+    P_low, P_high = pipe.decode_low(F_low), pipe.decode_high(F_high)
+    rebuilt = pipe.decode(F_low, F_high)
+    np.testing.assert_allclose(pipe.split(rebuilt)[0], pipe.split(P_low)[0], atol=1e-12)
+    np.testing.assert_allclose(pipe.split(rebuilt)[1], pipe.split(P_high)[1], atol=1e-12)
+    assert np.abs(pipe.split(P_low)[1] - pipe.mean).max() > 1e-4          # P'_low itself has a high band
+
+
 @pytest.mark.parametrize("change, match", [
     (dict(face=np.zeros((10, 3))), "face must be one mesh of shape"),
+    (dict(face=np.full((600, 3), np.nan)), "face must be finite"),
     (dict(rebuilt=np.zeros((2, 600, 3))), "rebuilt must be one mesh of shape"),
     (dict(codes=(np.zeros((8, 4)),)), "codes must be a pair"),
-    (dict(codes=(np.zeros((8, 4)), np.zeros((8, 3)))), "codes must be two finite"),
-    (dict(codes=(np.zeros((8, 4)), np.full((8, 4), np.nan))), "codes must be two finite"),
-    (dict(exaggerate=0), "exaggerate must be a positive number"),
+    (dict(codes=(np.zeros((8, 4)), np.zeros((8, 3)))), "codes must be two .* arrays of one shape"),
+    (dict(codes=(np.zeros((8, 4)), np.full((8, 4), np.nan))), r"z_high must be finite, got nan at \[0, 0\]"),
+    (dict(exaggerate=0), "exaggerate must be a finite positive number, got 0"),
+    (dict(exaggerate=True), "exaggerate must be a finite positive number, got True"),
+    (dict(exaggerate="3"), "exaggerate must be a finite positive number, got '3'"),
+    (dict(exaggerate=np.inf), "exaggerate must be a finite positive number, got inf"),
+    (dict(panel_size=-1.0), "panel_size must be a finite positive number, got -1.0"),
 ])
 def test_render_pipeline_rejects_bad_input(pipeline_case, change, match):
     pipe, face, rebuilt, codes = pipeline_case
-    kwargs = dict(face=face, rebuilt=rebuilt, codes=codes) | change
-    exaggerate = kwargs.pop("exaggerate", 10.0)
+    args = dict(face=face, rebuilt=rebuilt, codes=codes) | change
+    options = {key: args.pop(key) for key in ("exaggerate", "panel_size") if key in args}
     with pytest.raises(ValueError, match=match):
-        render_pipeline(pipe, kwargs["face"], kwargs["rebuilt"], kwargs["codes"], exaggerate=exaggerate)
+        render_pipeline(pipe, args["face"], args["rebuilt"], args["codes"], **options)

@@ -66,7 +66,9 @@ class VGAE(nn.Module):
         Every block mixes its branches (:class:`~dsm_lite.nn.layers.MeshBlock`'s ``mix``).
     latent_identity : bool
         The latent-level blocks (the heads and the decoder's first) take the identity as their
-        residual branch instead of a learnt average over the latent vertices.
+        residual branch instead of a learnt average over the latent vertices (the default, as
+        :class:`~dsm_lite.config.TrainConfig`'s ``residual="identity"``; False is the paper's
+        pooled branch everywhere).
 
     Notes
     -----
@@ -88,7 +90,7 @@ class VGAE(nn.Module):
 
     def __init__(self, hierarchy: Hierarchy, in_channels: int, channels=PAPER_CHANNELS,
                  n_basis: int = PAPER_BASIS, decoder_in: int | None = None, *, mix: float | None = None,
-                 latent_identity: bool = False):
+                 latent_identity: bool = True):
         super().__init__()
         levels = hierarchy.levels
         channels = tuple(check_int(c, "channels", 1) for c in channels)
