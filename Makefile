@@ -73,10 +73,12 @@ probes-b: install
 	$(PROBE) --models vgae-euclidean vgae-standardised vgae-dr vgae-normalised-dr
 # Two lanes over both protocols (five expressions per person; the paper's neutral faces, Tables 3
 # and 4 only), each family at the rate probed on the five-expression data: every network's seed 0,
-# then seeds 1 and 2 of DSM and its closest rival. No run is
+# then seeds 1 and 2 of DSM and its closest rival, and of DSM at gamma = 0.4 (the conditioning
+# factor's verdict depends on them). No run is
 # in both lanes; the lanes share only the per-network results files, read again before each write.
 sweep-a: install
 	$(SWEEP) --protocol expressions --seeds 0
+	$(SWEEP) --protocol expressions --seeds 1 2 --models dsm-gamma0.4
 	$(SWEEP) --protocol neutral --seeds 1 2 --models vgae-standardised
 sweep-b: install
 	$(SWEEP) --protocol neutral --seeds 0 --models dsm vgae-euclidean vgae-standardised vgae-dr vgae-normalised-dr
