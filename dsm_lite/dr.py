@@ -55,9 +55,10 @@ N_FEATURES = 9
 #: Weight of the normal pair in the one-ring fit, as a multiple of the mean edge weight of the
 #: ring. Any positive value makes the 3×3 fit well posed at a flat vertex and keeps similarity
 #: transforms exact; it trades clean features against a faithful round trip: a smaller weight
-#: round-trips slightly better but lets the normal-normal stretch soak up curvature changes, so
-#: those features grow several times larger and noisy. Notebook 03 ("Paper and package")
-#: measures the trade on the synthetic faces' high bands for weights 0.01, 0.1 and 1.
+#: round-trips slightly better but lets the stretch along the normal soak up curvature changes, so
+#: those features grow several times larger and noisy (on the synthetic faces' high bands, about
+#: 1.6 % left after five refinement steps at 0.01, 1.9 % at 0.1 and 2.3 % at 1, with the largest
+#: stretch features nearly four times larger at 0.01; notebook 03's exercise 1 measures it).
 NORMAL_WEIGHT = 0.1
 #: Edge weights are at least this fraction of the mean absolute cotangent weight (see
 #: :func:`fit_weights`), so that every edge of a ring takes part in the fit and the integration.
@@ -73,7 +74,7 @@ STRETCH_FLOOR = 1e-2
 #: 03's round-trip table (section 4: the synthetic faces' high band, people unseen in training),
 #: whose asserts hold what this says: the error falls from about a quarter of the band to about
 #: 2 % by the fifth step, and each later step buys less than half a point for another encode and
-#: decode (section 5 times them). Features that carry noise, as a network's outputs do, decode
+#: decode (``benchmarks/bench_dr.py`` times them). Features that carry noise, as a network's outputs do, decode
 #: better with fewer steps (section 6.3); a live view that must redraw quickly can pass
 #: ``refine=0``, or take fewer steps Anderson-accelerated (``decode``'s ``anderson``).
 DEFAULT_REFINE = 5
@@ -683,8 +684,8 @@ class DeformationRepresentation:
         decoding them gives the fitted gradients back wherever no stretch is projected, so that round
         trip runs only at mirrored or nearly singular fits (:func:`_re_encoded_gradients`).
         Notebook 03 measures the error step by step, on the synthetic faces' high band (section
-        4) and on a grid (section 5), and what the steps cost: that is how ``DEFAULT_REFINE`` was
-        chosen.
+        4) and on a grid (section 5), and ``benchmarks/bench_dr.py`` what the steps cost: that is
+        how ``DEFAULT_REFINE`` was chosen.
         ``tests/test_dr.py`` holds both errors to bounds.
 
         **Anderson acceleration** (``anderson = m > 0``, type II). Write the step as
