@@ -56,9 +56,8 @@ N_FEATURES = 9
 #: ring. Any positive value makes the 3×3 fit well posed at a flat vertex and keeps similarity
 #: transforms exact; it trades clean features against a faithful round trip: a smaller weight
 #: round-trips slightly better but lets the stretch along the normal soak up curvature changes, so
-#: those features grow several times larger and noisy (on the synthetic faces' high bands, about
-#: 1.6 % left after five refinement steps at 0.01, 1.9 % at 0.1 and 2.3 % at 1, with the largest
-#: stretch features nearly four times larger at 0.01; notebook 03's exercise 1 measures it).
+#: those features grow several times larger and noisy (notebook 03's exercise 1 measures the trade
+#: on the synthetic faces' high bands).
 NORMAL_WEIGHT = 0.1
 #: Edge weights are at least this fraction of the mean absolute cotangent weight (see
 #: :func:`fit_weights`), so that every edge of a ring takes part in the fit and the integration.
