@@ -354,7 +354,8 @@ def plot_history(source, fig=None, title=None):
         best = (getattr(source, "info", None) or {}).get("epoch") if isinstance(source, MeshModel) else None
     for ax, band in zip(axes, bands):
         ax.plot(h["epoch"], h[f"train_l1{band}"], "-", color="C0", label="training")
-        ax.plot(h["epoch"], h[f"val_l1{band}"], "--", color="C1", label="validation")
+        if f"val_l1{band}" in h:                    # a run without a validation split has none
+            ax.plot(h["epoch"], h[f"val_l1{band}"], "--", color="C1", label="validation")
         if best is not None:
             ax.axvline(best, color="0.5", lw=0.8, ls=":", label=f"kept (epoch {best})")
         ax.set_yscale("log")

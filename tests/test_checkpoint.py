@@ -200,3 +200,15 @@ def test_a_whole_mesh_history_plots_in_one_panel_saved_beside_the_run(tmp_path):
     (axes,) = plot_history(tmp_path)
     assert axes.get_title() == "whole mesh" and axes.lines[2].get_xdata()[0] == 3   # the kept epoch
     assert (tmp_path / "losses.png").stat().st_size > 1000
+
+
+def test_a_history_without_validation_plots_its_training_curves(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    rows = "epoch,lr,train_low,train_high,train_l1_low,train_l1_high,seconds\n" + "".join(
+        f"{e},0.001,{1 / (e + 1)},{2 / (e + 1)},{1 / (e + 1)},{2 / (e + 1)},1.0\n" for e in range(3))
+    (tmp_path / "history.csv").write_text(rows)
+    axes = plot_history(tmp_path)
+    assert [ax.get_title() for ax in axes] == ["low band", "high band"]
+    assert [[line.get_label() for line in ax.lines] for ax in axes] == [["training"], ["training"]]
+
