@@ -364,7 +364,7 @@ class MeshViewer:
             for k, b in enumerate(targets):
                 self.geometries[b].attributes["color"].array = rgb[k].astype(np.float32)
 
-    def snapshot(self, view="front", dpi=100, **kwargs) -> Image:
+    def snapshot(self, view="front", dpi=100, caption=None, **kwargs) -> Image:
         """A static picture of what the view shows now, drawn by :mod:`dsm_lite.render`.
 
         Parameters
@@ -374,6 +374,8 @@ class MeshViewer:
             matches the live view's initial camera.
         dpi : int
             Resolution of the figure (the title font size is in points).
+        caption : str, optional
+            A line under the meshes (what :class:`InteractiveMesh` writes there: its sliders' values).
         **kwargs
             Passed on to :func:`dsm_lite.render.render_mesh` (``light``, ``shading``, ...).
 
@@ -396,11 +398,14 @@ class MeshViewer:
         colors = self.colors.astype(np.float64)
         fig = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
         top = 1.0 if self.titles is None else 1.0 - 24.0 / self.height
+        bottom = 0.0 if caption is None else 22.0 / self.height
+        if caption is not None:
+            fig.text(0.5, 5.0 / self.height, caption, ha="center", va="bottom", fontsize=9)
         Q = self.columns
         R = -(-B // Q)
         for b in range(B):
             r, q = divmod(b, Q)
-            ax = fig.add_axes((q / Q, top * (R - 1 - r) / R, 1.0 / Q, top / R))
+            ax = fig.add_axes((q / Q, bottom + (top - bottom) * (R - 1 - r) / R, 1.0 / Q, (top - bottom) / R))
             paint = {}
             if self._painted[b]:
                 paint = dict(
@@ -472,6 +477,10 @@ class SliderPanel(widgets.VBox):
         self.callback = callback
         for slider in built.values():
             slider.observe(self._changed, names="value")
+
+    def describe(self) -> str:
+        """The sliders' current values as one line: ``"k = 140, sigma = 0.01"``."""
+        return ", ".join(f"{name} = {value:g}" for name, value in self.values.items())
 
     @property
     def values(self) -> dict:
@@ -556,8 +565,13 @@ class InteractiveMesh:
 
     def show(self, static=True):
         """Display viewer and sliders and, below them (unless ``static=False``), a static PNG of the
-        meshes, as :meth:`MeshViewer.show` does."""
-        _show(self.widget, self.viewer.snapshot, static)
+        meshes, as :meth:`MeshViewer.show` does, captioned with the sliders' values."""
+        _show(self.widget, self.snapshot, static)
+
+    def snapshot(self, **kwargs) -> Image:
+        """The static picture of what the view shows now, its sliders' values written under it
+        (:meth:`MeshViewer.snapshot`)."""
+        return self.viewer.snapshot(caption=f"static picture of the view at {self.panel.describe()}", **kwargs)
 
     def _ipython_display_(self):
         self.show()

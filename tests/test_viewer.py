@@ -391,6 +391,24 @@ def test_the_static_picture_follows_updates(sphere):
     assert after.any(axis=0).sum() == pytest.approx(before.any(axis=0).sum(), rel=0.05)
 
 
+def test_the_static_picture_of_a_slider_view_states_its_values(sphere, monkeypatch):
+    V, F = sphere
+    demo = interactive_mesh(lambda values: (V * (1 + values["s"]), None), F, {"s": (0, 1, 0.25, 0.05), "t": (0, 2, 1, 1)},
+                            width=300, height=240)
+    assert demo.panel.describe() == "s = 0.25, t = 1"
+    captions = []
+    monkeypatch.setattr(matplotlib.figure.Figure, "text", lambda fig, x, y, s, **kw: captions.append(s))
+    demo.snapshot()
+    assert captions == ["static picture of the view at s = 0.25, t = 1"]
+    monkeypatch.undo()
+    # the caption is drawn in its own strip, so the meshes are drawn a little smaller
+    captioned, plain = png_pixels(demo.snapshot()), png_pixels(demo.viewer.snapshot())
+    assert captioned.shape == plain.shape == (240, 300, 3)
+    assert (drawn_mask(captioned[-18:]) != drawn_mask(plain[-18:])).any()
+    widest = lambda px: drawn_mask(px[:200]).sum(axis=1).max()           # the sphere's widest row
+    assert widest(captioned) < 0.97 * widest(plain)
+
+
 def test_the_static_picture_shows_the_live_colours(sphere):
     V, F = sphere
     red, blue = np.tile([1.0, 0.0, 0.0], (len(V), 1)), np.tile([0.0, 0.0, 1.0], (len(V), 1))
