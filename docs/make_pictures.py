@@ -61,7 +61,7 @@ for j, name in enumerate(expressions + ("age",)):
     ax.title.set_fontsize(8)
 # detail: the same depth on three people (identity and expression at the mean), as normal heights
 draws = sample_identities(3, seed=4)
-detail = {name: draws[name] for name in model.detail_parameters} | {name: np.ones(3) for name in model.high_factors}
+detail = {name: draws[name] for name in model.detail_parameters} | {name: np.ones(3) for name in model.detail_factors}
 P = model.generate(detail) - model.template
 for j in range(3):
     ax = fig.add_subplot(grid[4, 4 * j:4 * j + 2])

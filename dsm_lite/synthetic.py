@@ -755,13 +755,14 @@ class SyntheticFaceModel:
     jaw_weights : (n,) float64 array
         Skinning weights of the jaw rotation, in ``[0, 1]``.
     template : (n, 3) float64 array
-        The mean face: every factor 0, no details, mouth closed.
+        The template face: every factor 0, no details, mouth closed.
     edge_length : float
         Spacing of the template lattice (mm); detail spacings are multiples of it.
     identity_factors, expression_factors, detail_factors : tuple of str
         The factor names by family; ``factor_names`` is all three plus ``"age"``.
-    low_factors, high_factors : tuple of str
-        The factors meant for each band: identity and expression, and the details.
+    low_factors : tuple of str
+        The factors meant for the low band: identity and expression (the details are meant for the
+        high band).
     detail_parameters : tuple of str
         The details' shape parameters (``DETAIL_SHAPE`` and ``"skin_seed"``).
     parameter_names : tuple of str
@@ -797,7 +798,6 @@ class SyntheticFaceModel:
     expression_factors = EXPRESSION_FACTORS
     detail_factors = DETAIL_FACTORS
     low_factors = IDENTITY_FACTORS + EXPRESSION_FACTORS
-    high_factors = DETAIL_FACTORS
     factor_names = IDENTITY_FACTORS + EXPRESSION_FACTORS + DETAIL_FACTORS + (AGE,)
     detail_parameters = tuple(DETAIL_SHAPE) + (WRINKLE_SEED, SKIN_SEED)
     parameter_names = factor_names + detail_parameters

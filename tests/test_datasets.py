@@ -314,7 +314,7 @@ def test_detail_factors_are_small_local_and_linear_in_depth(model):
         "crows_feet": lambda s, t: np.abs(s) < 25,
         "nasolabial_folds": lambda s, t: t > 10,
     }
-    for name in model.high_factors:
+    for name in model.detail_factors:
         D = model.factor_deformation(name)
         assert 0.05 < np.abs(D).max() < 1.0, name  # identity factors move several mm
         assert np.abs(D[model.rim]).max() < 0.01 * np.abs(D).max(), name  # the outline stays smooth
@@ -362,7 +362,7 @@ def test_irregularity_moves_each_line_its_own_way(model):
 
 def test_every_person_has_other_wrinkles(model):
     people = sample_identities(6, seed=0)
-    detail = {name: people[name] for name in model.detail_parameters + model.high_factors}
+    detail = {name: people[name] for name in model.detail_parameters + model.detail_factors}
     D = model.generate(detail) - model.template
     H = np.stack([normal_height(model, d) for d in D])
     corr = np.corrcoef(H)
@@ -398,7 +398,7 @@ def test_age_removes_cheek_and_jaw_volume(model):
 @pytest.mark.parametrize("coupling", [0.0, 0.5, 1.0])
 def test_age_deepens_details_by_the_documented_coupling(coupling):
     m = SyntheticFaceModel(800, age_coupling=coupling)
-    details = {name: 1.0 for name in m.high_factors}
+    details = {name: 1.0 for name in m.detail_factors}
     young = m.generate(details) - m.template
     for age in (0.5, 1.0):
         old = m.generate({**details, "age": age}) - m.generate({"age": age})
@@ -438,7 +438,7 @@ def test_band_energy_identity_and_expression_below_details_above_four_percent(mo
 
     for name in model.low_factors + ("age",):
         assert low_fraction(model.factor_deformation(name)) > 0.85, name
-    for name in model.high_factors:
+    for name in model.detail_factors:
         assert low_fraction(model.factor_deformation(name)) < 0.2, name
 
 
