@@ -278,7 +278,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
     parts = family_deformations(model, ds.factors)
     family_bands, high_energy = {}, {}
     for name, Dm in parts.items():
-        energy = np.einsum("bnc,n,bnc->b", Dm, template_basis.mass, Dm)
+        energy = template_basis.inner(Dm)
         live = energy > 0
         if not live.any():
             continue
@@ -287,7 +287,7 @@ def difficulty(ds: FaceDataset | None = None, *, components=COMPONENTS, test_fra
         family_bands[name] = (low_share, 1.0 - low_share)
         high_energy[name] = float(((1.0 - fractions[:, 0]) * energy[live]).sum())
     whole = model.generate(ds.factors) - model.template
-    whole_energy = np.einsum("bnc,n,bnc->b", whole, template_basis.mass, whole)
+    whole_energy = template_basis.inner(whole)
     whole_high = float(((1.0 - template_basis.energy_fractions(whole)[:, 0]) * whole_energy).sum())
     high_share = {name: energy / whole_high for name, energy in high_energy.items()}
 

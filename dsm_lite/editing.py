@@ -423,8 +423,7 @@ def band_change_ratio(basis, before, after, band: str):
     """
     k = _band(band)
     parts = basis.split(np.asarray(after, dtype=np.float64) - np.asarray(before, dtype=np.float64))
-    norm = lambda D: np.sqrt(np.einsum("...nc,n,...nc->...", D, basis.mass, D))
-    edited, other = norm(parts[k]), norm(parts[1 - k])
+    edited, other = np.sqrt(basis.inner(parts[k])), np.sqrt(basis.inner(parts[1 - k]))
     if np.any(edited == 0):
         raise ValueError("the edit does not move the band it edits (a zero delta?)")
     return other / edited

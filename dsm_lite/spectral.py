@@ -799,6 +799,31 @@ class SpectralBasis:
                     out[-1][rows] -= band[rows]
         return [band.reshape(P.shape) for band in out]
 
+    def inner(self, A, B=None):
+        """The mass-weighted inner product of per-vertex signals, one number per signal.
+
+        Parameters
+        ----------
+        A, B : (..., n, c) float arrays
+            Signals of the same shape (``B`` defaults to ``A``: the squared M-norm).
+
+        Returns
+        -------
+        ip : (...) float64 array
+            :math:`\langle A, B\rangle_M = \sum_i m_i\, a_i \cdot b_i`, :math:`m_i` the diagonal of
+            :math:`M` (:attr:`mass`).
+
+        Used in: notebooks/05_multifrequency_editing.ipynb, notebooks/07_interpolation_and_conditioning.ipynb
+        """
+        A = self._checked(A, "A")
+        B = A if B is None else self._checked(B, "B")
+        if A.shape != B.shape:
+            raise ValueError(f"A and B must have one shape, got {A.shape} and {B.shape}")
+        return self._inner(A, B)
+
+    def _inner(self, A, B):
+        return np.einsum("...nc,n,...nc->...", A, self.mass, B)
+
     def coefficients(self, P):
         """Spectral coefficients ``Uᵀ M P``.
 
@@ -939,7 +964,7 @@ class SpectralBasis:
         edges = self._band_edges([self.k] if cutoffs is None else cutoffs)
         per_vector = (self.coefficients(P) ** 2).sum(axis=-1)[..., :edges[-1]]
         captured = np.add.reduceat(per_vector, edges[:-1], axis=-1)
-        total = np.einsum("...nc,n,...nc->...", P, self.mass, P)
+        total = self._inner(P, P)
         zero = np.flatnonzero(np.ravel(total) == 0)
         if zero.size:
             raise ValueError(f"{zero.size} signal(s) of P have zero energy (first: flat index {zero[0]}), "

@@ -653,3 +653,16 @@ def test_band_meshes_refuse_an_inconsistently_wound_mesh(patch_mesh):
     with pytest.raises(ValueError, match=r"not consistently wound: face \d+ .*fix_winding"):
         basis.band_meshes(np.zeros_like(V))
     SpectralBasis.from_mesh(V, F, 20).band_meshes(np.zeros_like(V))  # consistent: fine
+
+
+def test_inner_is_the_mass_weighted_dot_product_vertex_by_vertex(patch_basis):
+    basis = patch_basis
+    rng = np.random.default_rng(0)
+    A, B = rng.normal(size=(2, 4, basis.n_vertices, 3))
+    by_hand = np.array([sum(basis.mass[i] * A[b, i] @ B[b, i] for i in range(basis.n_vertices)) for b in range(4)])
+    np.testing.assert_allclose(basis.inner(A, B), by_hand, rtol=1e-12)
+    np.testing.assert_allclose(basis.inner(A[0]), basis.mass @ (A[0] ** 2).sum(axis=1), rtol=1e-12)
+    with pytest.raises(ValueError, match="A and B must have one shape"):
+        basis.inner(A, B[:2])
+    with pytest.raises(ValueError, match="B must have shape"):
+        basis.inner(A, B[..., :5, :])
