@@ -801,6 +801,11 @@ def _provenance(cfg, command, wall, steps=0, parameters=0):
             "parameters": int(parameters)}
 
 
+def _best_rate(scores: dict) -> float:
+    """The rate of the best (lowest) score in ``{rate: score}``, the lower rate on a tie."""
+    return min(scores, key=lambda lr: (scores[lr], lr))
+
+
 def next_probe_rate(scores: dict, grid, bracket: int = PROBE_BRACKET):
     """The rate to probe next so that the best one is bracketed, or None.
 
@@ -814,8 +819,7 @@ def next_probe_rate(scores: dict, grid, bracket: int = PROBE_BRACKET):
     outside = sum(1 for lr in scores if not lo * (1 - 1e-5) <= lr <= hi * (1 + 1e-5))
     if len(scores) < 2 or outside >= bracket:
         return None
-    rates = sorted(scores)
-    best = min(rates, key=lambda lr: (scores[lr], lr))
+    rates, best = sorted(scores), _best_rate(scores)
     if best == rates[-1]:
         return 2 * best
     if best == rates[0]:
@@ -896,8 +900,7 @@ def probed_rates(path) -> dict:
     if diverged:
         raise FloatingPointError(f"{path}: every rate probed for {diverged[0]} diverged "
                                  f"({', '.join(sorted(probes[diverged[0]]['scores'], key=float))}); probe lower rates")
-    return {family: min((float(lr) for lr in p["scores"]), key=lambda lr: (p["scores"][f"{lr:g}"], lr))
-            for family, p in probes.items()}
+    return {family: _best_rate({float(lr): v for lr, v in p["scores"].items()}) for family, p in probes.items()}
 
 
 #: How many times :func:`run_evaluation` halves a network's learning rate after its training diverged.

@@ -471,8 +471,8 @@ def render_pipeline(pipeline, face, rebuilt, codes, *, exaggerate=10.0, panel_si
 
     F, mean = pipeline.faces, pipeline.mean
     names = ("low", "high")
-    lifted = [mean + scale * (band - mean) for band, scale in zip(pipeline.split(face), (1.0, exaggerate))]
-    lifted_out = [mean + scale * (band - mean) for band, scale in zip(pipeline.split(rebuilt), (1.0, exaggerate))]
+    lift = lambda P: [mean + scale * (band - mean) for band, scale in zip(pipeline.split(P), (1.0, exaggerate))]
+    lifted, lifted_out = lift(face), lift(rebuilt)          # the high bands' deviations exaggerated
     F_low, F_high = pipeline.encode(face)
     features = [(F_low[:, 2], "$F_\\mathrm{low}$: standardised $z$"),
                 (F_high[:, 0], "$F_\\mathrm{high}$: DR, $\\log R$ x")]

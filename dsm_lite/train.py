@@ -103,10 +103,8 @@ def prepare_data(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, 
 def feature_store(cfg: config.TrainConfig, pipeline: BandPipeline | None = None, progress: bool = False):
     """The :class:`~dsm_lite.store.FeatureStore` of a config's folder data set (built if missing).
 
-    Worker processes: with ``cfg.data`` and ``cfg.workers`` other than 1, building or checking the
-    feature store may start workers by ``spawn``, each of which imports the calling script afresh;
-    in a script, keep the call under ``if __name__ == "__main__":`` (notebooks and the
-    ``dsm-lite`` command need nothing) or set ``workers=1``. :func:`run_meshes` starts none.
+    Worker processes: as :func:`prepare_data` says (a script needs an ``if __name__ == "__main__":``
+    guard, or ``workers=1``). :func:`run_meshes` starts none.
     """
     from dsm_lite.store import open_store
     return open_store(cfg.store_folder, cfg.data_folder(), cfg.feature_settings, pipeline=pipeline, workers=cfg.workers,
@@ -227,10 +225,8 @@ def train(cfg: config.TrainConfig, out, *, resume: bool = False, progress: bool 
     ends, fails or is killed. At the end, ``best.pt`` is written once more with the range of the
     training set's codes under its parameters (``code_range``, :attr:`MeshModel.code_range`).
 
-    Worker processes: with ``cfg.data`` and ``cfg.workers`` other than 1, building or checking the
-    feature store may start workers by ``spawn``, each of which imports the calling script afresh;
-    in a script, keep the call under ``if __name__ == "__main__":`` (notebooks and the
-    ``dsm-lite`` command need nothing) or set ``workers=1``.
+    Worker processes: as :func:`prepare_data` says (a script needs an ``if __name__ == "__main__":``
+    guard, or ``workers=1``).
 
     Returns
     -------
