@@ -45,7 +45,7 @@ from dsm_lite._io import atomic_write, locked
 from dsm_lite.linear import PCA
 from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 
-__all__ = ["Score", "score", "within_noise", "linear_references",
+__all__ = ["Score", "score", "within_noise", "linear_references", "BandPCA",
            "paired_difference", "PairedTest", "paired_test", "holm", "corrected_verdicts", "save_scores", "load_scores", "latent_size", "reference_size", "evaluate_model",
            "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
            "verdict", "comparison_table", "pareto_front", "pareto_models",
@@ -301,12 +301,64 @@ def linear_references(pipeline, P_train, P, n_components: int) -> dict:
     std = make_representation("standardised_euclidean").fit(P_train)
     rec = _pca_reconstruction(flat(std.forward(P_train)), flat(std.forward(P)), n_components)
     out["pca-standardised"] = std.inverse(rec.reshape(P.shape))
-    half = n_components // 2
-    (low_t, high_t), (low, high) = pipeline.encode(P_train), pipeline.encode(P)
-    low_rec = _pca_reconstruction(flat(low_t), flat(low), half).reshape(low.shape)
-    high_rec = _pca_reconstruction(flat(high_t), flat(high), n_components - half).reshape(high.shape)
-    out["pca-two-band"] = pipeline.decode(low_rec, high_rec)
+    out["pca-two-band"] = BandPCA(pipeline, n_components).fit(P_train).reconstruct(P)
     return out
+
+
+class BandPCA:
+    """Two-band PCA: PCA of each band's features, the linear model of a two-band network's size.
+
+    It has a network's interface (``encode`` to codes, ``decode`` to meshes), so whatever is done
+    with a model's codes (arithmetic, interpolation) can be done with its linear reference.
+
+    Parameters
+    ----------
+    pipeline : BandPipeline
+        The band split and features (``pipeline.encode`` / ``pipeline.decode``).
+    n_components : int
+        The total latent size, at least 2: ``n_components // 2`` components for the low band's
+        features, the rest for the high band's.
+
+    Attributes
+    ----------
+    low_, high_ : PCA
+        Each band's PCA, after :meth:`fit`.
+    """
+
+    def __init__(self, pipeline, n_components: int):
+        self.pipeline = pipeline
+        self.n_components = check_int(n_components, "n_components", 2)
+
+    def fit(self, P_train) -> "BandPCA":
+        """Fit both PCAs on aligned training meshes (T, n, 3), T > ``n_components // 2 + 1``
+        (PCA's own check names the band)."""
+        half = self.n_components // 2
+        low, high = self.pipeline.encode(np.asarray(P_train, dtype=np.float64))
+        self.low_ = PCA(half).fit(low.reshape(len(low), -1))
+        self.high_ = PCA(self.n_components - half).fit(high.reshape(len(high), -1))
+        return self
+
+    def encode(self, P):
+        """Codes ``(z_low, z_high)`` of aligned meshes (B, n, 3): (B, n_components // 2) and the rest."""
+        self._check_fitted()
+        low, high = self.pipeline.encode(np.asarray(P, dtype=np.float64))
+        return self.low_.transform(low.reshape(len(low), -1)), self.high_.transform(high.reshape(len(high), -1))
+
+    def decode(self, z_low, z_high, refine=None, anderson=0):
+        """Meshes (B, n, 3) from codes, through the pipeline's band inverses and assembly."""
+        self._check_fitted()
+        n = self.pipeline.n_vertices
+        low = self.low_.inverse_transform(z_low).reshape(-1, n, 3)
+        high = self.high_.inverse_transform(z_high)
+        return self.pipeline.decode(low, high.reshape(len(high), n, -1), refine=refine, anderson=anderson)
+
+    def reconstruct(self, P, refine=None, anderson=0):
+        """Encode and decode aligned meshes (B, n, 3)."""
+        return self.decode(*self.encode(P), refine=refine, anderson=anderson)
+
+    def _check_fitted(self):
+        if not hasattr(self, "low_"):
+            raise ValueError("this BandPCA is not fitted yet: call fit(P_train) first")
 
 
 def latent_size(model) -> int:

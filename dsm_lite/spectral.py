@@ -800,7 +800,7 @@ class SpectralBasis:
         return [band.reshape(P.shape) for band in out]
 
     def inner(self, A, B=None):
-        """The mass-weighted inner product of per-vertex signals, one number per signal.
+        r"""The mass-weighted inner product of per-vertex signals, one number per signal.
 
         Parameters
         ----------
