@@ -507,3 +507,45 @@ def check_holm(fn, seed: int = 0) -> bool:
         errors.append(f"case {case} (p = {np.round(p, 4).tolist()}, alpha = {alpha}): expected "
                       f"{ref.tolist()}, got {got.tolist()}" + (f" ({hints[0]})" if hints else ""))
     return _report("check_holm", errors)
+
+
+def check_low_band_transfer(fn, pipeline, meshes, n_cases: int = 3, seed: int = 0) -> bool:
+    """Grade a reader's ``fn(pipeline, S0, S1, T0) -> T1``: the low band's change alone.
+
+    Parameters
+    ----------
+    fn : callable
+        Takes a fitted pipeline and three aligned meshes (n, 3) (the source before and after, the
+        target before) and returns the target after (n, 3): its low band's features moved by the
+        source's change of them, its high band's features kept.
+    pipeline : BandPipeline
+    meshes : (B, n, 3) float array
+        Aligned meshes of the pipeline's connectivity (B >= 3) to draw the cases from.
+
+    Compares with :func:`dsm_lite.transfer.band_transfer` with ``bands=("low",)``. Hints for
+    adding the vertex offsets and for moving both bands.
+
+    Used in: ``09_deformation_transfer.ipynb``.
+    """
+    from dsm_lite.transfer import band_transfer, offset_transfer
+    rng = np.random.default_rng(seed)
+    errors = []
+    for case in range(n_cases):
+        S0, S1, T0 = meshes[rng.choice(len(meshes), 3, replace=False)]
+        ref = band_transfer(pipeline, S0, S1, T0, bands=("low",))
+        try:
+            got = np.asarray(fn(pipeline, S0.copy(), S1.copy(), T0.copy()), dtype=float)
+        except Exception as err:  # the reader's code: report, don't crash the notebook
+            errors.append(f"case {case} raised {type(err).__name__}: {err}")
+            continue
+        if got.shape == ref.shape and np.allclose(got, ref, atol=1e-9):
+            continue
+        hints = [text for text, other in (
+            ("that adds the source's vertex offsets: transfer the low band's features only",
+             offset_transfer(S0, S1, T0)),
+            ("that moves both bands: keep the target's own high-band features",
+             band_transfer(pipeline, S0, S1, T0))) if got.shape == ref.shape and np.allclose(got, other, atol=1e-9)]
+        size = np.abs(got - ref).max() if got.shape == ref.shape else None
+        errors.append(f"case {case}: " + (f"expected shape {ref.shape}, got {got.shape}" if size is None
+                                          else f"off by up to {size:.3g}") + (f" ({hints[0]})" if hints else ""))
+    return _report("check_low_band_transfer", errors)

@@ -34,13 +34,14 @@ from dsm_lite.config import TrainConfig
 from dsm_lite.datasets import sample_expressions, sample_identities
 from dsm_lite.dr import DEFAULT_REFINE, DeformationRepresentation
 from dsm_lite.evaluation import BandPCA, latent_size, reference_size, score
+from dsm_lite.metrics import DAME_SCALE, L1_SCALE
 from dsm_lite.mesh import validate_vertices
 from dsm_lite.pretrained import UNSEEN_SEED
 from dsm_lite.synthetic import AGE, SyntheticFaceModel
 
 __all__ = ["METHODS", "offset_transfer", "gradient_transfer", "band_transfer", "code_transfer",
            "TransferTriples", "expression_triples", "ageing_triples", "linear_codec", "transfer_all",
-           "transfer_scores", "YOUNG", "OLD"]
+           "transfer_scores", "YOUNG", "OLD", "expression_name", "TransferChoice"]
 
 #: The methods of :func:`transfer_all`, in the order tables list them: "none" leaves the target
 #: as it was (what any transfer must beat), "low-band" is :func:`band_transfer` of the low band
@@ -282,11 +283,19 @@ def expression_triples(model, n_triples: int = 48, n_people: int = 24, seed: int
     """
     n_triples, n_people = _check_sizes(n_triples, n_people)
     gen = _generator(model)
-    people = sample_identities(n_people, seed)
-    # every second draw of a two-expression stream: expression 1 of its "person", never neutral
-    expression = {name: v[1::2] for name, v in sample_expressions(2 * n_triples, 2, seed).items()}
     source, target = _pairs(n_triples, n_people, np.random.default_rng(seed))
-    neutral = {name: np.zeros(n_triples) for name in gen.expression_factors}
+    return _expression_problems(model, gen, sample_identities(n_people, seed), source, target,
+                                _expressions(n_triples, seed))
+
+
+def _expressions(n, seed):
+    """``n`` expressions, none neutral: every second draw of a two-expression stream."""
+    return {name: v[1::2] for name, v in sample_expressions(2 * n, 2, seed).items()}
+
+
+def _expression_problems(model, gen, people, source, target, expression) -> TransferTriples:
+    """The triples of people ``source`` and ``target`` (B,) with ``expression`` (B,) per factor."""
+    neutral = {name: np.zeros(len(source)) for name in gen.expression_factors}
     stacks = [gen.generate(_person(people, who, **values))
               for who, values in ((source, neutral), (source, expression), (target, neutral), (target, expression))]
     return TransferTriples(*_to_frame(model, stacks), source, target, people, expression, gen.faces)
@@ -335,6 +344,14 @@ def linear_codec(model, P_train) -> BandPCA:
     return BandPCA(model.pipeline, size).fit(P_train)
 
 
+def _check_methods(methods, linear):
+    unknown = [m for m in methods if m not in METHODS]
+    if isinstance(methods, str) or unknown:
+        raise ValueError(f"unknown transfer methods {unknown or methods!r}: the methods are {', '.join(METHODS)}")
+    if "pca-codes" in methods and linear is None:
+        raise ValueError("'pca-codes' needs the linear reference: pass linear=linear_codec(model, P_train)")
+
+
 def transfer_all(triples: TransferTriples, model, linear=None, methods=METHODS, refine=None) -> dict:
     """Every method's transfers of ``triples``: ``{method: (B, n, 3) array}``.
 
@@ -350,11 +367,7 @@ def transfer_all(triples: TransferTriples, model, linear=None, methods=METHODS, 
     refine : int, optional
         DR refinement steps of every DR decode (the pipeline's by default).
     """
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown transfer methods {unknown}: the methods are {', '.join(METHODS)}")
-    if "pca-codes" in methods and linear is None:
-        raise ValueError("'pca-codes' needs the linear reference: pass linear=linear_codec(model, P_train)")
+    _check_methods(methods, linear)
     refine = model.pipeline.refine if refine is None else refine
     args = (triples.source_neutral, triples.source_changed, triples.target_neutral)
     run = {
@@ -373,3 +386,91 @@ def transfer_scores(triples: TransferTriples, results: dict) -> dict:
     """L1 and DAME of each method's transfers against the ground truth: ``{method: Score}``, per
     triple, grouped by target person (the standard errors are over people)."""
     return {m: score(triples.truth, P, triples.faces, groups=triples.target) for m, P in results.items()}
+
+
+def expression_name(expression: dict, i: int) -> str:
+    """A menu label for expression ``i`` of ``{factor: (B,) intensities}``: its factors, strongest
+    first, with their intensities ("smile 0.82 + jaw open 0.41")."""
+    active = sorted(((v[i], name) for name, v in expression.items() if v[i] > 0), reverse=True)
+    return " + ".join(f"{name.replace('_', ' ')} {value:.2f}" for value, name in active) or "neutral"
+
+
+class TransferChoice:
+    """One expression transfer at a time, picked by source person, target person and expression:
+    the state behind :func:`dsm_lite.viewer.transfer_view`.
+
+    Parameters
+    ----------
+    model : MeshModel
+        Its frame and pipeline; its codes for "codes".
+    n_people, n_expressions : int
+        How many people and expressions the menus offer (at least 2 and 1), drawn as in
+        :func:`expression_triples` (the same people and, for the first, the same expressions).
+    methods : sequence of str
+        The transfers shown (:data:`METHODS`).
+    linear : BandPCA, optional
+        Needed for "pca-codes".
+    seed : int
+
+    Attributes
+    ----------
+    people_names, expression_names : list of str
+        The menus' labels ("person 1", ...; :func:`expression_name`).
+    source, target, expression : int
+        The current choice (first: person 1 onto person 2, expression 1).
+    problem : TransferTriples
+        The current triple, one long.
+    results : dict of str -> (n, 3) float64 array
+        Each method's transfer of it, aligned frame.
+    """
+
+    def __init__(self, model, n_people: int = 6, n_expressions: int = 6, methods=("offsets", "gradients", "bands", "codes"),
+                 linear=None, seed: int = UNSEEN_SEED):
+        n_people = check_int(n_people, "n_people", 2)
+        n_expressions = check_int(n_expressions, "n_expressions", 1)
+        _check_methods(methods, linear)
+        self.model, self.methods, self.linear = model, tuple(methods), linear
+        self._gen = _generator(model)
+        self._people = sample_identities(n_people, seed)
+        self._expressions = _expressions(n_expressions, seed)
+        self.people_names = [f"person {i + 1}" for i in range(n_people)]
+        self.expression_names = [expression_name(self._expressions, i) for i in range(n_expressions)]
+        self.source, self.target, self.expression = 0, 1, 0
+        self._compute()
+
+    def select(self, source=None, target=None, expression=None):
+        """Change any of the three (indices into the menus); the choice is checked before anything
+        changes, then the triple and every method's transfer are computed once."""
+        choice = {"source": source, "target": target, "expression": expression}
+        sizes = {"source": len(self.people_names), "target": len(self.people_names),
+                 "expression": len(self.expression_names)}
+        new = {name: getattr(self, name) if value is None else check_int(value, name, 0, sizes[name] - 1)
+               for name, value in choice.items()}
+        self.source, self.target, self.expression = new["source"], new["target"], new["expression"]
+        self._compute()
+
+    def _compute(self):
+        one = lambda i: np.array([i], dtype=np.int64)
+        expression = {name: v[[self.expression]] for name, v in self._expressions.items()}
+        self.problem = _expression_problems(self.model, self._gen, self._people, one(self.source),
+                                            one(self.target), expression)
+        self.results = {m: P[0] for m, P in transfer_all(self.problem, self.model, self.linear, self.methods).items()}
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self.problem.faces
+
+    def inputs(self) -> np.ndarray:
+        """(4, n, 3): the source neutral and changed, the target neutral and the truth."""
+        p = self.problem
+        return np.stack([p.source_neutral[0], p.source_changed[0], p.target_neutral[0], p.truth[0]])
+
+    def errors(self) -> np.ndarray:
+        """(len(methods), n): each vertex's distance from the truth, in the raw meshes' units (mm)."""
+        truth = self.problem.truth[0]
+        return np.stack([np.linalg.norm(P - truth, axis=1) for P in self.results.values()]) / self.model.alignment.scale
+
+    def scores(self) -> dict:
+        """``{method: (L1, DAME)}`` of the current transfer, in the paper's units."""
+        return {m: (s.mean("l1") * L1_SCALE, s.mean("dame") * DAME_SCALE)
+                for m, s in transfer_scores(self.problem, {m: P[None] for m, P in self.results.items()}).items()}

@@ -37,7 +37,8 @@ from dsm_lite.mesh import as_real_array, validate_faces, validate_vertices, vert
 from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, render_grid, render_mesh, view_rotation
 
 __all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh", "CHANGE_SHARE",
-           "CHANGE_CLIM", "CHANGE_LABEL", "change_clim", "BandEditor", "band_editor", "MeshGrid", "mesh_grid"]
+           "CHANGE_CLIM", "CHANGE_LABEL", "change_clim", "BandEditor", "band_editor", "MeshGrid", "mesh_grid",
+           "ERROR_LABEL", "TransferView", "transfer_view"]
 
 #: Vertical field of view of the camera, in degrees.  A narrow angle keeps perspective distortion
 #: small, so the live view looks like the orthographic static picture.
@@ -968,3 +969,129 @@ def mesh_grid(meshes, faces, row_titles=None, col_titles=None, scalars=None, **k
     Used in: ``07_interpolation_and_conditioning.ipynb``.
     """
     return MeshGrid(meshes, faces, row_titles=row_titles, col_titles=col_titles, scalars=scalars, **kwargs)
+
+
+#: The label of :func:`transfer_view`'s colour bar.
+ERROR_LABEL = "each vertex's distance from the true face, in the raw meshes' units (mm for the synthetic faces)"
+
+
+class TransferView:
+    """A live view of a :class:`dsm_lite.transfer.TransferChoice`: the problem and each method's answer.
+
+    Built by :func:`transfer_view`.
+
+    Attributes
+    ----------
+    choice : TransferChoice
+        The state; the menus only set it.
+    problem_viewer : MeshViewer
+        Four meshes in clay: the source neutral and with the expression, the target neutral, and the
+        truth (the target with the expression).
+    viewer : MeshViewer
+        One mesh per method, coloured by its distance from the truth (``choice.errors()``), on one
+        colour scale fixed when the view is built.
+    colour_bar, readout : ipywidgets.HTML
+        The colour scale (:data:`ERROR_LABEL`), and each method's L1 and DAME on this triple.
+    source_menu, target_menu, expression_menu : ipywidgets.Dropdown
+        Values are indices into ``choice.people_names`` and ``choice.expression_names``.
+    log : ipywidgets.Output
+        Where an error raised while updating is shown.
+    widget : ipywidgets.VBox
+    """
+
+    def __init__(self, choice, **viewer_kwargs):
+        from dsm_lite.transfer import TransferChoice  # here, not at the top: it imports torch
+
+        if not isinstance(choice, TransferChoice):
+            raise ValueError(f"choice must be a dsm_lite.transfer.TransferChoice, got {type(choice).__name__}")
+        self.choice = choice
+        self._quiet = False
+        people = [(name, i) for i, name in enumerate(choice.people_names)]
+        self.source_menu = widgets.Dropdown(options=people, value=choice.source, description="source")
+        self.target_menu = widgets.Dropdown(options=people, value=choice.target, description="target")
+        self.expression_menu = widgets.Dropdown(options=[(name, i) for i, name in enumerate(choice.expression_names)],
+                                                value=choice.expression, description="expression",
+                                                layout=widgets.Layout(width="26em"))
+        for menu, name in ((self.source_menu, "source"), (self.target_menu, "target"),
+                           (self.expression_menu, "expression")):
+            menu.observe(lambda change, name=name: self._choose(**{name: change["new"]}), names="value")
+        kwargs = dict(width=960, height=260)
+        self.problem_viewer = MeshViewer(choice.inputs(), choice.faces, titles=[
+            "source", "source, expression", "target", "truth: target, expression"], **kwargs)
+        errors = choice.errors()
+        viewer_kwargs.setdefault("clim", (0.0, float(np.percentile(errors, 99))))
+        viewer_kwargs.setdefault("cmap", "magma_r")
+        self.viewer = MeshViewer(np.stack(list(choice.results.values())), choice.faces, scalars=errors,
+                                 titles=list(choice.methods), **{**kwargs, **viewer_kwargs})
+        self.colour_bar = widgets.HTML(_colour_bar(self.viewer.cmap, self.viewer.clim, ERROR_LABEL))
+        self.readout = widgets.HTML(self._readout())
+        self.log = widgets.Output()
+        self.widget = widgets.VBox([
+            widgets.HBox([self.source_menu, self.target_menu, self.expression_menu]),
+            self.problem_viewer.widget,
+            self.viewer.widget,
+            self.colour_bar,
+            self.readout,
+            self.log,
+        ])
+
+    def _readout(self) -> str:
+        cells = ", ".join(f"{m} {l1:.2f} / {d:.2f}" for m, (l1, d) in self.choice.scores().items())
+        return f"L1 ×10⁻³ / DAME ×10⁻² of this transfer: {html.escape(cells)}"
+
+    def _choose(self, **choice):
+        if self._quiet:
+            return
+        self.log.outputs = ()
+        with self.log:
+            try:
+                self.choice.select(**choice)
+            finally:
+                self._quiet = True
+                try:
+                    self.source_menu.value, self.target_menu.value = self.choice.source, self.choice.target
+                    self.expression_menu.value = self.choice.expression
+                finally:
+                    self._quiet = False
+            self.problem_viewer.update(vertices=self.choice.inputs())
+            self.viewer.update(vertices=np.stack(list(self.choice.results.values())), scalars=self.choice.errors())
+            self.readout.value = self._readout()
+
+    def snapshot(self, **kwargs):
+        """Static pictures of both rows (a list of two images), captioned with the choice."""
+        c = self.choice
+        caption = (f"{c.people_names[c.source]}'s '{c.expression_names[c.expression]}' onto "
+                   f"{c.people_names[c.target]}")
+        lo, hi = self.viewer.clim
+        scale = f"colour: distance from the truth, {lo:g} (light) to {hi:.2g} (dark) in the raw meshes' units"
+        return [self.problem_viewer.snapshot(caption=caption, **kwargs), self.viewer.snapshot(caption=scale, **kwargs)]
+
+    def show(self, static=True):
+        """Display the view and, below it (unless ``static=False``), static pictures of both rows."""
+        display(self.widget)
+        for image in self.snapshot() if static else ():
+            display(image)
+
+    def _ipython_display_(self):
+        self.show()
+
+
+def transfer_view(choice, **viewer_kwargs) -> TransferView:
+    """The deformation transfer view: source, target and expression menus over the problem's faces
+    and each method's answer, coloured by its distance from the truth on one scale.
+
+    Parameters
+    ----------
+    choice : dsm_lite.transfer.TransferChoice
+    **viewer_kwargs
+        Passed on to the answers' :class:`MeshViewer`: ``clim`` defaults to (0, the 99th percentile
+        of the first triple's errors), fixed so that a colour means one distance for every choice;
+        ``cmap`` to ``"magma_r"`` (light is close, dark is far).
+
+    Returns
+    -------
+    view : TransferView
+
+    Used in: ``09_deformation_transfer.ipynb``.
+    """
+    return TransferView(choice, **viewer_kwargs)

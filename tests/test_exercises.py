@@ -259,3 +259,30 @@ def test_check_holm_grades_right_and_wrong_answers(capsys):
     assert "stops at the first" in capsys.readouterr().out
     assert not check_holm(lambda p, alpha: 1 / 0)
     assert "ZeroDivisionError" in capsys.readouterr().out
+
+
+def test_check_low_band_transfer_grades_right_and_wrong_answers(capsys):
+    from dsm_lite.datasets import synthetic_faces
+    from dsm_lite.exercises import check_low_band_transfer
+    from dsm_lite.features import BandPipeline
+    from dsm_lite.mesh import align
+    from dsm_lite.transfer import band_transfer, offset_transfer
+
+    ds = synthetic_faces(n_meshes=12, n_vertices=600, seed=0, n_expressions=2)
+    P, _ = align(ds.vertices)
+    pipeline = BandPipeline.fit(P, ds.faces, refine=0)
+
+    def by_hand(pipeline, S0, S1, T0):              # the features written out, one band moved
+        (l0, _), (l1, _), (lt, ht) = (pipeline.encode(X[None]) for X in (S0, S1, T0))
+        return pipeline.decode(lt + l1 - l0, ht)[0]
+
+    assert check_low_band_transfer(by_hand, pipeline, P)
+    assert "correct" in capsys.readouterr().out
+    assert not check_low_band_transfer(lambda pipe, S0, S1, T0: offset_transfer(S0, S1, T0), pipeline, P)
+    assert "vertex offsets" in capsys.readouterr().out
+    assert not check_low_band_transfer(lambda pipe, S0, S1, T0: band_transfer(pipe, S0, S1, T0), pipeline, P)
+    assert "keep the target's own high-band" in capsys.readouterr().out
+    assert not check_low_band_transfer(lambda pipe, S0, S1, T0: T0[:5], pipeline, P)
+    assert "expected shape (600, 3), got (5, 3)" in capsys.readouterr().out
+    assert not check_low_band_transfer(lambda *args: 1 / 0, pipeline, P)
+    assert "ZeroDivisionError" in capsys.readouterr().out

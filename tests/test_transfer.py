@@ -232,3 +232,29 @@ def test_transfer_all_runs_every_method_and_scores_by_target_person(model):
         transfer_all(triples, m, methods=("offsets", "warp"))
     with pytest.raises(ValueError, match="'pca-codes' needs the linear reference"):
         transfer_all(triples, m)
+
+
+def test_transfer_choice_follows_its_menus(model):
+    from dsm_lite.transfer import TransferChoice, expression_name
+    m, _ = model
+    choice = TransferChoice(m, n_people=3, n_expressions=2)
+    assert choice.people_names == ["person 1", "person 2", "person 3"] and len(choice.expression_names) == 2
+    assert (choice.source, choice.target, choice.expression) == (0, 1, 0)
+    # the first expression and people are those of expression_triples' draws
+    triples = expression_triples(m, n_triples=1, n_people=3)
+    for name, v in triples.change.items():
+        assert v[0] == choice.problem.change[name][0]
+    choice.select(target=2, expression=1)
+    assert (choice.source, choice.target, choice.expression) == (0, 2, 1)
+    np.testing.assert_allclose(choice.results["offsets"], offset_transfer(*choice.inputs()[:3]), atol=1e-12)
+    errors = choice.errors()
+    np.testing.assert_allclose(errors[0], np.linalg.norm(choice.results["offsets"] - choice.inputs()[3], axis=1)
+                               / m.alignment.scale, atol=1e-12)
+    assert list(choice.scores()) == ["offsets", "gradients", "bands", "codes"]
+    with pytest.raises(ValueError, match=r"target must be an integer in \[0, 2\], got 3"):
+        choice.select(target=3)
+    assert choice.target == 2, "a refused choice changes nothing"
+    with pytest.raises(ValueError, match="needs the linear reference"):
+        TransferChoice(m, methods=("pca-codes",))
+    assert expression_name({"smile": np.array([0.5]), "jaw_open": np.array([0.8]), "frown": np.array([0.0])}, 0) \
+        == "jaw open 0.80 + smile 0.50"

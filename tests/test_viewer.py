@@ -694,3 +694,44 @@ def test_the_change_scale_follows_the_meshes_size_and_its_bar_says_so(editing_mo
     big.viewer.clim = (0.0, 8.0)                                       # a scale set later: the bar follows
     big.sliders["low 1"].value = 1.0
     assert ">8 " in big.colour_bar.value
+
+
+@pytest.fixture(scope="module")
+def transfer_demo(tmp_path_factory):
+    from dsm_lite.transfer import TransferChoice
+    from dsm_lite.viewer import transfer_view
+    model = train_tiny(tmp_path_factory.mktemp("transfer"))[0]
+    return transfer_view(TransferChoice(model, n_people=3, n_expressions=2))
+
+
+@pytest.mark.slow
+def test_transfer_view_shows_the_problem_and_each_answer_by_its_error(transfer_demo, monkeypatch):
+    demo = transfer_demo
+    choice = demo.choice
+    assert demo.problem_viewer.titles[3].startswith("truth") and demo.viewer.titles == list(choice.methods)
+    np.testing.assert_allclose(demo.problem_viewer.vertices, choice.inputs())
+    clim = demo.viewer.clim
+    assert clim[0] == 0.0 and clim[1] == pytest.approx(np.percentile(choice.errors(), 99))
+    positions = [attributes(demo.viewer, b)["position"] for b in range(len(choice.methods))]
+    select = counting(monkeypatch, choice, "select")
+    demo.target_menu.value = 2
+    assert len(select) == 1 and choice.target == 2
+    assert [attributes(demo.viewer, b)["position"] for b in range(len(choice.methods))] == positions, "updated in place"
+    np.testing.assert_allclose(positions[0].array, choice.results["offsets"].astype(np.float32))
+    np.testing.assert_allclose(demo.problem_viewer.vertices, choice.inputs())
+    assert demo.viewer.clim == clim, "one colour scale for every choice"
+    expected = demo.viewer.cmap(np.clip(choice.errors() / clim[1], 0, 1))[..., :3]
+    np.testing.assert_allclose(demo.viewer.colors, expected, atol=1e-6)
+    assert "offsets" in demo.readout.value and "DAME" in demo.readout.value
+    with pytest.raises(ValueError, match="source must be an integer"):
+        demo._choose(source=7)
+    assert demo.source_menu.value == choice.source == 0, "a refused choice puts the menu back"
+
+
+@pytest.mark.slow
+def test_displaying_the_transfer_view_outputs_the_widget_then_two_pngs(transfer_demo, monkeypatch):
+    shown = []
+    monkeypatch.setattr(viewer_module, "display", shown.append)
+    transfer_demo._ipython_display_()
+    assert len(shown) == 3 and shown[0] is transfer_demo.widget
+    assert all("image/png" in DisplayFormatter().format(image)[0] for image in shown[1:])
