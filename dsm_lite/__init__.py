@@ -20,7 +20,8 @@ learning       ``nn`` (hierarchy, vcConv, VGAE), ``model`` (DSM and the baseline
                ``train`` (the loop)
 experiments    ``evaluation`` (scores, tables, the comparison), ``pretrained`` (the shipped models),
                ``editing`` (codes, band edits, the editor's logic), ``factors`` (factor probes,
-               band swaps), ``transfer`` (deformation transfer against ground truth),
+               band swaps), ``transfer`` (deformation transfer against ground truth), ``splitting``
+               (choosing the split k),
                ``exercises`` (the notebooks' graders)
 interface      ``render`` (matplotlib pictures), ``viewer`` (ipywidgets and pythreejs),
                ``cli`` (the ``dsm-lite`` command)
@@ -39,7 +40,7 @@ LAYERS = {
     "data": ("synthetic", "datasets", "difficulty"),
     "features": ("features", "store"),
     "learning": ("nn", "model", "config", "distributed", "checkpoint", "train"),
-    "experiments": ("evaluation", "pretrained", "editing", "factors", "transfer", "exercises"),
+    "experiments": ("evaluation", "pretrained", "editing", "factors", "transfer", "splitting", "exercises"),
     "interface": ("render", "viewer", "cli"),
 }
 #: Helper modules that every layer may use.

@@ -14,6 +14,7 @@ Examples::
     dsm-lite evaluate --all --protocol neutral                       # ... on the paper's neutral faces
     dsm-lite evaluate --tables                                       # every protocol's tables, as markdown
     dsm-lite evaluate --people                                       # held-out error against training people
+    dsm-lite choose-k --data scans/                                  # suggest the split k of a folder
     dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4                     # export as a shipped model
     dsm-lite ship runs/dsm-gamma0.4 dsm-gamma0.4 --force             # ... replacing the one of that name
     dsm-lite train --out runs/x --gamma 2 --debug                    # an error with its traceback
@@ -229,6 +230,17 @@ def main(argv=None):
     p_eval.add_argument("--lr", type=float, default=None, help="with --people: DSM's learning rate (default: TrainConfig's)")
     p_eval.add_argument("--models", nargs="+", help="with --all: a subset of the networks; with --probe: of the "
                         "network families (DSM's variants share DSM's probe)")
+    p_k = sub.add_parser("choose-k", allow_abbrev=False, parents=[debug],
+                         help="suggest the split k of a data set (dsm_lite.splitting.choose_k)",
+                         description="Score splits k of the synthetic faces, or of a folder (--data), by the held-out "
+                         "error of two-band PCA of the networks' latent size through the pipeline, and print the "
+                         "curve and the best k. Seconds per split on a few hundred meshes, not a trained network.")
+    p_k.add_argument("--max-train", type=int, default=None,
+                     help="training meshes used, whole people (default: dsm_lite.splitting.MAX_TRAIN)")
+    p_k.add_argument("--k-range", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                     help="the splits searched (default: dsm_lite.splitting.K_RANGE times n)")
+    p_k.add_argument("--components", type=int, default=64, help="the linear model's latent size")
+    _add_config_options(p_k)
     p_ship = sub.add_parser("ship", parents=[debug],
                             help="export a run's best model as a shipped float16 file with its metrics",
                             description="Write the best model of a run on the synthetic faces to "
@@ -277,6 +289,16 @@ def _run(args, argv, parser):
         return 0
     if args.command == "ship":
         return _ship(args)
+    if args.command == "choose-k":
+        from dsm_lite.spectral import default_k
+        from dsm_lite.splitting import MAX_TRAIN, choose_k, config_meshes
+        cfg = _config_from(args)
+        P_train, P_val, faces = config_meshes(cfg, args.max_train or MAX_TRAIN)
+        choice = choose_k(P_train, P_val, faces, args.k_range and tuple(args.k_range), args.components, cfg.refine)
+        print(f"{len(P_train)} training and {len(P_val)} validation meshes of {choice.n_vertices} vertices; "
+              f"two-band PCA of {choice.n_components} numbers\n\n{choice.table()}\n\nsuggested k: {choice.k} "
+              f"({choice.k / choice.n_vertices:.1%} of n; the default is {cfg.k or default_k(choice.n_vertices)})")
+        return 0
     if args.tables:
         from dsm_lite.evaluation import protocols_markdown, results_markdown
         if args.out is not None:

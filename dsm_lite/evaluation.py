@@ -48,7 +48,7 @@ from dsm_lite.metrics import DAME_SCALE, L1_SCALE, dame, l1_error
 __all__ = ["Score", "score", "within_noise", "linear_references", "BandPCA",
            "paired_difference", "PairedTest", "paired_test", "holm", "corrected_verdicts", "save_scores", "load_scores", "latent_size", "reference_size", "evaluate_model",
            "evaluation_markdown", "ResultRow", "result_row", "save_results", "load_results", "markdown_table",
-           "verdict", "comparison_table", "pareto_front", "pareto_models",
+           "verdict", "comparison_table", "plot_differences", "pareto_front", "pareto_models",
            "plot_tradeoff", "load_sweep", "results_markdown", "EVALUATION_MODELS",
            "EVALUATION_EPOCHS", "LINEAR_MODELS", "PROTOCOLS", "RESULTS_FOLDERS", "PROTOCOL_TITLES", "run_evaluation", "probe_learning_rates",
            "probed_rates", "next_probe_rate", "EVALUATION_PATIENCE", "PROBE_RATES", "PROBE_EPOCHS", "PROBE_BRACKET",
@@ -640,6 +640,44 @@ def comparison_table(scores: dict, reference, split: str, models=None, alpha: fl
         lines.append(f"\nVerdicts: paired t-tests over {tests[0].dof + 1} people ({tests[0].dof} degrees of freedom), "
                      f"Holm-corrected over the table's {len(tests)} comparisons at {alpha:.0%}.")
     return "\n".join(lines)
+
+
+def plot_differences(scores: dict, reference: str, models=None, axes=None, alpha: float = 0.05):
+    r"""Each model's paired difference from ``reference`` (L1 and DAME, the paper's units) with its
+    two-sided ``1 - alpha`` t interval over people, one axis per metric; returns the two Axes.
+
+    Parameters
+    ----------
+    scores : dict of str -> Score
+        One split's scores on the same meshes (``{model: Score}``).
+    reference : str
+    models : sequence of str, optional
+        The rows, top to bottom (default: every model but the reference, in the dict's order).
+    axes : two matplotlib Axes, optional
+    alpha : float
+
+    Notes
+    -----
+    The interval is :math:`\bar d \pm t_{1-\alpha/2,\,N-1}\, s_{\bar d}` with :func:`paired_test`'s
+    difference, standard error and degrees of freedom; each interval is for its own comparison
+    (uncorrected), so a table's Holm-corrected verdicts (:func:`comparison_table`) can be stricter.
+    Left of the dotted zero line the model's error is lower.
+    """
+    import matplotlib.pyplot as plt
+    from scipy.stats import t as student
+    models = [m for m in scores if m != reference] if models is None else list(models)
+    if axes is None:
+        axes = plt.subplots(1, 2, figsize=(9, 0.45 * len(models) + 1.4), sharey=True)[1]
+    for ax, (metric, scale, unit) in zip(axes, (("l1", L1_SCALE, "ΔL1 ×10⁻³"), ("dame", DAME_SCALE, "ΔDAME ×10⁻²"))):
+        tests = [paired_test(scores[m], scores[reference], metric) for m in models]
+        y = np.arange(len(models))[::-1]
+        half = [student.ppf(1 - alpha / 2, t.dof) * t.se * scale for t in tests]
+        ax.errorbar([t.difference * scale for t in tests], y, xerr=half, fmt="o", color="C0", capsize=3)
+        ax.axvline(0.0, color="0.3", linestyle=":", linewidth=1)
+        ax.set_yticks(y, models)
+        ax.set(xlabel=f"{unit}, model − {reference}")
+    axes[0].set_title(f"{1 - alpha:.0%} t intervals over {tests[0].dof + 1} people", fontsize=9, loc="left")
+    return axes
 
 
 def pareto_front(points) -> np.ndarray:

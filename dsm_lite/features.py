@@ -617,7 +617,7 @@ class BandPipeline:
 
     @classmethod
     def fit(cls, P_train, faces, k=None, *, refine=DEFAULT_REFINE, low="standardised_euclidean",
-            high="normalised_dr"):
+            high="normalised_dr", basis=None, dr=None):
         """Fit the mean, the eigenbasis, the DR solver and both representations on a training split.
 
         Parameters
@@ -635,6 +635,11 @@ class BandPipeline:
             Low-band representation.
         high : {"normalised_dr", "dr", "standardised_euclidean", "euclidean"}
             High-band representation.
+        basis : SpectralBasis, optional
+            An eigenbasis of the training mean with at least ``k`` eigenpairs, truncated to ``k``
+            (several splits of one training set share one eigensolve); computed by default.
+        dr : DeformationRepresentation, optional
+            A DR solver with the training mean as reference, likewise shared; built by default.
 
         Returns
         -------
@@ -661,8 +666,13 @@ class BandPipeline:
         mean, faces = validate_mesh(P.mean(axis=0), faces, check_winding=True)
         n = mean.shape[0]
         k = default_k(n) if k is None else k
-        basis = SpectralBasis.from_mesh(mean, faces, k)
-        dr = DeformationRepresentation(mean, faces)
+        for name, given in (("basis", basis), ("dr", dr)):
+            if given is not None and (given.n_vertices != n or not np.allclose(given.vertices, mean)):
+                raise ValueError(f"{name} must be built on the training mean of P_train ({n} vertices)")
+        if basis is not None and basis.k < k:
+            raise ValueError(f"basis holds {basis.k} eigenpairs, fewer than k = {k}")
+        basis = SpectralBasis.from_mesh(mean, faces, k) if basis is None else basis.truncate(k)
+        dr = DeformationRepresentation(mean, faces) if dr is None else dr
         low_train, high_train = cls._bands(basis, mean, P)
         low_rep = make_representation(low).fit(low_train)
         high_rep = make_representation(high, dr=dr, refine=refine, weights=basis.mass).fit(high_train)

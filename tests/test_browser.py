@@ -577,3 +577,44 @@ def test_a_live_view_keeps_the_cells_it_reads_and_drops_the_rest():
     nb.cells[6].outputs = [nbformat.v4.new_output("display_data", data={WIDGET_VIEW: {}})]
     kept = cells_for_live_views(nb, extra_cells=["probe(a)"])
     assert [c.source for c in kept.cells] == ["# title", cells[0], cells[1], cells[3], cells[4], cells[5], "probe(a)"]
+
+
+def choose_option(page, label, option):
+    """Pick ``option`` (its text) in the ipywidgets dropdown whose description is ``label``, as a
+    reader does with the mouse's menu; returns the option now shown (ipywidgets writes its spaces as
+    no-break spaces, read back as plain ones)."""
+    menu = page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .widget-dropdown").filter(
+        has=page.locator(".widget-label").get_by_text(label, exact=True)).first.locator("select")
+    menu.scroll_into_view_if_needed()
+    menu.select_option(label=option)
+    return menu.evaluate("select => select.options[select.selectedIndex].text").replace("\xa0", " ")
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_09_target_menu_transfers_onto_another_face_in_jupyterlab(jupyter_lab, lab_page, tmp_path):
+    page = lab_page
+    probe = ("import json as _json\n"
+             "print('PROBE ' + _json.dumps({'source': view.choice.source, 'target': view.choice.target,\n"
+             "                              'truth': view.choice.inputs()[3].tolist()}))")
+    with screenshot_on_failure(page, tmp_path / "failure.png", jupyter_lab):
+        # One live view, two canvases: the problem [source, source with the expression, target,
+        # true face] and each method's transfer coloured by its distance from the true face.
+        problem, answers = run_project_notebook(page, jupyter_lab, "09_deformation_transfer.ipynb", 2, timeout=480,
+                                                extra_cells=[probe])
+        start = read_probe(cell_output_text(page, -1))
+        assert (start["source"], start["target"]) == (0, 1), start
+        before_problem, before_answers = element_pixels(problem), element_pixels(answers)
+        keep_picture(before_answers, tmp_path / "09_person_2.png")
+        quarter = before_answers.shape[1] // 4
+        assert all(drawn_fraction(before_answers[:, j * quarter:(j + 1) * quarter]) > 0.05 for j in range(4))
+        assert hue_spread(before_answers) > 2 * hue_spread(before_problem), "transfers painted by error, the problem in clay"
+
+        assert choose_option(page, "target", "person 3") == "person 3"
+        problem.scroll_into_view_if_needed()
+        wait_for_change(problem, before_problem, min_fraction=0.02)
+        answers.scroll_into_view_if_needed()
+        keep_picture(wait_for_change(answers, before_answers, min_fraction=0.02), tmp_path / "09_person_3.png")
+        state = read_probe(rerun_cell(page, -1, timeout=120))
+        assert (state["source"], state["target"]) == (0, 2), state
+        assert np.abs(np.array(state["truth"]) - np.array(start["truth"])).max() > 1e-3, "another true face"

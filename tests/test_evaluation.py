@@ -363,6 +363,27 @@ def test_plot_tradeoff_rings_the_front(tmp_path):
         plot_tradeoff(rows, "val")
 
 
+def test_plot_differences_draws_each_paired_difference_with_its_t_interval():
+    import matplotlib
+    matplotlib.use("Agg")
+    from scipy.stats import t as student
+    from dsm_lite.evaluation import plot_differences
+    groups = np.repeat(np.arange(6), 2)
+    base = Score(np.full(12, 1e-3), np.full(12, 1e-2), groups)
+    spread = np.array([1, -1, 2, 0, 3, 1, 0, 2, 1, 1, 2, 3], dtype=float)
+    worse = Score(base.l1 + (2 + spread) * 1e-4, base.dame + spread * 1e-3, groups)
+    axes = plot_differences({"base": base, "worse": worse}, "base")
+    # by hand: six people's mean differences, their mean and a t(5) interval, in the paper's units
+    for ax, diff, scale in ((axes[0], (2 + spread) * 1e-4, 1e3), (axes[1], spread * 1e-3, 1e2)):
+        per_person = diff.reshape(6, 2).mean(axis=1) * scale
+        half = student.ppf(0.975, 5) * per_person.std(ddof=1) / np.sqrt(6)
+        (points,) = [line for line in ax.lines if line.get_marker() == "o"]
+        assert points.get_xdata()[0] == pytest.approx(per_person.mean())
+        segments = ax.collections[0].get_segments()
+        assert segments[0][:, 0] == pytest.approx([per_person.mean() - half, per_person.mean() + half])
+    assert [t.get_text() for t in axes[0].get_yticklabels()] == ["worse"]
+
+
 def test_read_sweep_pairs_rows_with_their_scores(tmp_path):
     scores = {"test": Score(np.array([1e-3, 3e-3]), np.array([1e-2, 2e-2]), np.array([0, 1]))}
     for name in ("pca-euclidean", "vgae-dr.seed0", "dsm-gamma0.4.seed0"):

@@ -258,3 +258,18 @@ def test_transfer_choice_follows_its_menus(model):
         TransferChoice(m, methods=("pca-codes",))
     assert expression_name({"smile": np.array([0.5]), "jaw_open": np.array([0.8]), "frown": np.array([0.0])}, 0) \
         == "jaw open 0.80 + smile 0.50"
+
+
+def test_the_readme_transfer_tables_are_notebook_09s():
+    """The README's two tables are the ones notebook 09 printed when it was last executed."""
+    import json
+    from pathlib import Path
+    root = Path(__file__).parent.parent
+    nb = json.loads((root / "notebooks" / "09_deformation_transfer.ipynb").read_text())
+    printed = ["".join(o["text"]) for c in nb["cells"] if c["cell_type"] == "code"
+               and "comparison_table" in "".join(c["source"]) for o in c["outputs"] if o.get("output_type") == "stream"]
+    tables = ["\n".join(line for line in text.splitlines() if line.startswith("|")) for text in printed]
+    assert len(tables) == 2 and all(t.startswith(("| expression", "| ageing")) for t in tables)
+    readme = (root / "README.md").read_text()
+    for table in tables:
+        assert table in readme, f"README.md lacks notebook 09's table:\n{table}"
