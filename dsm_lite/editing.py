@@ -13,6 +13,7 @@ Used in: notebooks/04_vgae_training.ipynb, 05_multifrequency_editing.ipynb, 07_i
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
@@ -460,6 +461,10 @@ class FaceEditor:
     anderson : int
         Anderson memory of that refinement (0: plain steps; :data:`EDITOR_ANDERSON` with
         ``refine=EDITOR_REFINE`` is what the notebooks' editor uses).
+    frames : Alignment, optional
+        Each starting face's own transform into the aligned frame (``model.alignment.align_new(raw)[1]``
+        for faces aligned from raw meshes), so that :meth:`save` writes an edit where the raw mesh
+        was; without it a saved face is only scaled back to the raw meshes' units.
 
     Attributes
     ----------
@@ -496,7 +501,8 @@ class FaceEditor:
     """
 
     @renamed_keywords("FaceEditor", faces="meshes", training_faces="training_meshes")
-    def __init__(self, models, meshes, training_meshes, n_directions=3, refine=None, face_names=None, anderson=0):
+    def __init__(self, models, meshes, training_meshes, n_directions=3, refine=None, face_names=None, anderson=0,
+                 frames=None):
         if not isinstance(models, dict) or not models:
             raise ValueError(f"models must be a non-empty dict name -> MeshModel, got {models!r}")
         for name, model in models.items():
@@ -524,6 +530,9 @@ class FaceEditor:
         elif isinstance(face_names, str) or len(face_names) != len(self.meshes):
             raise ValueError(f"face_names must hold one name per face ({len(self.meshes)}), got {face_names!r}")
         self.face_names = [str(name) for name in face_names]
+        if frames is not None and len(frames.rotations) != len(self.meshes):
+            raise ValueError(f"frames must hold one transform per face ({len(self.meshes)}), got {len(frames.rotations)}")
+        self._frames = [None] * len(self.meshes) if frames is None else list(zip(frames.rotations, frames.centroids))
         self._directions = {}   # (model name, band) -> BandDirections
         self._start = {}        # (model name, face index) -> (z_low, z_high, reconstruction)
         self._low, self._high = np.zeros(self.n_directions), np.zeros(self.n_directions)
@@ -654,6 +663,51 @@ class FaceEditor:
     def positions(self) -> np.ndarray:
         """(n, 3) float64 array: the edited face in the aligned frame (the codes' edit, decoded)."""
         return self._edit().copy()
+
+    def raw_positions(self) -> np.ndarray:
+        """(n, 3) float64 array: the edited face in the frame of the mesh it started from: the
+        alignment undone (:meth:`Alignment.to_input`) where the face's transform is known
+        (``frames``, :meth:`open`), else only the scale, in the raw meshes' units."""
+        P = self._edit() / self.model.alignment.scale
+        frame = self._frames[self._face_index]
+        return P if frame is None else P @ frame[0] + frame[1]
+
+    def open(self, path, name=None) -> int:
+        """Load a mesh file as a new starting face and select it; returns its index.
+
+        Parameters
+        ----------
+        path : str or Path
+            An OBJ, PLY or OFF file (:func:`dsm_lite.mesh.load_mesh`) with the models' connectivity:
+            the same vertex count and triangles (a user's scan for a model trained on their folder).
+        name : str, optional
+            Its name among the faces (default: the file's stem).
+
+        Raises
+        ------
+        ValueError
+            For a mesh of another connectivity, with both meshes' vertex and triangle counts.
+        """
+        from dsm_lite.mesh import load_mesh
+        V, F = load_mesh(path)
+        faces = self.model.faces
+        if len(V) != len(self.meshes[0]) or not np.array_equal(F, faces):
+            counts = (f"{len(V)} vertices and {len(F)} triangles" if (len(V), len(F)) != (len(self.meshes[0]), len(faces))
+                      else "the same counts but other triangles")
+            raise ValueError(f"{path} has {counts}; the models' connectivity has {len(self.meshes[0])} vertices and "
+                             f"{len(faces)} triangles: only a mesh of that connectivity can be edited")
+        aligned, frame = self.model.alignment.align_new(V)
+        self.meshes = np.concatenate([self.meshes, aligned[None]])
+        self.face_names.append(str(name) if name is not None else Path(path).stem)
+        self._frames.append((frame.rotations[0], frame.centroids[0]))
+        self.select(face=len(self.meshes) - 1)
+        return self._face_index
+
+    def save(self, path) -> Path:
+        """Write the edited face (:meth:`raw_positions`) with the models' triangles as OBJ or PLY
+        (by the suffix; :func:`dsm_lite.mesh.save_mesh`, atomic); returns the path written."""
+        from dsm_lite.mesh import save_mesh
+        return save_mesh(path, self.raw_positions(), self.model.faces)
 
     def change(self, raw: bool = False) -> np.ndarray:
         """(n,) float64 array: how far each vertex of the edited face is from the reconstruction.

@@ -682,6 +682,13 @@ class BandEditor:
         along its principal direction of that rank (1 the largest variance), in standard deviations.
     reset_button : ipywidgets.Button
         All amounts back to zero.
+    path_box : ipywidgets.Text
+        A mesh file's path, for the two buttons beside it.
+    open_button, save_button : ipywidgets.Button
+        Open the file as a new starting face (:meth:`FaceEditor.open`: the models' connectivity
+        only), or save the edited face there as OBJ or PLY in its raw frame (:meth:`FaceEditor.save`).
+    file_status : ipywidgets.HTML
+        What the last open or save did.
     face_menu : ipywidgets.Dropdown
         The starting face (``editor.face_names``); its value is the face index.
     model_buttons : ipywidgets.ToggleButtons
@@ -723,6 +730,12 @@ class BandEditor:
         self.face_menu.observe(lambda change: self._choose(face=change["new"]), names="value")
         self.model_buttons = widgets.ToggleButtons(options=editor.model_names, value=editor.model_name)
         self.model_buttons.observe(lambda change: self._choose(model=change["new"]), names="value")
+        self.path_box = widgets.Text(placeholder="edited_face.obj", description="mesh file")
+        self.open_button = widgets.Button(description="Open", tooltip="open this file as the face to edit")
+        self.save_button = widgets.Button(description="Save", tooltip="save the edited face to this file (OBJ or PLY)")
+        self.open_button.on_click(lambda button: self.open(self.path_box.value))
+        self.save_button.on_click(lambda button: self.save(self.path_box.value))
+        self.file_status = widgets.HTML("")
 
         viewer_kwargs.setdefault("clim", change_clim(editor.model))
         viewer_kwargs.setdefault("titles", ["edited", "reconstruction"])
@@ -739,6 +752,7 @@ class BandEditor:
             self.viewer.widget,
             self.colour_bar,
             widgets.HBox([self.model_buttons, self.face_menu, self.reset_button]),
+            widgets.HBox([self.path_box, self.open_button, self.save_button, self.file_status]),
             widgets.HBox(columns),
             self.log,
         ])
@@ -757,6 +771,25 @@ class BandEditor:
     def reset(self):
         """All amounts back to zero, sliders included, with one update of the view."""
         self._run(self.editor.reset, resync=True)
+
+    def open(self, path):
+        """Open a mesh file as a new starting face (the face menu gains it) and show it."""
+        def load():
+            self.editor.open(path)
+            self._quiet = True
+            try:
+                self.face_menu.options = [(name, i) for i, name in enumerate(self.editor.face_names)]
+            finally:
+                self._quiet = False
+            self.file_status.value = html.escape(f"opened {path} as '{self.editor.face_names[-1]}'")
+        self._run(load, resync=True, both=True)
+
+    def save(self, path):
+        """Save the edited face to ``path`` (OBJ or PLY), in the frame of the mesh it came from."""
+        self.log.outputs = ()
+        with self.log:
+            written = self.editor.save(path)
+            self.file_status.value = html.escape(f"saved the edited face to {written}")
 
     def _run(self, change, resync=False, both=False):
         """Apply ``change()`` to the editor, then draw the edited face (and, if ``both``, the

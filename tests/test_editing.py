@@ -441,3 +441,65 @@ def test_decode_warns_for_codes_far_outside_the_training_codes_range(model, test
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         decode(m, *far)
+
+
+@pytest.mark.slow
+def test_the_editor_saves_an_edit_where_its_raw_mesh_was(model, test_meshes, tmp_path):
+    from scipy.spatial.transform import Rotation
+    from dsm_lite.datasets import synthetic_faces
+    from dsm_lite.editing import FaceEditor
+    from dsm_lite.mesh import load_mesh
+    m, cfg = model
+    train_meshes, _ = test_meshes
+    raw = synthetic_faces(n_meshes=3, n_vertices=cfg.n_vertices, seed=77).vertices          # posed, in mm
+    aligned, frames = m.alignment.align_new(raw)
+    editor = FaceEditor({"full": m}, aligned, train_meshes, n_directions=2, frames=frames)
+    editor.select(face=1)
+    editor.set_amounts(low=[1.5, 0.0])
+    for suffix in (".obj", ".ply"):
+        path = editor.save(tmp_path / f"edited{suffix}")
+        V, F = load_mesh(path)
+        np.testing.assert_array_equal(F, m.faces)
+        # by hand: the aligned frame's map s (p - c) R^T undone, then aligned again
+        R, c, s = frames.rotations[1], frames.centroids[1], m.alignment.scale
+        np.testing.assert_allclose(V, editor.positions() / s @ R + c, atol=1e-9)
+        np.testing.assert_allclose(s * (V - c) @ R.T, editor.positions(), atol=1e-9)
+    # the unedited reconstruction, saved, sits on the raw mesh: nearer to it than to it turned by 10 degrees
+    editor.reset()
+    V, _ = load_mesh(editor.save(tmp_path / "reconstruction.ply"))
+    from dsm_lite.mesh import kabsch
+    turn = Rotation.from_matrix(kabsch(V - V.mean(0), raw[1] - raw[1].mean(0))).magnitude()
+    pose = Rotation.from_matrix(frames.rotations[1]).magnitude()             # the raw mesh's own turn from the frame
+    assert np.degrees(turn) < 2 < np.degrees(pose) and np.linalg.norm(V.mean(0) - raw[1].mean(0)) < 1.0
+    # a face without a known frame is only scaled back
+    plain = FaceEditor({"full": m}, aligned, train_meshes, n_directions=2)
+    np.testing.assert_allclose(plain.raw_positions(), plain.positions() / s, atol=1e-12)
+    with pytest.raises(ValueError, match=r"frames must hold one transform per face \(3\), got 2"):
+        FaceEditor({"full": m}, aligned, train_meshes, frames=m.alignment.align_new(raw[:2])[1])
+
+
+@pytest.mark.slow
+def test_the_editor_opens_a_mesh_of_its_connectivity_and_refuses_others(model, test_meshes, tmp_path):
+    import trimesh
+    from dsm_lite.datasets import synthetic_faces
+    from dsm_lite.editing import FaceEditor
+    from dsm_lite.mesh import save_mesh
+    m, cfg = model
+    train_meshes, test = test_meshes
+    editor = FaceEditor({"full": m}, test, train_meshes, n_directions=2)
+    scan = synthetic_faces(n_meshes=1, n_vertices=cfg.n_vertices, seed=91).vertices[0]
+    index = editor.open(save_mesh(tmp_path / "my_scan.ply", scan, m.faces))
+    assert index == len(test) == editor.face_index and editor.face_names[-1] == "my_scan"
+    np.testing.assert_allclose(editor.start(), m.align(scan), atol=1e-12)
+    np.testing.assert_allclose(editor.raw_positions(), editor.reconstruction() / m.alignment.scale
+                               @ m.alignment.align_new(scan)[1].rotations[0] + scan.mean(0), atol=1e-9)
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    save_mesh(tmp_path / "sphere.obj", sphere.vertices, sphere.faces)
+    with pytest.raises(ValueError, match=r"sphere.obj has 162 vertices and 320 triangles; the models' connectivity "
+                                         rf"has {cfg.n_vertices} vertices"):
+        editor.open(tmp_path / "sphere.obj")
+    shuffled = m.faces[:, [1, 2, 0]][::-1].copy()
+    save_mesh(tmp_path / "other.ply", scan, shuffled)
+    with pytest.raises(ValueError, match="the same counts but other triangles"):
+        editor.open(tmp_path / "other.ply")
+    assert len(editor.meshes) == len(test) + 1, "a refused file adds nothing"

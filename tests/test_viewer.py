@@ -735,3 +735,31 @@ def test_displaying_the_transfer_view_outputs_the_widget_then_two_pngs(transfer_
     transfer_demo._ipython_display_()
     assert len(shown) == 3 and shown[0] is transfer_demo.widget
     assert all("image/png" in DisplayFormatter().format(image)[0] for image in shown[1:])
+
+
+@pytest.mark.slow
+def test_the_editors_open_and_save_buttons_take_a_face_in_and_out(editing_models, tmp_path):
+    from dsm_lite.editing import FaceEditor
+    from dsm_lite.mesh import load_mesh, save_mesh
+    from dsm_lite.viewer import band_editor
+    models, train_meshes, test = editing_models
+    demo = band_editor(FaceEditor(models, test, train_meshes, n_directions=2, face_names=["ann", "bob", "cy", "di"]))
+    assert demo.path_box in demo.widget.children[3].children and demo.save_button.description == "Save"
+    model = demo.editor.model
+    raw = test[2] / model.alignment.scale @ np.eye(3) + [5.0, -3.0, 2.0]        # a face placed somewhere in mm
+    demo.path_box.value = str(save_mesh(tmp_path / "scan.obj", raw, model.faces))
+    before = demo.viewer.vertices
+    demo.open_button.click()
+    assert [label for label, _ in demo.face_menu.options][-1] == "scan" and demo.face_menu.value == 4
+    assert demo.editor.face_index == 4 and "opened" in demo.file_status.value
+    assert np.abs(demo.viewer.vertices - before).max() > 0, "the view shows the opened face"
+    demo.sliders["low 1"].value = 1.0
+    demo.path_box.value = str(tmp_path / "edited.ply")
+    demo.save_button.click()
+    V, F = load_mesh(tmp_path / "edited.ply")
+    np.testing.assert_array_equal(F, model.faces)
+    np.testing.assert_allclose(V, demo.editor.raw_positions(), atol=1e-12)
+    assert "saved the edited face to" in demo.file_status.value
+    with pytest.raises(FileNotFoundError):           # a button's handler reports into the log; called, it raises
+        demo.open(str(tmp_path / "missing.obj"))
+    assert len(demo.face_menu.options) == 5 and demo.face_menu.value == 4, "a failed open adds no face"
