@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.dsm-lite-installed
 NBVAL  := --nbval-lax --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600
 
-.PHONY: install lab test test-fast notebooks bench clean
+.PHONY: install lab app test test-fast notebooks bench clean
 
 install: $(STAMP)
 
@@ -26,6 +26,12 @@ ALLOW_ROOT := $(if $(filter 0,$(shell id -u)),--allow-root)
 
 lab: install
 	$(BIN)/jupyter lab --ServerApp.ip=127.0.0.1 --ServerApp.root_dir=notebooks $(ALLOW_ROOT)
+
+# The editor as a page of its own (Voila), on 127.0.0.1 with a token like JupyterLab's; RUN=runs/x
+# serves a run of `dsm-lite train` instead of the shipped models.
+APP_PORT ?= 8866
+app: install
+	DSM_APP_RUN=$(RUN) $(BIN)/voila apps/editor.ipynb --no-browser --Voila.ip=127.0.0.1 --port=$(APP_PORT) --token
 
 test: install
 	$(BIN)/python -m pytest --durations=25 $(NBVAL) tests notebooks

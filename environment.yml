@@ -16,6 +16,7 @@ dependencies:
   - jupyterlab>=4.0,<5
   - ipywidgets>=8.0,<9
   - pythreejs=2.4.2
+  - voila>=0.5,<0.6
   - pytest>=8
   - nbval>=0.11
   - pyyaml>=6

@@ -38,7 +38,7 @@ from dsm_lite.render import CLAY, LIGHT, check_clim, colormap, default_clim, ren
 
 __all__ = ["MeshViewer", "SliderPanel", "slider_panel", "InteractiveMesh", "interactive_mesh", "CHANGE_SHARE",
            "CHANGE_CLIM", "CHANGE_LABEL", "change_clim", "BandEditor", "band_editor", "MeshGrid", "mesh_grid",
-           "ERROR_LABEL", "TransferView", "transfer_view"]
+           "ERROR_LABEL", "TransferView", "transfer_view", "APP_MODELS", "EditorApp", "editor_app"]
 
 #: Vertical field of view of the camera, in degrees.  A narrow angle keeps perspective distortion
 #: small, so the live view looks like the orthographic static picture.
@@ -1128,3 +1128,75 @@ def transfer_view(choice, **viewer_kwargs) -> TransferView:
     Used in: ``09_deformation_transfer.ipynb``.
     """
     return TransferView(choice, **viewer_kwargs)
+
+
+#: The models :func:`editor_app` offers when it is given no run.
+APP_MODELS = ("dsm-gamma1.0", "dsm-gamma0.4")
+
+
+class EditorApp:
+    """The editor and the transfer view on one page: what ``make app`` serves (built by :func:`editor_app`).
+
+    Attributes
+    ----------
+    editor : BandEditor
+    transfer : TransferView or None
+        None for a model trained on a folder of meshes (the transfer's true faces need the generator).
+    widget : ipywidgets.VBox
+    """
+
+    def __init__(self, editor, transfer, widget):
+        self.editor, self.transfer, self.widget = editor, transfer, widget
+
+    def _ipython_display_(self):
+        display(self.widget)
+
+
+def editor_app(run=None, n_faces: int = 12, n_train: int = 200, n_directions: int = 3) -> EditorApp:
+    """The face editor (models, faces, band sliders, open and save) and the transfer view, as one page.
+
+    Parameters
+    ----------
+    run : str, optional
+        A run folder or checkpoint (``dsm-lite train``'s); default: the shipped :data:`APP_MODELS`.
+    n_faces : int
+        Starting faces: people no model saw (:func:`dsm_lite.pretrained.unseen_dataset`, each in its
+        raw pose, so a saved edit lines up with it), or a folder run's first test meshes.
+    n_train : int
+        Training meshes whose codes give the editing directions (the first, by person).
+    n_directions : int
+        Sliders per band.
+
+    Returns
+    -------
+    EditorApp
+
+    Used in: ``apps/editor.ipynb`` (``make app``).
+    """
+    from dsm_lite.config import TrainConfig
+    from dsm_lite.editing import EDITOR_ANDERSON, EDITOR_REFINE, FaceEditor
+    from dsm_lite.pretrained import load_pretrained, unseen_dataset
+    from dsm_lite.train import run_meshes
+    from dsm_lite.transfer import TransferChoice
+
+    n_faces, n_train = check_int(n_faces, "n_faces", 1), check_int(n_train, "n_train", 2)
+    models = {str(run): load_pretrained(run)} if run is not None else {name: load_pretrained(name) for name in APP_MODELS}
+    first = next(iter(models.values()))
+    data = run_meshes(first)
+    synthetic = TrainConfig.from_dict(first.config).data is None
+    if synthetic:
+        unseen = unseen_dataset(first, n_faces)
+        faces, frames = first.alignment.align_new(unseen.vertices)
+        names = unseen.names
+    else:
+        faces, frames = data.meshes["test"][:n_faces], None
+        names = [f"test face {i}" for i in range(len(faces))]
+    face_editor = FaceEditor(models, faces, data.meshes["train"][:n_train], n_directions, EDITOR_REFINE, names,
+                             EDITOR_ANDERSON, frames)
+    editor = BandEditor(face_editor)
+    parts = [widgets.HTML("<h2>Multi-frequency face editor</h2>"), editor.widget]
+    transfer = None
+    if synthetic:
+        transfer = TransferView(TransferChoice(first))
+        parts += [widgets.HTML("<h2>Deformation transfer</h2>"), transfer.widget]
+    return EditorApp(editor, transfer, widgets.VBox(parts))

@@ -192,6 +192,39 @@ def stop_lab(process, timeout=10.0):
             process.wait(timeout)
 
 
+def start_voila(notebook, work_dir, env=None, timeout=60.0) -> LabServer:
+    """Start Voila serving ``notebook`` on 127.0.0.1 with a token, Jupyter's state in ``work_dir``
+    (as :func:`start_lab`); ``env`` adds environment variables (the app's ``DSM_APP_RUN``).
+    Stop it with :func:`stop_lab`."""
+    notebook, work_dir = Path(notebook), Path(work_dir)
+    environ = dict(os.environ, **(env or {}))
+    for var, sub in [("JUPYTER_CONFIG_DIR", "config"), ("JUPYTER_DATA_DIR", "data"),
+                     ("JUPYTER_RUNTIME_DIR", "runtime"), ("IPYTHONDIR", "ipython")]:
+        (work_dir / sub).mkdir(parents=True, exist_ok=True)
+        environ[var] = str(work_dir / sub)
+    environ["JUPYTER_PLATFORM_DIRS"] = "1"
+    environ["PATH"] = str(Path(sys.executable).parent) + os.pathsep + environ.get("PATH", "")
+    token, port = secrets.token_hex(16), _free_port()
+    log_path = work_dir / "voila.log"
+    cmd = [sys.executable, "-m", "voila", str(notebook), "--no-browser", "--Voila.ip=127.0.0.1", f"--port={port}",
+           f"--token={token}"]
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=environ, cwd=notebook.parent.parent,
+                                   start_new_session=True)
+
+    def answering():
+        if process.poll() is not None:
+            raise AssertionError(f"voila exited with {process.returncode}:\n{log_path.read_text()[-3000:]}")
+        return "is running at" in log_path.read_text(errors="replace")
+
+    try:
+        poll(answering, timeout, "voila to start", interval=0.25)
+    except BaseException:
+        stop_lab(process)
+        raise
+    return LabServer(f"http://127.0.0.1:{port}", token, notebook.parent, log_path, process)
+
+
 # ------------------------------------------------------------------------------------------------
 # pytest fixtures (import them into a test module to use them)
 

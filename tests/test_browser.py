@@ -618,3 +618,46 @@ def test_notebook_09_target_menu_transfers_onto_another_face_in_jupyterlab(jupyt
         state = read_probe(rerun_cell(page, -1, timeout=120))
         assert (state["source"], state["target"]) == (0, 2), state
         assert np.abs(np.array(state["truth"]) - np.array(start["truth"])).max() > 1e-3, "another true face"
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_the_editor_app_edits_and_saves_a_face_in_voila(browser, tmp_path):
+    from browser_util import require_chromium, start_voila, stop_lab
+    from dsm_lite.mesh import load_mesh
+    from dsm_lite.viewer import editor_app
+    require_chromium()
+    app = start_voila(NOTEBOOKS.parent / "apps" / "editor.ipynb", tmp_path / "voila")
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    try:
+        with screenshot_on_failure(page, tmp_path / "failure.png", app):
+            page.goto(f"{app.base_url}/?token={app.token}", wait_until="commit")   # Voila streams the page while it runs
+            canvases = page.locator(".jupyter-widgets canvas")
+            poll(lambda: sum(c.is_visible() for c in canvases.all()) >= 3, 480, "the editor's and the transfer view's canvases")
+            view = canvases.nth(0)
+            view.scroll_into_view_if_needed()
+            before = wait_for_drawing(view, min_fraction=0.2)
+            slider = page.locator(".widget-slider").filter(has=page.locator(".widget-label").get_by_text("low 1", exact=True))
+            handle = slider.first.locator(".noUi-handle")
+            handle.focus()
+            for _ in range(10):                     # ten steps of 0.1: one standard deviation
+                handle.press("ArrowRight")
+            poll(lambda: slider.first.locator(".widget-readout").inner_text().strip() == "1.00", 30, "the slider at 1")
+            view.scroll_into_view_if_needed()
+            wait_for_change(view, before, min_fraction=0.02, timeout=60)
+            target = tmp_path / "edited.ply"
+            box = page.locator(".widget-text").filter(has=page.locator(".widget-label").get_by_text("mesh file", exact=True))
+            box.first.locator("input").fill(str(target))
+            page.get_by_role("button", name="Save").click()
+            poll(lambda: target.exists() and "saved the edited face" in page.content(), 60, "the file to be saved")
+    finally:
+        context.close()
+        stop_lab(app)
+    # the same edit computed here: the shipped models, the same faces, low 1 at one standard deviation
+    here = editor_app()
+    here.editor.sliders["low 1"].value = 1.0
+    V, F = load_mesh(target)
+    np.testing.assert_array_equal(F, here.editor.editor.model.faces)
+    np.testing.assert_allclose(V, here.editor.editor.raw_positions(), atol=1e-6)
