@@ -53,7 +53,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_editing.py
 	$(BIN)/python benchmarks/bench_scale.py
 
-# Every result of the README ("Reproducing every result"), about 15.6 hours on 2 cores. Every step
+# Every result of the README ("Reproducing every result"), about 17.3 hours on 2 cores. Every step
 # resumes where it stopped and writes each result file as soon as its run is scored, so the target
 # can be started again after an interruption. Two lanes of one thread each where the work allows.
 FIT_A := vgae-constant vgae-onecycle-3e-3 vgae-onecycle-identity vgae-onecycle-seed1 vgae-onecycle-mix \

@@ -826,6 +826,9 @@ EVALUATION_MODELS = {
     "dsm-gamma0.4": {"model": "dsm", "gamma": 0.4, "family": "dsm"},
     "dsm-k2": {"model": "dsm", "k_fraction": 0.02, "family": "dsm"},
     "dsm-k10": {"model": "dsm", "k_fraction": 0.10, "family": "dsm"},
+    # two more splits, so that five values of k (1, 2, 4, 6, 10 % of n) test dsm_lite.splitting's objective
+    "dsm-k1": {"model": "dsm", "k_fraction": 0.01, "family": "dsm"},
+    "dsm-k6": {"model": "dsm", "k_fraction": 0.06, "family": "dsm"},
     "vgae-euclidean": {"model": "baseline", "representation": "euclidean"},
     "vgae-standardised": {"model": "baseline", "representation": "standardised_euclidean"},
     "vgae-dr": {"model": "baseline", "representation": "dr"},
