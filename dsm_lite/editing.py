@@ -519,6 +519,11 @@ class FaceEditor:
                           "{} vertices and {} triangles against {} and {}".format(*counts[0], *counts[1]))
                 raise ValueError(f"models must share one connectivity (model.faces and the vertex count), but "
                                  f"{names[0]!r} and {name!r} differ: {detail}")
+        for name in names[1:]:
+            other = models[name].alignment
+            if not (np.isclose(other.scale, first.alignment.scale) and np.allclose(other.mean, first.alignment.mean)):
+                raise ValueError(f"models must share one aligned frame (alignment scale and mean): {names[0]!r} has "
+                                 f"scale {first.alignment.scale:.6g}, {name!r} {other.scale:.6g} (trained on other data?)")
         self.models = dict(models)
         self.meshes = self._meshes(meshes, "meshes", n, 1)
         self.training_meshes = self._meshes(training_meshes, "training_meshes", n, 2)

@@ -330,8 +330,8 @@ class BandPCA:
         self.n_components = check_int(n_components, "n_components", 2)
 
     def fit(self, P_train) -> "BandPCA":
-        """Fit both PCAs on aligned training meshes (T, n, 3), T > ``n_components // 2 + 1``
-        (PCA's own check names the band)."""
+        """Fit both PCAs on aligned training meshes (T, n, 3); each band's PCA needs
+        T > its components (``n_components // 2`` and the rest), which PCA's own check enforces."""
         half = self.n_components // 2
         low, high = self.pipeline.encode(np.asarray(P_train, dtype=np.float64))
         self.low_ = PCA(half).fit(low.reshape(len(low), -1))

@@ -102,7 +102,8 @@ class SplitSearch:
     Parameters
     ----------
     P_train, P_val : (T, n, 3) and (V, n, 3) float arrays
-        Aligned training and held-out meshes of one connectivity (T > ``n_components // 2 + 1``).
+        Aligned training and held-out meshes of one connectivity (T - 1 >= the larger band's
+        ``n_components - n_components // 2`` components).
     faces : (m, 3) int array
     k_max : int
         The largest k that will be asked for, in ``[2, n - 1]``.
@@ -169,7 +170,7 @@ def split_objective(P_train, P_val, faces, ks, n_components: int = 64, refine: i
 
 def golden_search(objective, lo: int, hi: int, grid_points: int = GRID_POINTS, ratio: float = 1.1) -> int:
     r"""The integer k in ``[lo, hi]`` with the lowest ``objective(k)`` that a grid and a golden-section
-    search on :math:`\log k` find; ``objective`` is called at most once per k by the caller's cache.
+    search on :math:`\log k` find, calling ``objective`` at most once per k.
 
     Parameters
     ----------

@@ -352,7 +352,7 @@ def _check_methods(methods, linear):
         raise ValueError("'pca-codes' needs the linear reference: pass linear=linear_codec(model, P_train)")
 
 
-def transfer_all(triples: TransferTriples, model, linear=None, methods=METHODS, refine=None) -> dict:
+def transfer_all(triples: TransferTriples, model, linear=None, methods=None, refine=None) -> dict:
     """Every method's transfers of ``triples``: ``{method: (B, n, 3) array}``.
 
     Parameters
@@ -362,11 +362,13 @@ def transfer_all(triples: TransferTriples, model, linear=None, methods=METHODS, 
         Its pipeline serves "bands", its codes "codes".
     linear : BandPCA, optional
         The codec of "pca-codes" (:func:`linear_codec`); needed only if "pca-codes" is asked for.
-    methods : sequence of str
-        A subset of :data:`METHODS`.
+    methods : sequence of str, optional
+        A subset of :data:`METHODS`; default: all of them, "pca-codes" only when ``linear`` is given.
     refine : int, optional
         DR refinement steps of every DR decode (the pipeline's by default).
     """
+    if methods is None:
+        methods = [m for m in METHODS if m != "pca-codes" or linear is not None]
     _check_methods(methods, linear)
     refine = model.pipeline.refine if refine is None else refine
     args = (triples.source_neutral, triples.source_changed, triples.target_neutral)
@@ -435,26 +437,29 @@ class TransferChoice:
         self._expressions = _expressions(n_expressions, seed)
         self.people_names = [f"person {i + 1}" for i in range(n_people)]
         self.expression_names = [expression_name(self._expressions, i) for i in range(n_expressions)]
-        self.source, self.target, self.expression = 0, 1, 0
-        self._compute()
+        self._compute(0, 1, 0)
 
     def select(self, source=None, target=None, expression=None):
-        """Change any of the three (indices into the menus); the choice is checked before anything
-        changes, then the triple and every method's transfer are computed once."""
+        """Change any of the three (indices into the menus; source and target two people); the
+        choice is checked and computed (the triple and every method's transfer, once) before the
+        state changes, so a refused or failed choice leaves it as it was."""
         choice = {"source": source, "target": target, "expression": expression}
         sizes = {"source": len(self.people_names), "target": len(self.people_names),
                  "expression": len(self.expression_names)}
         new = {name: getattr(self, name) if value is None else check_int(value, name, 0, sizes[name] - 1)
                for name, value in choice.items()}
-        self.source, self.target, self.expression = new["source"], new["target"], new["expression"]
-        self._compute()
+        if new["source"] == new["target"]:
+            raise ValueError(f"source and target must be two people, got {self.people_names[new['source']]} for both")
+        self._compute(new["source"], new["target"], new["expression"])
 
-    def _compute(self):
+    def _compute(self, source, target, expression):
+        """The triple of the choice and every method's transfer; the state changes only once both exist."""
         one = lambda i: np.array([i], dtype=np.int64)
-        expression = {name: v[[self.expression]] for name, v in self._expressions.items()}
-        self.problem = _expression_problems(self.model, self._gen, self._people, one(self.source),
-                                            one(self.target), expression)
-        self.results = {m: P[0] for m, P in transfer_all(self.problem, self.model, self.linear, self.methods).items()}
+        change = {name: v[[expression]] for name, v in self._expressions.items()}
+        problem = _expression_problems(self.model, self._gen, self._people, one(source), one(target), change)
+        results = {m: P[0] for m, P in transfer_all(problem, self.model, self.linear, self.methods).items()}
+        self.source, self.target, self.expression = source, target, expression
+        self.problem, self.results = problem, results
 
     @property
     def faces(self) -> np.ndarray:

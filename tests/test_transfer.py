@@ -126,6 +126,21 @@ def test_band_transfer_moves_the_low_band_by_the_sources_low_change(pipe):
     np.testing.assert_allclose(pipeline.low_band(out), pipeline.low_band(T0), atol=1e-9)
 
 
+def test_band_transfer_carries_a_high_band_change_in_the_high_band(pipe):
+    pipeline, P, _ = pipe
+    S0, T0 = P[20], P[21]
+    detail = P[23] - pipeline.basis.project(P[23] - pipeline.mean) - pipeline.mean   # another face's high band
+    S1 = S0 + detail
+    kept = band_transfer(pipeline, S0, S0, T0)
+    moved = band_transfer(pipeline, S0, S1, T0)
+    change = pipeline.high_band(moved) - pipeline.high_band(kept)
+    # along the source's own high-band change, most of its size, and none of it in the low band
+    along = pipeline.basis.inner(change, detail) / pipeline.basis.inner(detail, detail)
+    assert 0.6 < along < 1.4, along
+    np.testing.assert_allclose(pipeline.low_band(moved), pipeline.low_band(kept), atol=1e-9)
+    np.testing.assert_allclose(band_transfer(pipeline, S0, S1, T0, bands=("high",)), moved, atol=1e-12)
+
+
 def test_band_transfer_of_the_low_band_ignores_the_sources_detail(pipe):
     pipeline, P, _ = pipe
     S0, T0 = P[20], P[21]
@@ -227,11 +242,13 @@ def test_transfer_all_runs_every_method_and_scores_by_target_person(model):
     scores = transfer_scores(triples, results)
     for name, s in scores.items():
         np.testing.assert_array_equal(s.groups, triples.target)
-        assert s == score(triples.truth, results[name], triples.faces, groups=triples.target)
+        np.testing.assert_allclose(s.l1, np.abs(results[name] - triples.truth).mean(axis=(1, 2)), rtol=1e-12)
+    assert scores["none"].n_groups == 2
     with pytest.raises(ValueError, match="unknown transfer methods \\['warp'\\]"):
         transfer_all(triples, m, methods=("offsets", "warp"))
     with pytest.raises(ValueError, match="'pca-codes' needs the linear reference"):
-        transfer_all(triples, m)
+        transfer_all(triples, m, methods=("offsets", "pca-codes"))
+    assert list(transfer_all(triples, m)) == [name for name in METHODS if name != "pca-codes"]
 
 
 def test_transfer_choice_follows_its_menus(model):
@@ -253,7 +270,9 @@ def test_transfer_choice_follows_its_menus(model):
     assert list(choice.scores()) == ["offsets", "gradients", "bands", "codes"]
     with pytest.raises(ValueError, match=r"target must be an integer in \[0, 2\], got 3"):
         choice.select(target=3)
-    assert choice.target == 2, "a refused choice changes nothing"
+    with pytest.raises(ValueError, match="source and target must be two people, got person 3 for both"):
+        choice.select(source=2, expression=0)
+    assert (choice.source, choice.target, choice.expression) == (0, 2, 1), "a refused choice changes nothing"
     with pytest.raises(ValueError, match="needs the linear reference"):
         TransferChoice(m, methods=("pca-codes",))
     assert expression_name({"smile": np.array([0.5]), "jaw_open": np.array([0.8]), "frown": np.array([0.0])}, 0) \
