@@ -234,7 +234,7 @@ def main(argv=None):
                          help="suggest the split k of a data set (dsm_lite.splitting.choose_k)",
                          description="Score splits k of the synthetic faces, or of a folder (--data), by the held-out "
                          "error of two-band PCA of the networks' latent size through the pipeline, and print the "
-                         "curve and the best k: about a dozen splits, each one DR encoding of the training meshes (tens of "
+                         "curve and the best k: about fifteen splits, each one DR encoding of the training meshes (tens of "
                          "seconds at 3,500 vertices), instead of a trained network per split.")
     p_k.add_argument("--max-train", type=int, default=None,
                      help="training meshes used, whole people (default: dsm_lite.splitting.MAX_TRAIN)")

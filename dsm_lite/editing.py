@@ -702,10 +702,17 @@ class FaceEditor:
             raise ValueError(f"{path} has {counts}; the models' connectivity has {len(self.meshes[0])} vertices and "
                              f"{len(faces)} triangles: only a mesh of that connectivity can be edited")
         aligned, frame = self.model.alignment.align_new(V)
+        before = self.meshes
         self.meshes = np.concatenate([self.meshes, aligned[None]])
         self.face_names.append(str(name) if name is not None else Path(path).stem)
         self._frames.append((frame.rotations[0], frame.centroids[0]))
-        self.select(face=len(self.meshes) - 1)
+        try:
+            self.select(face=len(self.meshes) - 1)
+        except BaseException:                       # nothing added if the new face cannot be encoded
+            self.meshes = before
+            self.face_names.pop()
+            self._frames.pop()
+            raise
         return self._face_index
 
     def save(self, path) -> Path:

@@ -192,8 +192,9 @@ def golden_search(objective, lo: int, hi: int, grid_points: int = GRID_POINTS, r
     -----
     The grid's best point and its two neighbours bracket the search; each golden-section step
     then shrinks the bracket on :math:`\log k` by 0.618, keeping the better interior point, with k
-    rounded to an integer. That assumes one minimum between the neighbours; the grid guards
-    against a second one elsewhere.
+    rounded to an integer. Last, the best k's integer neighbours are scored, and theirs while one is
+    better, so the answer is a local minimum over the integers. That assumes one minimum between the
+    grid's neighbours; the grid guards against a second one elsewhere.
     """
     lo, hi = check_int(lo, "lo", 1), check_int(hi, "hi", 2)
     if lo >= hi:
@@ -221,7 +222,13 @@ def golden_search(objective, lo: int, hi: int, grid_points: int = GRID_POINTS, r
         else:
             a, c = c, d
             d = a + golden * (b - a)
-    return min(seen, key=seen.get)
+    while True:                             # the best k's integer neighbours too, until neither is better
+        best = min(seen, key=seen.get)
+        todo = [k for k in (best - 1, best + 1) if lo <= k <= hi and k not in seen]
+        if not todo:
+            return best
+        for k in todo:
+            at(k)
 
 
 def choose_k(P_train, P_val, faces, k_range=None, n_components: int = 64, refine: int = 5,
@@ -246,10 +253,12 @@ def choose_k(P_train, P_val, faces, k_range=None, n_components: int = 64, refine
 
     Notes
     -----
-    :func:`golden_search` over :class:`SplitSearch`'s objective; with the defaults about twelve
+    :func:`golden_search` over :class:`SplitSearch`'s objective; with the defaults about fifteen
     splits are scored in all, each once.
     """
     n = np.shape(P_train)[1]
+    if k_range is not None and (isinstance(k_range, str) or len(k_range) != 2):
+        raise ValueError(f"k_range must be two integers (low, high), got {k_range!r}")
     lo, hi = (max(1, round(K_RANGE[0] * n)), min(n - 1, round(K_RANGE[1] * n))) if k_range is None else k_range
     if not all(isinstance(k, (int, np.integer)) for k in (lo, hi)) or not 1 <= lo < hi <= n - 1:
         raise ValueError(f"k_range must be integers (low, high) with 1 <= low < high <= n - 1 = {n - 1}, got {k_range!r}")

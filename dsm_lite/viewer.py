@@ -696,8 +696,8 @@ class BandEditor:
     log : ipywidgets.Output
         Where an error raised while updating is shown (as in :class:`InteractiveMesh`).
     widget : ipywidgets.VBox
-        Viewer and its colour bar, model and face choice with the reset button, the two bands'
-        sliders, and the log.
+        Viewer and its colour bar, model and face choice with the reset button, the file box with
+        its two buttons, the two bands' sliders, and the log.
 
     Notes
     -----
@@ -775,6 +775,7 @@ class BandEditor:
     def open(self, path):
         """Open a mesh file as a new starting face (the face menu gains it) and show it."""
         def load():
+            self.file_status.value = ""
             self.editor.open(path)
             self._quiet = True
             try:
@@ -787,6 +788,7 @@ class BandEditor:
     def save(self, path):
         """Save the edited face to ``path`` (OBJ or PLY), in the frame of the mesh it came from."""
         self.log.outputs = ()
+        self.file_status.value = ""
         with self.log:
             written = self.editor.save(path)
             self.file_status.value = html.escape(f"saved the edited face to {written}")

@@ -104,3 +104,12 @@ def test_config_meshes_keeps_whole_people():
     cfg = TrainConfig(n_meshes=40, n_expressions=2, n_vertices=600)
     P_train, P_val, F = config_meshes(cfg, max_train=7)
     assert len(P_train) == 8 and len(P_val) > 0 and P_train.shape[1:] == (600, 3) and F.shape[1] == 3
+
+
+def test_golden_search_scores_the_final_brackets_ends():
+    # a unimodal integer objective whose minimum the interior steps alone can miss by one
+    seen = []
+    best = golden_search(lambda k: seen.append(k) or abs(k - 32) + 0.01 * k, 3, 500, ratio=1.02)
+    assert best == 32
+    with pytest.raises(ValueError, match="k_range must be two integers"):
+        choose_k(np.zeros((3, 10, 3)), np.zeros((2, 10, 3)), np.zeros((1, 3), int), k_range=(4,))
