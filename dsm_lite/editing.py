@@ -21,7 +21,7 @@ import numpy as np
 from dsm_lite._checks import check_int, renamed, renamed_keywords
 from dsm_lite.metrics import DAME_SCALE, dame_vertex_map
 from dsm_lite.linear import PCA
-from dsm_lite.mesh import DsmLiteWarning, as_real_array, validate_vertices
+from dsm_lite.mesh import Alignment, DsmLiteWarning, as_real_array, validate_vertices
 from dsm_lite.model import MeshModel
 
 __all__ = ["EDITOR_REFINE", "EDITOR_ANDERSON", "encode", "decode", "CodeRangeWarning", "FAR_OUTSIDE",
@@ -434,6 +434,11 @@ def band_change_ratio(basis, before, after, band: str):
 # an editing session: the state behind the multi-frequency editor
 
 
+def _one_frame(frames, i):
+    """Mesh ``i``'s transform of ``frames`` as an Alignment of its own (what ``to_input`` of one mesh needs)."""
+    return Alignment(frames.rotations[i:i + 1], frames.centroids[i:i + 1], frames.scale, frames.mean)
+
+
 class FaceEditor:
     """One editing session: a model, a starting face, and amounts along each band's principal directions.
 
@@ -537,7 +542,7 @@ class FaceEditor:
         self.face_names = [str(name) for name in face_names]
         if frames is not None and len(frames.rotations) != len(self.meshes):
             raise ValueError(f"frames must hold one transform per face ({len(self.meshes)}), got {len(frames.rotations)}")
-        self._frames = [None] * len(self.meshes) if frames is None else list(zip(frames.rotations, frames.centroids))
+        self._frames = [None] * len(self.meshes) if frames is None else [_one_frame(frames, i) for i in range(len(self.meshes))]
         self._directions = {}   # (model name, band) -> BandDirections
         self._start = {}        # (model name, face index) -> (z_low, z_high, reconstruction)
         self._low, self._high = np.zeros(self.n_directions), np.zeros(self.n_directions)
@@ -673,9 +678,8 @@ class FaceEditor:
         """(n, 3) float64 array: the edited face in the frame of the mesh it started from: the
         alignment undone (:meth:`Alignment.to_input`) where the face's transform is known
         (``frames``, :meth:`open`), else only the scale, in the raw meshes' units."""
-        P = self._edit() / self.model.alignment.scale
         frame = self._frames[self._face_index]
-        return P if frame is None else P @ frame[0] + frame[1]
+        return self._edit() / self.model.alignment.scale if frame is None else frame.to_input(self._edit()[None])[0]
 
     def open(self, path, name=None) -> int:
         """Load a mesh file as a new starting face and select it; returns its index.
@@ -705,7 +709,7 @@ class FaceEditor:
         before = self.meshes
         self.meshes = np.concatenate([self.meshes, aligned[None]])
         self.face_names.append(str(name) if name is not None else Path(path).stem)
-        self._frames.append((frame.rotations[0], frame.centroids[0]))
+        self._frames.append(frame)
         try:
             self.select(face=len(self.meshes) - 1)
         except BaseException:                       # nothing added if the new face cannot be encoded
